@@ -4,16 +4,23 @@ This module is the single source of truth for what travels on the bus. Every
 node (Meca500 driver, Falcon driver, twin, gate, rehearsal) encodes and decodes
 through it; nobody packs bytes by hand elsewhere.
 
-Record layout (little endian)::
+Record layout, wire format 2 (little endian)::
 
-    header  (24 bytes)  magic u16 = 0x7C4E, schema_id u16, version u8, flags u8,
-                        reserved u16, sender_id u32, seq u32 (wraps), t_mono_ns u64
+    header  (36 bytes)  magic u16 = 0x7C4F (format 2), schema_id u16, version u8,
+                        flags u8, reserved u16, sender_id u32, session_id u64,
+                        seq u64, t_mono_ns u64
     payload             the schema's fixed struct
-    crc32   (4 bytes)   zlib.crc32 of header + payload
+    tag     (32 bytes)  HMAC-SHA256 of header + payload under the deployment key
+                        (:mod:`drivers.auth`)
 
-``t_mono_ns`` is the sender's ``time.monotonic_ns()`` (CLOCK_MONOTONIC, shared
-by all processes on one machine). Every float field must be finite; a record
-with NaN/inf, a wrong size, an unknown schema, a wrong version or a bad CRC is
+Wire format 1 (magic 0x7C4E, a CRC32 instead of a tag, no session) is refused
+with an error that says so. ``session_id`` is random per publisher start
+(:class:`Encoder`), ``seq`` counts from 1 within a session and never wraps, so
+a consumer's replay check is per ``(sender_id, session_id)``
+(:class:`drivers.guard.StreamGuard`). ``t_mono_ns`` is the sender's
+``time.monotonic_ns()`` (CLOCK_MONOTONIC, shared by all processes on one
+machine). Every float field must be finite; a record with NaN/inf, a wrong
+size, an unknown schema, a wrong version or a tag that does not verify is
 rejected by :class:`Decoder`, which counts each rejection by reason so that no
 bad record is silently lost.
 
@@ -24,6 +31,7 @@ Key expressions live under a configurable prefix (default ``pcnl``); see
 from __future__ import annotations
 
 import math
+import secrets
 import struct
 import threading
 import time
@@ -32,9 +40,12 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import Any, ClassVar
 
-MAGIC = 0x7C4E
-HEADER = struct.Struct("<HHBBHIIQ")
-CRC = struct.Struct("<I")
+from drivers.auth import TAG_BYTES, AuthKey
+
+WIRE_VERSION = 2
+MAGIC = 0x7C4F  # wire format 2
+MAGIC_V1 = 0x7C4E  # wire format 1 (unauthenticated): refused
+HEADER = struct.Struct("<HHBBHIQQQ")
 DEFAULT_PREFIX = "pcnl"
 TEXT_BYTES = 120
 
@@ -89,6 +100,11 @@ class Keys:
         return self._k("twin/approved")
 
     @property
+    def twin_status(self) -> str:
+        """The twin's state at a few hertz (stage, why approvals are blocked), for consoles and viewers."""
+        return self._k("twin/status")
+
+    @property
     def gate_verdict(self) -> str:
         return self._k("twin/verdict")
 
@@ -127,6 +143,7 @@ class RobotFlags(IntFlag):
     CONNECTED = 1 << 7
     SAFETY_STOP = 1 << 8
     MOTION_ENABLED = 1 << 9  # the driver is streaming approved targets
+    ARMED = 1 << 10  # the driver's supervisor is armed (the operator resumed since the last stop)
 
 
 class OperatorOp(IntEnum):
@@ -248,13 +265,14 @@ class RobotState(Message):
     """Measured Meca500 state, published by the driver at the monitoring rate."""
 
     SCHEMA_ID: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     LAYOUT: ClassVar = (
         ("robot_time_s", "d", 1),  # the robot's own timestamp of the joint sample
         ("q", "d", 6),  # measured joint angles, rad
         ("qd", "d", 6),  # measured (or commanded) joint velocities, rad/s
         ("flags", "I", 1),  # RobotFlags
         ("error_code", "i", 1),  # robot error code, 0 if none
-        ("approved_seq", "I", 1),  # seq of the last approved command applied
+        ("approved_seq", "Q", 1),  # seq of the last approved command applied
     )
     robot_time_s: float
     q: tuple[float, ...]
@@ -279,23 +297,35 @@ class JointRequest(Message):
     rcm_point: tuple[float, ...] = (0.0, 0.0, 0.0)
 
 
+class ApprovalAction(IntEnum):
+    """What an :class:`ApprovedCommand` tells the robot driver to do."""
+
+    MOVE = 1  # track ``q``
+    STOP = 2  # stop now and stay stopped until the operator resumes (``q`` is the measured pose, informative)
+
+
 @dataclass(frozen=True)
 class ApprovedCommand(Message):
     """A joint target approved by the twin's gate. The only message that moves the arm.
 
     ``valid_for_s`` bounds how long the approval may be acted on after its
     ``t_mono_ns``; the driver also applies its own staleness limit.
+    ``action`` STOP is the twin's active stop on a fault: the driver halts at once and only
+    the operator's resume re-arms it.
     """
 
     SCHEMA_ID: ClassVar[int] = 3
+    VERSION: ClassVar[int] = 2
     LAYOUT: ClassVar = (
         ("q", "d", 6),
-        ("request_seq", "I", 1),  # seq of the JointRequest this approves
+        ("request_seq", "Q", 1),  # seq of the JointRequest this approves
         ("valid_for_s", "d", 1),
+        ("action", "B", 1),  # ApprovalAction
     )
     q: tuple[float, ...]
     request_seq: int = 0
-    valid_for_s: float = 0.05
+    valid_for_s: float = 0.03
+    action: int = ApprovalAction.MOVE
 
 
 @dataclass(frozen=True)
@@ -330,8 +360,9 @@ class GateVerdict(Message):
     """Summary of one gate decision (for logging and the operator's display)."""
 
     SCHEMA_ID: ClassVar[int] = 6
+    VERSION: ClassVar[int] = 2
     LAYOUT: ClassVar = (
-        ("request_seq", "I", 1),
+        ("request_seq", "Q", 1),
         ("ok", "B", 1),
         ("min_clearance_m", "d", 1),
         ("surface_angle_deg", "d", 1),  # -1 when the tool does not cross the kidney surface
@@ -344,6 +375,31 @@ class GateVerdict(Message):
     surface_angle_deg: float
     check_time_s: float
     reasons: str
+
+
+@dataclass(frozen=True)
+class TwinStatus(Message):
+    """The twin loop's state, a few times a second (what an operator console shows)."""
+
+    SCHEMA_ID: ClassVar[int] = 7
+    LAYOUT: ClassVar = (
+        ("stage", "s", 16),  # waiting, homing, teleop
+        ("blocked", "s", 32),  # the blocking cause's code, "" when approving
+        ("detail", "s", TEXT_BYTES),  # the cause's sentence
+        ("phase", "s", 16),  # teleoperation phase (free, rcm)
+        ("approvals", "Q", 1),
+        ("rejections", "Q", 1),
+        ("stops", "Q", 1),
+        ("rejected_records", "Q", 1),
+    )
+    stage: str
+    blocked: str
+    detail: str
+    phase: str
+    approvals: int = 0
+    rejections: int = 0
+    stops: int = 0
+    rejected_records: int = 0
 
 
 @dataclass(frozen=True)
@@ -382,7 +438,7 @@ class FalconForce(Message):
 
 
 SCHEMAS: dict[int, type[Message]] = {}
-for _cls in (RobotState, JointRequest, ApprovedCommand, OperatorCommand, Event, GateVerdict, FalconState, FalconForce):
+for _cls in (RobotState, JointRequest, ApprovedCommand, OperatorCommand, Event, GateVerdict, TwinStatus, FalconState, FalconForce):
     if _cls.SCHEMA_ID in SCHEMAS:
         raise RuntimeError(f"duplicate schema id {_cls.SCHEMA_ID}")
     SCHEMAS[_cls.SCHEMA_ID] = _cls
@@ -391,19 +447,45 @@ for _cls in (RobotState, JointRequest, ApprovedCommand, OperatorCommand, Event, 
 # --------------------------------------------------------------------------- records
 
 
+class RecordFlags(IntFlag):
+    """Header flags (authenticated with the record)."""
+
+    INSECURE_NETWORK = 1  # sent by a node running with --insecure-network
+
+
+@dataclass(frozen=True)
+class Header:
+    """The header fields of a record, parsed but NOT verified (:func:`peek_header`)."""
+
+    schema_id: int
+    version: int
+    flags: int
+    sender_id: int
+    session_id: int
+    seq: int
+    t_mono_ns: int
+
+
 @dataclass(frozen=True)
 class Record:
-    """A decoded record: header fields plus the message."""
+    """A decoded, verified record: header fields plus the message."""
 
     schema_id: int
     version: int
     sender_id: int
+    session_id: int
     seq: int
     t_mono_ns: int
     message: Message
+    flags: int = 0
 
     def age_s(self, now_ns: int | None = None) -> float:
         return ((time.monotonic_ns() if now_ns is None else now_ns) - self.t_mono_ns) * 1e-9
+
+    @property
+    def stream(self) -> tuple[int, int]:
+        """The (sender_id, session_id) pair that a replay check follows."""
+        return (self.sender_id, self.session_id)
 
 
 def sender_id_for(name: str) -> int:
@@ -411,27 +493,59 @@ def sender_id_for(name: str) -> int:
     return zlib.crc32(name.encode("utf-8")) & 0xFFFFFFFF
 
 
-def encode(message: Message, sender_id: int, seq: int, t_mono_ns: int | None = None) -> bytes:
-    """Encode one record. Raises :class:`WireError` for a message that cannot go on the wire."""
+def new_session_id() -> int:
+    """A random, non-zero 64-bit session id."""
+    while True:
+        sid = secrets.randbits(64)
+        if sid:
+            return sid
+
+
+def encode(
+    message: Message, key: AuthKey, sender_id: int, session_id: int, seq: int, t_mono_ns: int | None = None, flags: int = 0
+) -> bytes:
+    """Encode and tag one record. Raises :class:`WireError` for a message that cannot go on the wire."""
     if not isinstance(message, Message):
         raise WireError("bad_type", f"not a wire message: {type(message).__name__}")
+    if not isinstance(key, AuthKey):
+        raise WireError("no_key", "records are tagged with the deployment key: pass an AuthKey")
     t = time.monotonic_ns() if t_mono_ns is None else int(t_mono_ns)
-    header = HEADER.pack(MAGIC, message.SCHEMA_ID, message.VERSION, 0, 0, sender_id & 0xFFFFFFFF, seq & 0xFFFFFFFF, t)
+    try:
+        header = HEADER.pack(MAGIC, message.SCHEMA_ID, message.VERSION, flags & 0xFF, 0, sender_id & 0xFFFFFFFF, session_id, seq, t)
+    except struct.error as exc:
+        raise WireError("bad_header", f"header field out of range: {exc}") from exc
     body = header + message.pack_payload()
-    return body + CRC.pack(zlib.crc32(body) & 0xFFFFFFFF)
+    return body + key.tag(body)
 
 
-def decode(data: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Record:
-    """Decode one record; raises :class:`WireError` naming what was wrong."""
+def peek_header(data: bytes | bytearray | memoryview) -> Header | None:
+    """The header of a wire-format-2 record WITHOUT verifying it (None if it is not one).
+
+    Only for cheap pre-filtering (flood control); nothing may be acted on before :func:`decode`."""
+    if len(data) < HEADER.size + TAG_BYTES:
+        return None
+    magic, schema_id, version, flags, _res, sender, session, seq, t_ns = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        return None
+    return Header(schema_id, version, flags, sender, session, seq, t_ns)
+
+
+def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Message] | None = None) -> Record:
+    """Verify and decode one record; raises :class:`WireError` naming what was wrong."""
     data = bytes(data)
-    if len(data) < HEADER.size + CRC.size:
-        raise WireError("short", f"record of {len(data)} bytes is shorter than header + crc")
-    body, (crc,) = data[:-CRC.size], CRC.unpack(data[-CRC.size:])
-    if zlib.crc32(body) & 0xFFFFFFFF != crc:
-        raise WireError("bad_crc", "record CRC does not match its content")
-    magic, schema_id, version, _flags, _res, sender, seq, t_ns = HEADER.unpack_from(body)
+    if len(data) >= 2 and struct.unpack_from("<H", data)[0] == MAGIC_V1:
+        raise WireError(
+            "old_wire_version",
+            "record is in wire format 1 (unauthenticated, pcnl-twin 0.1); this node speaks wire format 2 only: upgrade the sender",
+        )
+    if len(data) < HEADER.size + TAG_BYTES:
+        raise WireError("short", f"record of {len(data)} bytes is shorter than header + tag")
+    body, tag = data[:-TAG_BYTES], data[-TAG_BYTES:]
+    magic, schema_id, version, flags, _res, sender, session, seq, t_ns = HEADER.unpack_from(body)
     if magic != MAGIC:
         raise WireError("bad_magic", f"record magic 0x{magic:04x} is not 0x{MAGIC:04x}")
+    if not key.verify(body, tag):
+        raise WireError("bad_tag", "record tag does not verify: not signed with this deployment's key, or altered")
     cls = SCHEMAS.get(schema_id)
     if cls is None:
         raise WireError("unknown_schema", f"unknown schema id {schema_id}")
@@ -445,14 +559,19 @@ def decode(data: bytes | bytearray | memoryview, expect: type[Message] | None = 
         raise
     except Exception as exc:  # a decoder never lets an unexpected error escape as something else
         raise WireError("bad_payload", f"{cls.__name__}: {exc}") from exc
-    return Record(schema_id, version, sender, seq, t_ns, msg)
+    return Record(schema_id, version, sender, session, seq, t_ns, msg, flags)
 
 
 class Encoder:
-    """Per-sender encoder that numbers its records."""
+    """Per-sender encoder: one random session per encoder, records numbered from 1 and tagged."""
 
-    def __init__(self, sender: str | int):
+    def __init__(self, sender: str | int, key: AuthKey, flags: int = 0):
+        if not isinstance(key, AuthKey):
+            raise WireError("no_key", "an Encoder needs the deployment key (drivers.auth.AuthKey)")
         self.sender_id = sender if isinstance(sender, int) else sender_id_for(sender)
+        self.session_id = new_session_id()
+        self.flags = int(flags)
+        self._key = key
         self._seq = 0
         self._lock = threading.Lock()
 
@@ -460,7 +579,7 @@ class Encoder:
         with self._lock:
             self._seq += 1
             seq = self._seq
-        return encode(message, self.sender_id, seq, t_mono_ns)
+        return encode(message, self._key, self.sender_id, self.session_id, seq, t_mono_ns, self.flags)
 
     @property
     def last_seq(self) -> int:
@@ -468,40 +587,48 @@ class Encoder:
 
 
 class Decoder:
-    """Decodes records of one expected schema, counting rejects and sequence gaps.
+    """Verifies and decodes records of one expected schema, counting rejects and sequence gaps.
 
     ``decode`` returns ``None`` for a rejected record (and counts it under its
     reason in ``rejected``); ``last_error`` holds the latest rejection's text.
-    Gaps in a sender's sequence numbers are counted in ``missed``.
+    Gaps in a stream's sequence numbers are counted in ``missed``. Order, replay
+    and stamp rules are :class:`drivers.guard.StreamGuard`'s.
     """
 
-    def __init__(self, expect: type[Message] | None = None):
+    def __init__(self, expect: type[Message] | None, key: AuthKey):
+        if not isinstance(key, AuthKey):
+            raise WireError("no_key", "a Decoder needs the deployment key (drivers.auth.AuthKey)")
         self.expect = expect
+        self._key = key
         self.accepted = 0
         self.rejected: dict[str, int] = {}
         self.missed = 0
         self.last_error: str | None = None
-        self._last_seq: dict[int, int] = {}
+        self._last_seq: dict[tuple[int, int], int] = {}
         self._lock = threading.Lock()
 
     @property
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
+    def count_reject(self, reason: str, text: str) -> None:
+        with self._lock:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            self.last_error = text
+
     def decode(self, data) -> Record | None:
         try:
-            rec = decode(data, self.expect)
+            rec = decode(data, self._key, self.expect)
         except WireError as exc:
-            with self._lock:
-                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-                self.last_error = str(exc)
+            self.count_reject(exc.reason, str(exc))
             return None
         with self._lock:
             self.accepted += 1
-            prev = self._last_seq.get(rec.sender_id)
-            if prev is not None:
-                gap = (rec.seq - prev) & 0xFFFFFFFF
-                if 1 < gap < 0x80000000:
-                    self.missed += gap - 1
-            self._last_seq[rec.sender_id] = rec.seq
+            prev = self._last_seq.get(rec.stream)
+            if prev is not None and rec.seq > prev + 1:
+                self.missed += rec.seq - prev - 1
+            if prev is None or rec.seq > prev:
+                if prev is None and len(self._last_seq) >= 256:
+                    self._last_seq.clear()  # bounded memory: many sessions only after many restarts
+                self._last_seq[rec.stream] = rec.seq
         return rec

@@ -22,6 +22,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "meca500-driver": ("drivers.meca500.node", "Meca500 driver node: mecademicpy <-> Zenoh, motion only from approved commands"),
     "falcon-driver": ("drivers.falcon.node", "Novint Falcon driver node: 1 kHz device loop <-> Zenoh (real device, or --mock)"),
     "twin-node": ("twin.node", "the twin's shadow-mode live loop: Falcon -> teleop -> safety gate -> approved commands, haptic force"),
+    "operator": ("twin.cmd_operator", "operator console: status, reset, resume, stop, home (authenticated operator commands)"),
+    "keygen": ("twin.cmd_keygen", "make the deployment key that the twin, the drivers and the console share"),
 }
 
 

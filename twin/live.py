@@ -6,27 +6,41 @@ in :mod:`twin.node`. Same pieces as the pure-sim rehearsal (:mod:`twin.rehearsal
 :class:`twin.teleop.Teleop`, :class:`twin.gate.SafetyGate`, the baked haptic field and the
 pybullet :class:`twin.world.TwinWorld`; here the arm is the live one.
 
-Inputs (decoded by :class:`drivers.wire.Decoder`; a bad record is counted and never acted on):
+Inputs (verified and decoded by :class:`drivers.wire.Decoder` with the deployment key, then
+judged by a :class:`drivers.guard.StreamGuard`: the right sender identity, not from the future,
+in order within its session, and from the one session followed; a bad record is counted and
+never acted on; a flood is cut before verification: at most ``max_input_rate_hz`` records of
+the followed session are processed (bursts of ``input_burst``), the rest are dropped and counted):
 
 - ``Keys.falcon_state`` (:class:`~drivers.wire.FalconState`): ``position_workspace_m`` is the
-  operator's tip target, valid only when ``homing == 7``; the ``pressed`` edges of one button
+  trainee's tip target, valid only when ``homing == 7``; presses of one button
   (``LiveConfig.button_mask``, default CENTER = 4) toggle the entry / RCM
-  (``Teleop.step(button_pressed=True)``). Edges are accumulated between ticks (the Falcon runs
-  at 1 kHz, the loop at 500 Hz) and discarded while the loop is blocked or homing.
+  (``Teleop.step(button_pressed=True)``). A press is an up-to-down change of ``buttons``
+  between two records accepted in order (so a dropped or refused record cannot fake one);
+  presses are accumulated between ticks and discarded while the loop is blocked or homing.
 - ``Keys.robot_state`` (:class:`~drivers.wire.RobotState`): the measured joints of the live arm,
   mirrored into the twin's world (``TwinWorld.set_joint_state``): shadow mode.
+- ``Keys.robot_operator`` (:class:`~drivers.wire.OperatorCommand`, from the operator identities
+  only, at most a second old, never replayed): ``RESET_ERROR`` clears the twin's latches
+  (``DIVERGED``, ``MEASURED_UNSAFE``) once the measured arm passes the gate again.
 
 Every tick (``LiveConfig.rate_hz``, absolute deadlines in a dedicated thread):
 
 1. **Fail closed.** No approval at all while any of these holds (one ``BLOCKED:<CODE>`` event
-   per change of cause on ``Keys.twin_event``): no robot state or older than ``stale_s``; the
-   robot not connected, activated and homed, or in error, safety stop or paused; no Falcon state
-   or older than ``stale_s``; the Falcon not homed; the measured arm farther than
-   ``divergence_rad`` (any joint) from the last approved command (the twin no longer mirrors the
-   arm). A divergence latches until the driver reports it stopped tracking (its stale-stream
-   stop, which follows within its staleness limit once approvals cease). While blocked the
-   twin re-synchronises its command base ``q_base`` to the measured joints, so that approvals
-   restart from where the arm is.
+   per change of cause on ``Keys.twin_event``): no robot state or older than ``robot_stale_s``;
+   the robot not connected, activated and homed, or in error, safety stop or paused; the driver
+   not armed by the operator (``ROBOT_DISARMED``); no Falcon state or older than
+   ``falcon_stale_s``; the Falcon not homed; the measured arm farther than ``divergence_rad``
+   (any joint) from the last approved command (``DIVERGED``: the twin no longer mirrors the
+   arm); the measured arm at a pose the gate rejects (``MEASURED_UNSAFE``). ``DIVERGED`` and
+   ``MEASURED_UNSAFE`` latch until the operator's ``RESET_ERROR``. While blocked the twin
+   re-synchronises its command base ``q_base`` to the measured joints, so that approvals restart
+   from where the arm is, but only onto a measured pose the gate passes.
+   **Active stop:** on every blocked tick whose cause is a fault (anything but the robot not
+   being ready or armed, when the driver is not moving the arm anyway) the twin publishes an
+   ``ApprovedCommand`` with ``action = STOP``: the driver halts at once (within a tick of the
+   fault being seen) and only the operator's resume re-arms it. :meth:`TwinLoop.stop` sends one
+   too, so a twin that shuts down stops the arm at once.
 2. **Homing stage** (``LiveConfig.go_home``, the documented start procedure): from the measured
    start pose, the twin approves a straight joint-space move to ``scene.home_q`` at at most
    ``home_speed_rad_s`` per joint (all joints arriving together), every step gate-checked like
@@ -65,8 +79,12 @@ from enum import Enum
 
 import numpy as np
 
+from drivers.auth import AuthKey
+from drivers.guard import Binding, StreamGuard
+from drivers.throttle import Throttle
 from drivers.wire import (
     TEXT_BYTES,
+    ApprovalAction,
     ApprovedCommand,
     Decoder,
     Encoder,
@@ -77,9 +95,14 @@ from drivers.wire import (
     GateVerdict,
     JointRequest,
     Keys,
+    OperatorCommand,
+    OperatorOp,
     RobotFlags,
+    TwinStatus,
     RobotState,
     Severity,
+    peek_header,
+    sender_id_for,
 )
 from ik import RcmSolver
 from twin.teleop import Phase, Teleop
@@ -87,11 +110,18 @@ from twin.teleop import Phase, Teleop
 log = logging.getLogger("pcnl.twin.live")
 
 SENDER = "twin-node"
+FALCON_SENDER = "falcon-driver"
+ROBOT_SENDER = "meca500-driver"
 #: the robot flags that must all be set before anything is approved
 REQUIRED_ROBOT_FLAGS = RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED
 #: any of these robot flags blocks approvals
 BLOCKING_ROBOT_FLAGS = RobotFlags.ERROR | RobotFlags.SAFETY_STOP | RobotFlags.PAUSED
 CENTER_BUTTON = 4
+#: block causes for which no STOP is sent: the driver is not moving the arm in them, and a STOP
+#: racing the operator's resume would undo it
+NO_STOP_CAUSES = frozenset({"ROBOT_NOT_READY", "ROBOT_DISARMED"})
+#: block causes that only the operator's RESET_ERROR clears
+LATCHED_CAUSES = frozenset({"DIVERGED", "MEASURED_UNSAFE"})
 
 
 class LiveConfigError(ValueError):
@@ -103,17 +133,24 @@ class LiveConfig:
     """Settings of the live loop (SI units)."""
 
     rate_hz: float = 500.0
-    stale_s: float = 0.05
+    falcon_stale_s: float = 0.02  # the Falcon publishes at 1 kHz
+    robot_stale_s: float = 0.025  # the driver publishes every robot sample (2 ms monitoring)
     divergence_rad: float = 0.05
     button_mask: int = CENTER_BUTTON
-    valid_for_s: float = 0.05
+    valid_for_s: float = 0.03
+    max_input_rate_hz: float = 2000.0  # per input stream; the surplus of a flood is dropped before verification
+    input_burst: int = 16
     haptics: bool = True
     verdict_rate_hz: float = 50.0
     event_interval_s: float = 0.2  # at most one rejection / bad-record event per interval
+    status_rate_hz: float = 5.0
     go_home: bool = True
     home_speed_rad_s: float = 0.5
     home_tolerance_rad: float = 0.01
     sender: str = SENDER
+    falcon_sender: str = FALCON_SENDER
+    robot_sender: str = ROBOT_SENDER
+    operators: tuple[str, ...] = ("operator",)
     timing_samples: int = 200_000  # per-tick compute times kept for the statistics
 
     def __post_init__(self) -> None:
@@ -123,17 +160,22 @@ class LiveConfig:
                 raise LiveConfigError(f"{name} must be positive, finite and <= {hi}, got {v!r}")
 
         positive("rate_hz", 2000.0)
-        positive("stale_s", 1.0)
+        positive("falcon_stale_s", 1.0)
+        positive("robot_stale_s", 1.0)
         positive("divergence_rad", 1.0)
         positive("valid_for_s", 0.05)
+        positive("max_input_rate_hz", 100_000.0)
+        if not (isinstance(self.input_burst, int) and 1 <= self.input_burst <= 1000):
+            raise LiveConfigError(f"input_burst must be an integer in [1, 1000], got {self.input_burst!r}")
         positive("verdict_rate_hz", self.rate_hz)
         positive("event_interval_s", 60.0)
+        positive("status_rate_hz", 50.0)
         positive("home_speed_rad_s", 2.0)
         positive("home_tolerance_rad", 0.1)
         if not (isinstance(self.button_mask, int) and self.button_mask in (1, 2, 4, 8)):
             raise LiveConfigError(f"button_mask must be one button bit (1, 2, 4 or 8), got {self.button_mask!r}")
-        if not self.sender:
-            raise LiveConfigError("sender name is empty")
+        if not (self.sender and self.falcon_sender and self.robot_sender and self.operators and all(self.operators)):
+            raise LiveConfigError("sender identities must not be empty")
 
     @property
     def period_s(self) -> float:
@@ -163,6 +205,62 @@ def _clip(text: str, n: int) -> str:
     return text.encode("utf-8")[:n].decode("utf-8", "ignore")
 
 
+class _Input:
+    """One input stream: decoder, guard, flood budget and the newest accepted record (newest wins, counted).
+
+    The flood budget is a token bucket of ``burst`` records refilled at ``rate_hz`` (twice the
+    device's rate by default): only an *accepted* record spends a token, so records that fail
+    their tag cannot exhaust it, and while it is empty the followed session's surplus is dropped
+    before the (costlier) verification. Records of another session are dropped unverified while
+    the followed one is live."""
+
+    def __init__(self, cls, key: AuthKey, guard: StreamGuard, rate_hz: float, burst: int):
+        self.decoder = Decoder(cls, key)
+        self.guard = guard
+        self.rate_per_ns = rate_hz * 1e-9
+        self.burst = float(burst)
+        self._tokens = float(burst)
+        self._refill_ns = 0
+        self.latest = None
+        self.unread = False
+        self.superseded = 0  # accepted records replaced before a tick read them
+        self.flood_dropped = 0  # dropped before verification: the flood budget was spent
+        self.foreign_dropped = 0  # dropped before verification: not the live session
+        self._last_accept_ns = -(1 << 62)
+
+    def prefilter(self, payload: bytes, now_ns: int) -> bool:
+        """Cheap admission before the tag is verified: only ever drops, never accepts."""
+        h = peek_header(payload)
+        if h is None:
+            return True  # the decoder says what is wrong with it
+        bound = self.guard.bound_stream
+        if bound is None:
+            return True
+        if (h.sender_id, h.session_id) != bound:
+            if now_ns - self._last_accept_ns <= self.guard.rebind_after_ns:
+                self.foreign_dropped += 1
+                return False
+            return True
+        self._tokens = min(self.burst, self._tokens + (now_ns - self._refill_ns) * self.rate_per_ns)
+        self._refill_ns = now_ns
+        if self._tokens < 1.0:
+            self.flood_dropped += 1
+            return False
+        return True
+
+    def accepted(self, rec, now_ns: int) -> None:
+        self._tokens -= 1.0
+        self._last_accept_ns = now_ns
+        if self.unread:
+            self.superseded += 1
+        self.latest = rec
+        self.unread = True
+
+    @property
+    def rejected_total(self) -> int:
+        return self.decoder.rejected_total + self.guard.rejected_total
+
+
 class TwinLoop:
     """The live loop on ``bus``; see the module docstring.
 
@@ -172,8 +270,12 @@ class TwinLoop:
     gate and the world are used only from the thread that calls :meth:`tick`.
     """
 
-    def __init__(self, bus, scene, config: LiveConfig = LiveConfig(), *, keys: Keys = Keys(), gate=None, world=None, field=None):
+    def __init__(self, bus, scene, config: LiveConfig = LiveConfig(), *, key: AuthKey, keys: Keys = Keys(), gate=None, world=None, field=None,
+                 clock_ns=time.monotonic_ns):
+        if not isinstance(key, AuthKey):
+            raise LiveConfigError("the twin needs the deployment key (drivers.auth.AuthKey)")
         self.bus = bus
+        self.clock_ns = clock_ns  # the clock records are judged by (CLOCK_MONOTONIC; injectable for tests)
         self.scene = scene
         self.config = config
         self.keys = keys
@@ -188,21 +290,35 @@ class TwinLoop:
         self.field = field if config.haptics else None
         self.home_q = np.asarray(scene.home_q, dtype=float)
         self._home_step = np.full(6, config.home_speed_rad_s * config.period_s)
-        self.approval_encoder = Encoder(config.sender)
-        self.request_encoder = Encoder(config.sender + "/request")
-        self.telemetry_encoder = Encoder(config.sender + "/telemetry")
-        self.falcon_decoder = Decoder(FalconState)
-        self.robot_decoder = Decoder(RobotState)
+        self.approval_encoder = Encoder(config.sender, key)
+        self.request_encoder = Encoder(config.sender + "/request", key)
+        self.telemetry_encoder = Encoder(config.sender + "/telemetry", key)
+        self.falcon_in = _Input(FalconState, key, StreamGuard(
+            "Falcon state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.falcon_sender)}),
+            rebind_after_s=config.falcon_stale_s), config.max_input_rate_hz, config.input_burst)
+        self.robot_in = _Input(RobotState, key, StreamGuard(
+            "robot state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.robot_sender)}),
+            rebind_after_s=config.robot_stale_s), config.max_input_rate_hz, config.input_burst)
+        self.operator_decoder = Decoder(OperatorCommand, key)
+        self.operator_guard = StreamGuard("operator command", binding=Binding.ANY,
+                                          senders=frozenset(sender_id_for(n) for n in config.operators), max_age_s=1.0)
         self._lock = threading.Lock()
         self._falcon = None  # latest Record of FalconState
         self._robot = None  # latest Record of RobotState
         self._pressed = 0
+        self._falcon_buttons: int | None = None  # buttons of the last accepted Falcon record (None: none yet)
+        self._reset_requested = False
+        self._latched: tuple[str, str] | None = None  # DIVERGED / MEASURED_UNSAFE until the operator resets
+        self._session_events: list[tuple[str, str]] = []
+        self._field_throttle = Throttle(1.0)
+        self._operator_throttle = Throttle(config.event_interval_s)
         self._mirrored_key = None
         self.stage = Stage.WAITING
         self.q_base: np.ndarray | None = None
-        self._diverged = False
         self._blocked_code: str | None = "START"
         self._last_verdict_pub = -math.inf
+        self._last_status_pub = -math.inf
+        self._blocked_text = "starting"
         self._last_reject_event = -math.inf
         self._rejects_since_event = 0
         self._last_bad_event = -math.inf
@@ -215,35 +331,68 @@ class TwinLoop:
         self.holds = 0
         self.overruns = 0
         self.tick_errors = 0
+        self.stops_sent = 0
         self.compute_s: deque = deque(maxlen=config.timing_samples)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         bus.subscribe(keys.falcon_state, self._on_falcon)
         bus.subscribe(keys.robot_state, self._on_robot)
+        bus.subscribe(keys.robot_operator, self._on_operator)
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
-    def _on_falcon(self, payload: bytes) -> None:
-        rec = self.falcon_decoder.decode(payload)
+    def _accept(self, inp: _Input, payload: bytes):
+        """Prefilter, verify, decode and guard one record; the record if it may be acted on."""
+        now_ns = self.clock_ns()
+        if not inp.prefilter(payload, now_ns):
+            return None
+        rec = inp.decoder.decode(payload)
         if rec is None:
-            return
+            return None
+        verdict = inp.guard.check(rec, now_ns)
+        if not verdict.ok:
+            return None
+        if verdict.rebound:
+            self._session_events.append((inp.guard.what, f"{inp.guard.what}: a new session (a restarted node) is followed"))
+        inp.accepted(rec, now_ns)
+        return rec
+
+    def _on_falcon(self, payload: bytes) -> None:
         with self._lock:
-            if self._falcon is None or rec.t_mono_ns >= self._falcon.t_mono_ns:
-                self._falcon = rec
-            self._pressed |= rec.message.pressed & self.config.button_mask
+            rec = self._accept(self.falcon_in, payload)
+            if rec is None:
+                return
+            buttons = rec.message.buttons
+            if self._falcon_buttons is not None:
+                self._pressed |= buttons & ~self._falcon_buttons & self.config.button_mask
+            self._falcon_buttons = buttons
+            self._falcon = rec
 
     def _on_robot(self, payload: bytes) -> None:
-        rec = self.robot_decoder.decode(payload)
-        if rec is None:
-            return
         with self._lock:
-            if self._robot is None or rec.t_mono_ns >= self._robot.t_mono_ns:
+            rec = self._accept(self.robot_in, payload)
+            if rec is not None:
                 self._robot = rec
+
+    def _on_operator(self, payload: bytes) -> None:
+        rec = self.operator_decoder.decode(payload)
+        text = self.operator_decoder.last_error if rec is None else None
+        if rec is not None:
+            verdict = self.operator_guard.check(rec, self.clock_ns())
+            if not verdict.ok:
+                text = verdict.text
+            elif rec.message.op == OperatorOp.RESET_ERROR:
+                with self._lock:
+                    self._reset_requested = True
+                return
+            else:
+                return  # other operator commands are the driver's
+        self._operator_throttle.hit()
 
     @property
     def rejected_records(self) -> int:
-        """Records refused by the decoders (both input streams)."""
-        return self.falcon_decoder.rejected_total + self.robot_decoder.rejected_total
+        """Records refused by the decoders and guards (both input streams)."""
+        return self.falcon_in.rejected_total + self.robot_in.rejected_total
 
     # ------------------------------------------------------------------ outputs
 
@@ -265,36 +414,44 @@ class TwinLoop:
 
     def _approve(self, q: np.ndarray, request_seq: int) -> tuple[float, ...]:
         qt = tuple(float(v) for v in q)
-        msg = ApprovedCommand(qt, request_seq & 0xFFFFFFFF, self.config.valid_for_s)
+        msg = ApprovedCommand(qt, request_seq, self.config.valid_for_s, ApprovalAction.MOVE)
         self.bus.publish(self.keys.approved_command, self.approval_encoder.encode(msg))
         self.q_base = np.array(qt)
         self.approvals += 1
         return qt
 
+    def send_stop(self, q=None) -> None:
+        """The active stop: an approval with ``action = STOP`` (the driver halts at once)."""
+        qt = tuple(float(v) for v in (q if q is not None else (self.q_base if self.q_base is not None else (0.0,) * 6)))
+        msg = ApprovedCommand(qt, self.request_encoder.last_seq, self.config.valid_for_s, ApprovalAction.STOP)
+        self.bus.publish(self.keys.approved_command, self.approval_encoder.encode(msg))
+        self.stops_sent += 1
+
     # ------------------------------------------------------------------ the tick
 
     def _block_cause(self, now_ns: int, falcon, robot) -> tuple[str, str] | None:
-        stale = self.config.stale_s
         if robot is None:
             return "NO_ROBOT_STATE", "no robot state received yet"
         age = (now_ns - robot.t_mono_ns) * 1e-9
-        if age > stale:
-            return "ROBOT_STALE", f"robot state is {age * 1e3:.0f} ms old (limit {stale * 1e3:.0f} ms)"
+        if age > self.config.robot_stale_s:
+            return "ROBOT_STALE", f"robot state is {age * 1e3:.0f} ms old (limit {self.config.robot_stale_s * 1e3:.0f} ms)"
         flags = RobotFlags(robot.message.flags)
         if (flags & REQUIRED_ROBOT_FLAGS) != REQUIRED_ROBOT_FLAGS or flags & BLOCKING_ROBOT_FLAGS:
             return "ROBOT_NOT_READY", f"robot not connected, activated, homed and running (flags {flags!r})"
         if falcon is None:
             return "NO_FALCON_STATE", "no Falcon state received yet"
         age = (now_ns - falcon.t_mono_ns) * 1e-9
-        if age > stale:
-            return "FALCON_STALE", f"Falcon state is {age * 1e3:.0f} ms old (limit {stale * 1e3:.0f} ms)"
+        if age > self.config.falcon_stale_s:
+            return "FALCON_STALE", f"Falcon state is {age * 1e3:.0f} ms old (limit {self.config.falcon_stale_s * 1e3:.0f} ms)"
         if falcon.message.homing != FalconHoming.ALL:
             return "FALCON_NOT_HOMED", f"Falcon not homed (homing bits {falcon.message.homing:#x}, need 0x7)"
+        if not flags & RobotFlags.ARMED:
+            return "ROBOT_DISARMED", "the robot driver is halted: the operator must resume (pcnl-twin operator resume)"
         return None
 
     def _mirror(self, robot) -> str | None:
         """Mirror a new robot sample into the world; returns a block text if it cannot be."""
-        key = (robot.sender_id, robot.seq)
+        key = (robot.sender_id, robot.session_id, robot.seq)
         if key == self._mirrored_key:
             return None
         if self.world is not None:
@@ -316,12 +473,23 @@ class TwinLoop:
         try:
             f = self.field.force_xyz(float(tip[0]), float(tip[1]), float(tip[2]), float(v[0]), float(v[1]), float(v[2]))
         except Exception as exc:  # noqa: BLE001 - advisory output: fail to zero force
-            log.warning("haptic field failed: %s", exc)
+            n = self._field_throttle.report(time.monotonic())
+            if n is not None:
+                log.warning("haptic field failed (%d times since the last report): %s", n, exc)
             return (0.0, 0.0, 0.0)
         return (float(f[0]), float(f[1]), float(f[2]))
 
+    def _publish_status(self, now_s: float) -> None:
+        if now_s - self._last_status_pub < 1.0 / self.config.status_rate_hz:
+            return
+        self._last_status_pub = now_s
+        msg = TwinStatus(self.stage.value, _clip(self._blocked_code or "", 32), _clip(self._blocked_text, TEXT_BYTES),
+                         self.teleop.phase.name.lower(), self.approvals, self.rejections, self.stops_sent, self.rejected_records)
+        self.bus.publish(self.keys.twin_status, self.telemetry_encoder.encode(msg))
+
     def _set_blocked(self, cause: tuple[str, str] | None) -> None:
         code = cause[0] if cause else None
+        self._blocked_text = cause[1] if cause else ""
         if code == self._blocked_code:
             return
         self._blocked_code = code
@@ -335,24 +503,45 @@ class TwinLoop:
             self.stage = stage
             self.event(Severity.INFO, f"STAGE_{stage.name}", text)
 
-    def _bad_record_events(self, now_s: float) -> None:
+    def _input_events(self, now_s: float) -> None:
+        """Rate-limited reports of what the inputs refused (never one event per bad record)."""
         total = self.rejected_records
         if total != self._bad_seen and now_s - self._last_bad_event >= self.config.event_interval_s:
             self._bad_seen = total
             self._last_bad_event = now_s
-            last = self.falcon_decoder.last_error or self.robot_decoder.last_error or "bad record"
+            last = self.falcon_in.decoder.last_error or self.robot_in.decoder.last_error or "refused by the stream rules"
             self.event(Severity.WARNING, "BAD_RECORD", f"{total} bad input records ignored; last: {last}", total)
+        n = self._operator_throttle.pending(now_s)
+        if n is not None:
+            self.event(Severity.WARNING, "REJECTED_OPERATOR", f"{n} operator commands refused (bad tag, stale, replayed or not an operator)", n)
+        while self._session_events:
+            what, text = self._session_events.pop(0)
+            self.event(Severity.WARNING, "SESSION_CHANGED", text)
+
+    def _measured_safe(self, measured: np.ndarray) -> tuple[str, str] | None:
+        """None if the gate passes the measured pose; else the MEASURED_UNSAFE cause."""
+        rcm = self.teleop.entry if self.teleop.phase is Phase.RCM else None
+        v = self.gate.check_pose(measured, rcm_point=rcm)
+        if v.ok:
+            return None
+        return "MEASURED_UNSAFE", "the measured arm is at a pose the gate rejects (" + ",".join(v.codes) + "); the operator must reset"
 
     def tick(self, now_ns: int | None = None) -> TickResult:
         """One loop tick (called by the loop thread, or directly by tests)."""
         t0 = time.perf_counter()
-        now_ns = time.monotonic_ns() if now_ns is None else int(now_ns)
+        now_ns = self.clock_ns() if now_ns is None else int(now_ns)
         now_s = now_ns * 1e-9
         self.ticks += 1
         with self._lock:
             falcon, robot, pressed = self._falcon, self._robot, self._pressed
             self._pressed = 0
-        self._bad_record_events(now_s)
+            self.falcon_in.unread = self.robot_in.unread = False
+            reset, self._reset_requested = self._reset_requested, False
+        self._input_events(now_s)
+        if reset and self._latched is not None:
+            self.event(Severity.INFO, "OPERATOR_RESET", f"operator reset: {self._latched[0]} cleared (re-checked now)")
+            self._latched = None
+            self.q_base = None  # re-base onto the measured pose, if the gate passes it
         cause = self._block_cause(now_ns, falcon, robot)
         fresh_robot = cause is None or cause[0] not in ("NO_ROBOT_STATE", "ROBOT_STALE")
         if fresh_robot:
@@ -360,20 +549,24 @@ class TwinLoop:
             if text is not None and cause is None:
                 cause = ("MIRROR_FAILED", text)
         measured = np.asarray(robot.message.q, dtype=float) if fresh_robot else None
-        if fresh_robot and self._diverged and not (robot.message.flags & RobotFlags.MOTION_ENABLED):
-            self._diverged = False  # the driver stopped tracking: the arm is where it is measured
-            self.q_base = measured.copy()
-        if cause is None and self.q_base is not None:
+        if self._latched is None and fresh_robot and self.q_base is not None and cause is None:
             err = float(np.max(np.abs(measured - self.q_base)))
             if err > self.config.divergence_rad:
-                self._diverged = True
-            if self._diverged:
-                cause = ("DIVERGED", f"measured arm is {err:.3f} rad from the approved command (limit {self.config.divergence_rad:.3f} rad)")
+                self._latched = ("DIVERGED", f"measured arm is {err:.3f} rad from the approved command (limit "
+                                 f"{self.config.divergence_rad:.3f} rad); the operator must reset")
+        if self._latched is None and fresh_robot and (cause is not None or self.q_base is None):
+            # about to re-base onto the measured pose: only onto one the gate passes
+            self._latched = self._measured_safe(measured)
+        if self._latched is not None:
+            cause = self._latched
         force = self._force(robot if fresh_robot else None)
         self._publish_force(force)
         self._set_blocked(cause)
+        self._publish_status(now_s)
         if cause is not None:
-            if fresh_robot and not self._diverged:
+            if cause[0] not in NO_STOP_CAUSES:
+                self.send_stop(measured)
+            if fresh_robot and self._latched is None:
                 self.q_base = measured.copy()
             return self._done(t0, cause[0], None, None, (), force)
         if self.q_base is None:
@@ -423,16 +616,17 @@ class TwinLoop:
         return self._hold(t0, rcm, False, v.codes, force, now_s, seq)
 
     def _hold(self, t0: float, rcm, verdict_ok, codes, force, now_s: float, seq: int | None = None) -> TickResult:
-        """Re-approve ``q_base`` if the gate passes it as a pose now; else approve nothing."""
+        """Re-approve ``q_base`` if the gate passes it as a pose now; else stop the arm."""
         hold = self.gate.check_pose(self.q_base, rcm_point=rcm)
         self.holds += 1
         if seq is None:
             seq = self.request_encoder.last_seq
         if hold.ok:
             return self._done(t0, None, self._approve(self.q_base, seq), verdict_ok, tuple(codes), force)
+        self.send_stop()
         if now_s - self._last_reject_event >= self.config.event_interval_s:
             self._last_reject_event = now_s
-            self.event(Severity.ERROR, "HOLD_UNSAFE", "the held pose fails the gate: nothing approved, the driver's stale stop halts the arm")
+            self.event(Severity.ERROR, "HOLD_UNSAFE", "the held pose fails the gate: the arm is stopped; the operator must resume")
         return self._done(t0, None, None, verdict_ok, tuple(codes) + tuple(hold.codes), force)
 
     def _done(self, t0, blocked, approved, verdict_ok, codes, force) -> TickResult:
@@ -451,10 +645,15 @@ class TwinLoop:
         return self
 
     def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the loop thread, then stop the arm (a STOP approval): a twin that goes away stops it at once."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
             self._thread = None
+        try:
+            self.send_stop()
+        except Exception as exc:  # noqa: BLE001 - the bus is closing: the driver's stale stop halts the arm
+            log.warning("final stop not sent: %s", exc)
 
     def _run(self) -> None:
         period_ns = int(round(1e9 / self.config.rate_hz))
@@ -489,6 +688,12 @@ class TwinLoop:
             "overruns": self.overruns,
             "tick_errors": self.tick_errors,
             "rejected_records": self.rejected_records,
+            "stops_sent": self.stops_sent,
+            "falcon_superseded": self.falcon_in.superseded,
+            "falcon_flood_dropped": self.falcon_in.flood_dropped,
+            "falcon_foreign_dropped": self.falcon_in.foreign_dropped,
+            "robot_superseded": self.robot_in.superseded,
+            "robot_flood_dropped": self.robot_in.flood_dropped,
             "stage": self.stage.value,
         }
         if a.size:

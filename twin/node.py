@@ -1,13 +1,14 @@
 """``pcnl-twin twin-node``: the twin's shadow-mode live loop as a Zenoh node (thin shell).
 
-    pcnl-twin twin-node --scene assets/scene.toml --connect tcp/127.0.0.1:7447 --prefix pcnl \\
-        [--rate-hz 500] [--no-haptics] [--stale-ms 50] [--duration-s T]
+    pcnl-twin twin-node --scene assets/scene.toml --listen tcp/127.0.0.1:7447 --key-file lab.key \\
+        [--rate-hz 500] [--no-haptics] [--falcon-stale-ms 20] [--robot-stale-ms 25] [--duration-s T]
 
 Loads the scene, the safety gate, the pybullet twin (DIRECT, headless) and the baked
 haptic field, then runs :class:`twin.live.TwinLoop` on a :class:`drivers.bus.ZenohBus`
-until SIGTERM/SIGINT or ``--duration-s``. On exit it stops publishing (the Meca500
-driver's stale-stream stop then halts the arm) and, with ``--stats-json``, writes the
-loop's counters and per-tick compute statistics.
+until SIGTERM/SIGINT or ``--duration-s``. It needs the deployment key (``--key-file`` or
+``$PCNL_KEY_FILE``). On exit it sends a STOP approval (the driver halts at once; a killed
+twin is caught by the driver's stale-stream stop instead) and, with ``--stats-json``, writes
+the loop's counters and per-tick compute statistics.
 """
 
 from __future__ import annotations
@@ -33,7 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="loopback zenoh endpoint to connect to, repeatable")
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     p.add_argument("--rate-hz", type=float, default=500.0, help="loop rate (default %(default)s)")
-    p.add_argument("--stale-ms", type=float, default=50.0, help="an input stream older than this blocks approvals (default %(default)s)")
+    p.add_argument("--falcon-stale-ms", type=float, default=20.0, help="a Falcon stream older than this stops the arm (default %(default)s)")
+    p.add_argument("--robot-stale-ms", type=float, default=25.0, help="a robot-state stream older than this stops the arm (default %(default)s)")
+    p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
+    p.add_argument("--operator", action="append", default=None, metavar="NAME",
+                   help="identity whose operator commands (reset) the twin obeys, repeatable (default: operator)")
     p.add_argument("--divergence-rad", type=float, default=0.05, help="measured-vs-approved bound beyond which approvals stop (default %(default)s)")
     p.add_argument("--button", choices=sorted(_BUTTONS), default="CENTER", help="Falcon button that toggles the entry/RCM (default %(default)s)")
     p.add_argument("--no-haptics", action="store_true", help="publish zero force")
@@ -51,13 +56,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from drivers.auth import KeyFileError, resolve_key_file
     from twin.live import LiveConfig, LiveConfigError, TwinLoop
     from twin.scene import SceneError, load_scene
 
     try:
+        key = resolve_key_file(args.key_file)
         config = LiveConfig(
             rate_hz=args.rate_hz,
-            stale_s=args.stale_ms * 1e-3,
+            falcon_stale_s=args.falcon_stale_ms * 1e-3,
+            robot_stale_s=args.robot_stale_ms * 1e-3,
+            operators=tuple(args.operator or ("operator",)),
             divergence_rad=args.divergence_rad,
             button_mask=_BUTTONS[args.button],
             haptics=not args.no_haptics,
@@ -69,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         scene = load_scene(args.scene)
         if args.stone is not None and args.stone not in scene.stone_centers:
             raise LiveConfigError(f"--stone {args.stone!r} is not a stone of the scene; it has {sorted(scene.stone_centers)}")
-    except (LiveConfigError, SceneError) as exc:
+    except (LiveConfigError, SceneError, KeyFileError) as exc:
         print(f"twin-node: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -93,10 +102,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"twin-node: {exc}", file=sys.stderr)
         return 2
     world = TwinWorld(scene)
-    loop = TwinLoop(bus, scene, config, keys=Keys(args.prefix), gate=gate, world=world, field=field)
+    loop = TwinLoop(bus, scene, config, key=key, keys=Keys(args.prefix), gate=gate, world=world, field=field)
     loop.event(Severity.INFO, "TWIN_READY", f"twin node ready at {config.rate_hz:g} Hz, haptics {'on' if field else 'off'}")
     loop.start()
-    print(f"twin-node: running at {config.rate_hz:g} Hz, prefix {args.prefix!r}", flush=True)
+    print(f"twin-node: running at {config.rate_hz:g} Hz, prefix {args.prefix!r}, key {key.key_id}", flush=True)
     deadline = time.monotonic() + args.duration_s if args.duration_s > 0 else math.inf
     try:
         while not stop.is_set() and time.monotonic() < deadline:

@@ -9,17 +9,29 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.meca500.controller import ControllerConfig, Mode, MotionSupervisor, velocity_command
+from drivers.meca500.controller import NOT_ARMED, ControllerConfig, ErrorReport, Mode, MotionSupervisor, velocity_command
 from drivers.meca500.driver import DriverConfig, DriverConfigError, parse_robot_address
-from drivers.wire import ApprovedCommand, JointRequest, Record, sender_id_for
+from drivers.auth import AuthKey
+from drivers.wire import ApprovalAction, ApprovedCommand, JointRequest, Record, sender_id_for
 from ik.params import DEFAULT_LIMITS, JOINT_SPEED_LIMITS_RAD_S
 
 MS = 1_000_000  # ns
-TWIN = sender_id_for("twin-gate")
+TWIN = sender_id_for("twin-node")
+SESSION = 0x5E55
+RESTARTED = 0x5E56
 
 
-def approval(q, seq: int, t_ns: int, valid_for_s: float = 0.05, sender: int = TWIN) -> Record:
-    return Record(ApprovedCommand.SCHEMA_ID, 1, sender, seq, t_ns, ApprovedCommand(tuple(q), seq, valid_for_s))
+def approval(q, seq: int, t_ns: int, valid_for_s: float = 0.05, sender: int = TWIN, session: int = SESSION,
+             action: int = ApprovalAction.MOVE) -> Record:
+    return Record(ApprovedCommand.SCHEMA_ID, 2, sender, session, seq, t_ns, ApprovedCommand(tuple(q), seq, valid_for_s, action))
+
+
+def armed(**kw) -> MotionSupervisor:
+    """A supervisor the operator has armed (the driver starts halted)."""
+    kw.setdefault("staleness_s", 0.05)
+    sup = MotionSupervisor(TWIN, **kw)
+    sup.resume()
+    return sup
 
 
 joint = st.floats(-1.0, 1.0, allow_nan=False)
@@ -68,7 +80,7 @@ def test_controller_config_rejects_nonsense():
 
 
 def test_a_fresh_approval_starts_tracking_toward_its_target():
-    sup = MotionSupervisor()
+    sup = armed()
     v = sup.offer(approval((0.1, 0, 0, 0, 0, 0), 1, 1000 * MS), now_ns=1001 * MS)
     assert v.accepted and sup.mode is Mode.TRACKING
     step = sup.tick(1002 * MS, (0.0,) * 6)
@@ -76,7 +88,7 @@ def test_a_fresh_approval_starts_tracking_toward_its_target():
 
 
 def test_nothing_is_commanded_before_any_approval():
-    sup = MotionSupervisor()
+    sup = armed()
     assert sup.tick(5 * MS, (0.0,) * 6).kind == "none"
 
 
@@ -88,11 +100,12 @@ def test_nothing_is_commanded_before_any_approval():
         (approval((0.1,) * 6, 1, 1100 * MS), 1000, "from_future"),
         (approval((0.1,) * 6, 1, 1000 * MS, valid_for_s=0.0), 1000, "bad_validity"),
         (approval((3.2, 0, 0, 0, 0, 0), 1, 1000 * MS), 1001, "outside_limits"),
-        (Record(JointRequest.SCHEMA_ID, 1, TWIN, 1, 1000 * MS, JointRequest((0.1,) * 6)), 1001, "wrong_schema"),
+        (Record(JointRequest.SCHEMA_ID, 1, TWIN, SESSION, 1, 1000 * MS, JointRequest((0.1,) * 6)), 1001, "wrong_schema"),
+        (approval((0.1,) * 6, 1, 1000 * MS, action=7), 1001, "bad_action"),
     ],
 )
 def test_bad_approvals_are_rejected_with_their_reason_and_never_tracked(record, now_ms, reason):
-    sup = MotionSupervisor()
+    sup = armed()
     v = sup.offer(record, now_ms * MS)
     assert not v.accepted and v.reason == reason and v.text
     assert sup.mode is Mode.WAITING and sup.rejected == {reason: 1}
@@ -100,7 +113,7 @@ def test_bad_approvals_are_rejected_with_their_reason_and_never_tracked(record, 
 
 
 def test_replayed_or_reordered_approvals_are_rejected():
-    sup = MotionSupervisor()
+    sup = armed()
     assert sup.offer(approval((0.1,) * 6, 5, 1000 * MS), 1000 * MS).accepted
     assert sup.offer(approval((0.2,) * 6, 5, 1001 * MS), 1001 * MS).reason == "replayed"
     assert sup.offer(approval((0.2,) * 6, 4, 1001 * MS), 1001 * MS).reason == "replayed"
@@ -108,13 +121,13 @@ def test_replayed_or_reordered_approvals_are_rejected():
 
 
 def test_only_the_configured_approver_is_accepted():
-    sup = MotionSupervisor(approver_id=TWIN)
+    sup = armed()
     assert sup.offer(approval((0.1,) * 6, 1, 0, sender=sender_id_for("intruder")), 0).reason == "wrong_sender"
     assert sup.offer(approval((0.1,) * 6, 1, 0), 0).accepted
 
 
 def test_a_stale_stream_stops_once_and_latches_until_the_operator_resumes():
-    sup = MotionSupervisor(staleness_s=0.05)
+    sup = armed(staleness_s=0.05)
     assert sup.offer(approval((0.1,) * 6, 1, 1000 * MS), 1000 * MS).accepted
     assert sup.tick(1049 * MS, (0.0,) * 6).kind == "move"
     stop = sup.tick(1051 * MS, (0.0,) * 6)
@@ -131,7 +144,7 @@ def test_a_stale_stream_stops_once_and_latches_until_the_operator_resumes():
 
 
 def test_a_fault_halts_and_a_second_fault_is_published_without_a_second_stop():
-    sup = MotionSupervisor()
+    sup = armed()
     sup.offer(approval((0.1,) * 6, 1, 0), 0)
     first = sup.halt("ROBOT_ERROR", 3005, "motion error")
     assert first.kind == "stop" and first.events[0].code == 3005
@@ -144,7 +157,7 @@ def test_a_fault_halts_and_a_second_fault_is_published_without_a_second_stop():
 @given(st.lists(st.tuples(st.integers(0, 80), st.integers(-10, 80), st.booleans()), min_size=1, max_size=40))
 def test_no_move_is_ever_commanded_past_the_latest_approval_validity(script):
     """Whatever arrives (ages, orders), a 'move' only happens while an accepted approval is still valid."""
-    sup = MotionSupervisor(staleness_s=0.05)
+    sup = armed(staleness_s=0.05)
     now = 0
     seq = 0
     latest_valid_until = None
@@ -173,18 +186,109 @@ def test_robot_address_parses_ip_and_port():
     assert parse_robot_address("127.0.0.1") == ("127.0.0.1", None)
 
 
+KEY = AuthKey.generate()
+
+
 def test_driver_asks_for_1_to_4_ms_monitoring_only():
     with pytest.raises(DriverConfigError, match="monitoring_interval_s"):
-        DriverConfig("127.0.0.1:1", monitoring_interval_s=0.015)
-    assert DriverConfig("127.0.0.1:1").monitoring_interval_s == 0.002
+        DriverConfig("127.0.0.1:1", monitoring_interval_s=0.015, key=KEY)
+    assert DriverConfig("127.0.0.1:1", key=KEY).monitoring_interval_s == 0.002
 
 
 def test_driver_default_limits_are_the_ik_params_limits():
-    assert DriverConfig("127.0.0.1:1").limits is DEFAULT_LIMITS
+    assert DriverConfig("127.0.0.1:1", key=KEY).limits is DEFAULT_LIMITS
+
+
+def test_a_driver_without_a_deployment_key_refuses_to_run():
+    with pytest.raises(DriverConfigError, match="no deployment key"):
+        DriverConfig("127.0.0.1:1")
+
+
+# ----------------------------------------------------------------------------- arming and sessions
+
+
+def test_a_new_supervisor_is_halted_until_the_operator_resumes():
+    sup = MotionSupervisor(TWIN)
+    assert sup.mode is Mode.HALTED and sup.halt_reason == NOT_ARMED and not sup.armed
+    v = sup.offer(approval((0.1,) * 6, 1, 1000 * MS), 1000 * MS)
+    assert not v.accepted and v.reason == "halted"
+    assert sup.tick(1001 * MS, (0.0,) * 6).kind == "none"
+    sup.resume()
+    assert sup.offer(approval((0.1,) * 6, 2, 1002 * MS), 1002 * MS).accepted
+
+
+def test_after_arming_only_the_first_session_is_obeyed():
+    sup = armed()
+    assert sup.offer(approval((0.1,) * 6, 1, 1000 * MS), 1000 * MS).accepted
+    v = sup.offer(approval((0.3,) * 6, 99, 1001 * MS, session=RESTARTED), 1001 * MS)
+    assert not v.accepted and v.reason == "foreign_session"
+    assert sup.target == (0.1,) * 6
+
+
+def test_a_restarted_approver_is_obeyed_only_after_the_next_operator_resume():
+    sup = armed()
+    assert sup.offer(approval((0.1,) * 6, 1000, 1000 * MS), 1000 * MS).accepted
+    assert sup.tick(1060 * MS, (0.0,) * 6).kind == "stop"  # the old twin died: its stream went stale
+    # the restarted twin counts from 1 again: it is not locked out by the old counter, but it waits for the operator
+    assert sup.offer(approval((0.2,) * 6, 1, 1100 * MS, session=RESTARTED), 1100 * MS).reason == "halted"
+    sup.resume()
+    assert sup.offer(approval((0.2,) * 6, 2, 1101 * MS, session=RESTARTED), 1101 * MS).accepted
+    assert sup.offer(approval((0.1,) * 6, 1001, 1102 * MS), 1102 * MS).reason == "foreign_session"  # the old one, back
+
+
+def test_the_approvers_stop_halts_at_once_and_latches():
+    sup = armed()
+    assert sup.offer(approval((0.1,) * 6, 1, 1000 * MS), 1000 * MS).accepted
+    v = sup.offer(approval((0.1,) * 6, 2, 1001 * MS, action=ApprovalAction.STOP), 1001 * MS)
+    assert v.accepted and v.reason == "stop" and v.step.kind == "stop" and v.step.events[0].kind == "STOPPED_BY_TWIN"
+    assert sup.mode is Mode.HALTED
+    assert sup.offer(approval((0.1,) * 6, 3, 1002 * MS), 1002 * MS).reason == "halted"
+
+
+def test_a_stop_from_any_fresh_session_of_the_approver_is_obeyed_but_a_stale_or_foreign_one_is_not():
+    sup = armed()
+    assert sup.offer(approval((0.1,) * 6, 1, 1000 * MS), 1000 * MS).accepted
+    assert sup.offer(approval((0.1,) * 6, 1, 900 * MS, session=RESTARTED, action=ApprovalAction.STOP), 1001 * MS).reason == "stale"
+    assert sup.offer(approval((0.1,) * 6, 1, 1001 * MS, sender=sender_id_for("rogue"), action=ApprovalAction.STOP), 1001 * MS).reason == "wrong_sender"
+    assert sup.mode is Mode.TRACKING
+    assert sup.offer(approval((0.1,) * 6, 1, 1001 * MS, session=RESTARTED, action=ApprovalAction.STOP), 1001 * MS).reason == "stop"
+    assert sup.mode is Mode.HALTED
+
+
+# ----------------------------------------------------------------------------- the error report
+
+
+def test_the_error_event_carries_the_robots_code_when_the_flag_comes_before_the_message():
+    rep = ErrorReport(wait_s=0.2)
+    rep.on_flag(10.0)
+    assert rep.due(10.01) is None  # the message is still on its way
+    rep.on_message(3005, 10.02)
+    ev = rep.due(10.03)
+    assert ev.kind == "ROBOT_ERROR" and ev.code == 3005 and "3005" in ev.text
+    assert rep.due(10.04) is None  # once per error
+
+
+def test_the_error_event_carries_the_robots_code_when_the_message_comes_first():
+    rep = ErrorReport()
+    rep.on_message(1038, 5.0)
+    rep.on_flag(5.001)
+    assert rep.due(5.001).code == 1038
+
+
+def test_an_error_without_a_message_is_reported_after_the_wait_as_code_unknown():
+    rep = ErrorReport(wait_s=0.2)
+    rep.on_flag(1.0)
+    assert rep.due(1.19) is None
+    ev = rep.due(1.21)
+    assert ev.code == 0 and "no error code" in ev.text
+    rep.clear()
+    rep.on_flag(2.0)
+    rep.on_message(3001, 2.0)
+    assert rep.due(2.0).code == 3001  # a new error after the reset is reported again
 
 
 def test_resume_while_tracking_does_not_cancel_the_stale_check():
-    sup = MotionSupervisor(staleness_s=0.05)
+    sup = armed(staleness_s=0.05)
     sup.offer(approval((0.1,) * 6, 1, 0), 0)
     sup.resume()
     assert sup.mode is Mode.TRACKING

@@ -11,9 +11,11 @@ import time
 import numpy as np
 import pytest
 
+from drivers.auth import AuthKey
 from drivers.bus import LocalBus
 from drivers.falcon.mapping import DEFAULT_MAPPING
 from drivers.wire import (
+    ApprovalAction,
     ApprovedCommand,
     Decoder,
     Encoder,
@@ -22,16 +24,20 @@ from drivers.wire import (
     FalconState,
     GateVerdict,
     Keys,
+    OperatorCommand,
+    OperatorOp,
     RobotFlags,
     RobotState,
+    TwinStatus,
     encode,
 )
 from twin.live import LiveConfig, LiveConfigError, Stage, TwinLoop
 from twin.meshtools import inside
 from twin.teleop import Phase
 
-READY = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED)
+READY = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.ARMED)
 CENTER = 4
+KEY = AuthKey.generate()
 
 
 class StubField:
@@ -48,20 +54,30 @@ class Rig:
         self.bus = LocalBus()
         self.keys = Keys("livetest")
         config.setdefault("go_home", False)
-        self.loop = TwinLoop(self.bus, scene, LiveConfig(**config), keys=self.keys, gate=gate, world=world, field=StubField())
-        self.falcon_enc, self.robot_enc = Encoder("falcon-driver"), Encoder("meca500-driver")
+        self.loop = TwinLoop(self.bus, scene, LiveConfig(**config), key=KEY, keys=self.keys, gate=gate, world=world, field=StubField())
+        self.falcon_enc, self.robot_enc = Encoder("falcon-driver", KEY), Encoder("meca500-driver", KEY)
+        self.operator_enc = Encoder("operator", KEY)
         self.approved: list[ApprovedCommand] = []
+        self.stops: list[ApprovedCommand] = []
+        self.status: list[TwinStatus] = []
         self.events: list[Event] = []
         self.verdicts: list[GateVerdict] = []
         self.forces: list[FalconForce] = []
         for key, cls, out in (
-            (self.keys.approved_command, ApprovedCommand, self.approved),
             (self.keys.twin_event, Event, self.events),
             (self.keys.gate_verdict, GateVerdict, self.verdicts),
             (self.keys.falcon_force, FalconForce, self.forces),
+            (self.keys.twin_status, TwinStatus, self.status),
         ):
-            dec = Decoder(cls)
+            dec = Decoder(cls, KEY)
             self.bus.subscribe(key, lambda b, dec=dec, out=out: out.append(dec.decode(b).message))
+        adec = Decoder(ApprovedCommand, KEY)
+
+        def on_approval(b):
+            msg = adec.decode(b).message
+            (self.stops if msg.action == ApprovalAction.STOP else self.approved).append(msg)
+
+        self.bus.subscribe(self.keys.approved_command, on_approval)
 
     def falcon(self, target_ws, homing: int = 7, pressed: int = 0, age_s: float = 0.0, t_ns: int | None = None) -> None:
         msg = FalconState(tuple(DEFAULT_MAPPING.to_device(target_ws)), tuple(float(v) for v in target_ws), (0.0, 0.0, 0.0), pressed, pressed, 0, homing)
@@ -72,6 +88,9 @@ class Rig:
         msg = RobotState(0.0, tuple(float(v) for v in q), tuple(qd), flags)
         t = time.monotonic_ns() - int(age_s * 1e9) if t_ns is None else t_ns
         self.bus.publish(self.keys.robot_state, self.robot_enc.encode(msg, t))
+
+    def operator(self, op: OperatorOp, encoder: Encoder | None = None) -> None:
+        self.bus.publish(self.keys.robot_operator, (encoder or self.operator_enc).encode(OperatorCommand(int(op), "pytest")))
 
     def kinds(self) -> list[str]:
         return [e.kind for e in self.events]
@@ -117,20 +136,23 @@ def test_nothing_is_approved_until_both_streams_are_fresh_and_the_falcon_is_home
 
 
 @pytest.mark.parametrize("stopped", ["falcon", "robot"])
-def test_a_stream_that_stops_blocks_approvals_after_the_stale_limit(rig, default_scene, stopped):
+def test_a_stream_that_stops_stops_the_arm_actively_on_the_first_stale_tick(rig, default_scene, stopped):
     home, target = default_scene.home_q, tip_above_home(default_scene)
+    limit_s = rig.loop.config.falcon_stale_s if stopped == "falcon" else rig.loop.config.robot_stale_s
     rig.arm(home)
     rig.falcon(target)
-    assert rig.loop.tick().approved is not None
+    t0 = time.monotonic_ns()
+    assert rig.loop.tick(t0).approved is not None
     n = len(rig.approved)
-    later = time.monotonic_ns() + int(0.03e9)  # 30 ms on: still fresh at the 50 ms limit
+    later = t0 + int(0.6 * limit_s * 1e9)  # still fresh
     (rig.arm if stopped == "falcon" else rig.falcon)(rig.approved[-1].q if stopped == "falcon" else target, t_ns=later)
-    assert rig.loop.tick(later).blocked is None
-    later += int(0.03e9)  # 60 ms after the stopped stream's last record
-    (rig.arm if stopped == "falcon" else rig.falcon)(rig.approved[-1].q if stopped == "falcon" else target, t_ns=later)
+    assert rig.loop.tick(later).blocked is None and rig.stops == []
+    later = t0 + int(1.2 * limit_s * 1e9)  # past the stopped stream's limit
+    (rig.arm if stopped == "falcon" else rig.falcon)(rig.approved[-1].q if stopped == "falcon" else target, t_ns=t0 + int(1.1 * limit_s * 1e9))
     r = rig.loop.tick(later)
     assert r.blocked == ("FALCON_STALE" if stopped == "falcon" else "ROBOT_STALE")
     assert len(rig.approved) == n + 1
+    assert len(rig.stops) == 1  # the stop goes out on the tick the fault is seen, not after approvals age out
     assert f"BLOCKED:{r.blocked}" in rig.kinds()
 
 
@@ -144,33 +166,43 @@ def test_records_already_stale_on_arrival_approve_nothing(rig, default_scene, la
 
 def test_bad_records_are_counted_and_never_acted_on(rig, default_scene):
     good = FalconState((0.0, 0.0, 0.125), tuple(tip_above_home(default_scene)), (0.0, 0.0, 0.0), 0, 0, 0, 7)
-    raw = bytearray(encode(good, 1, 1))
-    raw[30] ^= 0xFF  # corrupt the payload: the CRC no longer matches
+    raw = bytearray(rig.falcon_enc.encode(good))
+    raw[40] ^= 0xFF  # corrupt the payload: the tag no longer verifies
     rig.bus.publish(rig.keys.falcon_state, bytes(raw))
     rig.bus.publish(rig.keys.robot_state, b"\x00" * 10)
     rig.arm(default_scene.home_q)
     r = rig.loop.tick()
     assert r.blocked == "NO_FALCON_STATE" and rig.approved == []
     assert rig.loop.rejected_records == 2
-    assert rig.loop.falcon_decoder.rejected == {"bad_crc": 1} and rig.loop.robot_decoder.rejected == {"short": 1}
+    assert rig.loop.falcon_in.decoder.rejected == {"bad_tag": 1} and rig.loop.robot_in.decoder.rejected == {"short": 1}
     assert "BAD_RECORD" in rig.kinds()
 
 
-def test_divergence_of_the_measured_arm_stops_approvals_until_the_driver_stops_tracking(rig, default_scene):
+def test_divergence_of_the_measured_arm_stops_the_arm_and_latches_until_the_operator_resets(rig, default_scene):
     home = np.asarray(default_scene.home_q)
     rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED))
     rig.falcon(tip_above_home(default_scene))
     assert rig.loop.tick().approved is not None
     pushed = home + np.array([0.08, 0, 0, 0, 0, 0])
     rig.arm(pushed, flags=READY | int(RobotFlags.MOTION_ENABLED))
-    assert rig.loop.tick().blocked == "DIVERGED"
-    rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED))  # back, but the divergence latched
-    assert rig.loop.tick().blocked == "DIVERGED"
+    rig.falcon(tip_above_home(default_scene))
+    assert rig.loop.tick().blocked == "DIVERGED" and len(rig.stops) == 1
     n = len(rig.approved)
-    rig.arm(pushed, flags=READY)  # the driver stopped tracking: re-sync to the measured arm
+    for flags in (READY | int(RobotFlags.MOTION_ENABLED), READY):  # back, or the driver stopped tracking: still latched
+        rig.arm(home, flags=flags)
+        rig.falcon(tip_above_home(default_scene))
+        assert rig.loop.tick().blocked == "DIVERGED"
+    rig.operator(OperatorOp.RESET_ERROR, Encoder("falcon-driver", KEY))  # a key holder that is not the operator
+    rig.arm(pushed, flags=READY)
+    rig.falcon(tip_above_home(default_scene))
+    assert rig.loop.tick().blocked == "DIVERGED" and len(rig.approved) == n
+    rig.operator(OperatorOp.RESET_ERROR)
+    rig.arm(pushed, flags=READY)
+    rig.falcon(tip_above_home(default_scene))
     r = rig.loop.tick()
     assert r.blocked is None and len(rig.approved) == n + 1
-    assert np.max(np.abs(np.array(rig.approved[-1].q) - pushed)) < 0.01
+    assert np.max(np.abs(np.array(rig.approved[-1].q) - pushed)) < 0.01  # re-based onto the measured (safe) pose
+    assert "OPERATOR_RESET" in rig.kinds()
 
 
 def test_the_button_edge_engages_the_rcm_at_the_port(default_scene, safety_gate, world):
@@ -194,6 +226,7 @@ def test_the_button_edge_engages_the_rcm_at_the_port(default_scene, safety_gate,
 
 def test_a_press_away_from_the_port_is_refused(rig, default_scene):
     rig.arm(default_scene.home_q)  # tip 30 mm above the port
+    rig.falcon(tip_above_home(default_scene))
     rig.falcon(tip_above_home(default_scene), pressed=CENTER)
     rig.loop.tick()
     assert rig.loop.teleop.phase is Phase.FREE
@@ -297,14 +330,186 @@ def test_the_loop_thread_approves_at_its_rate_and_stops(default_scene, safety_ga
     assert len(rig.approved) == n  # stopped: nothing more is published
 
 
-@pytest.mark.parametrize("bad", [dict(rate_hz=0.0), dict(stale_s=float("nan")), dict(valid_for_s=0.2), dict(button_mask=3)])
+@pytest.mark.parametrize("bad", [dict(rate_hz=0.0), dict(falcon_stale_s=float("nan")), dict(robot_stale_s=-1.0), dict(valid_for_s=0.2),
+                                 dict(button_mask=3), dict(max_input_rate_hz=0.0), dict(input_burst=0)])
 def test_bad_settings_are_refused_by_name(bad):
     with pytest.raises(LiveConfigError, match=next(iter(bad))):
         LiveConfig(**bad)
 
 
-def test_the_twin_node_refuses_an_unknown_target_stone_before_opening_the_bus(capsys):
+def test_the_twin_node_refuses_an_unknown_target_stone_before_opening_the_bus(capsys, tmp_path, monkeypatch):
+    from drivers.auth import write_key_file
     from twin.cli import main
 
+    write_key_file(tmp_path / "k")
+    monkeypatch.setenv("PCNL_KEY_FILE", str(tmp_path / "k"))
     assert main(["twin-node", "--stone", "stone_nowhere", "--duration-s", "0.1"]) == 2
     assert "stone_nowhere" in capsys.readouterr().err
+
+
+def test_the_twin_node_refuses_to_run_without_a_deployment_key(capsys, monkeypatch):
+    from twin.cli import main
+
+    monkeypatch.delenv("PCNL_KEY_FILE", raising=False)
+    assert main(["twin-node", "--duration-s", "0.1"]) == 2
+    assert "no deployment key" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- the threat model
+
+
+def _refused(inp) -> int:
+    """Records an input refused, whichever rule caught them (dropped unverified, bad tag, or the guard)."""
+    return inp.foreign_dropped + inp.flood_dropped + inp.decoder.rejected_total + inp.guard.rejected_total
+
+
+def _ready(rig, scene):
+    """Both streams fresh, the arm at home: one tick approves."""
+    rig.arm(scene.home_q)
+    rig.falcon(tip_above_home(scene))
+    assert rig.loop.tick().approved is not None
+
+
+def test_inputs_tagged_with_another_key_or_sent_by_another_identity_are_never_acted_on(rig, default_scene):
+    _ready(rig, default_scene)
+    n, base = len(rig.approved), rig.loop.q_base.copy()
+    far = tip_above_home(default_scene) + np.array([0.0, 0.08, 0.0])
+    msg = FalconState(tuple(DEFAULT_MAPPING.to_device(far)), tuple(far), (0.0,) * 3, 0, 0, 0, 7)
+    for enc in (Encoder("falcon-driver", AuthKey.generate()), Encoder("operator", KEY)):
+        rig.bus.publish(rig.keys.falcon_state, enc.encode(msg))
+    rogue_arm = RobotState(0.0, tuple(base + 0.3), (0.0,) * 6, READY)
+    rig.bus.publish(rig.keys.robot_state, Encoder("meca500-driver", AuthKey.generate()).encode(rogue_arm))
+    rig.loop.tick()
+    assert _refused(rig.loop.falcon_in) == 2 and _refused(rig.loop.robot_in) == 1
+    tip = default_scene.robot().tip(np.array(rig.approved[-1].q))
+    assert np.linalg.norm(tip - far) > 0.07 and len(rig.approved) == n + 1  # it kept following the genuine grip
+
+
+def test_a_robot_state_stamped_in_the_future_is_refused_and_never_rebases_the_mirror(rig, default_scene):
+    _ready(rig, default_scene)
+    forged = np.asarray(default_scene.home_q) + np.array([0.4, 0.2, 0, 0, 0, 0])
+    rig.arm(forged, t_ns=time.monotonic_ns() + int(3e9))  # a genuine key holder with a clock 3 s ahead
+    r = rig.loop.tick()
+    assert rig.loop.robot_in.guard.rejected == {"from_future": 1}
+    assert r.blocked is None and np.max(np.abs(rig.loop.q_base - forged)) > 0.3
+
+
+def test_a_falcon_state_stamped_in_the_future_does_not_move_the_target(rig, default_scene):
+    _ready(rig, default_scene)
+    far = tip_above_home(default_scene) + np.array([0.0, 0.0, 0.086])
+    rig.falcon(far, t_ns=time.monotonic_ns() + int(3e9))
+    rig.loop.tick()
+    assert rig.loop.falcon_in.guard.rejected == {"from_future": 1}
+    assert np.linalg.norm(np.asarray(rig.loop._falcon.message.position_workspace_m) - far) > 0.08
+
+
+def test_a_press_from_an_old_record_is_never_processed(default_scene, safety_gate, world):
+    rig = Rig(default_scene, safety_gate, world)
+    port = np.asarray(default_scene.port.center_m)
+    q_port = np.array(rig.loop.teleop.solver.solve_free(port, default_scene.home_q).q)
+    rig.arm(q_port)
+    rig.falcon(port)
+    rig.loop.tick()
+    old = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, CENTER, CENTER, 0, 7),
+                                time.monotonic_ns() - int(10e9))
+    rig.bus.publish(rig.keys.falcon_state, old)  # newer seq, but stamped 10 s before the last accepted record
+    rig.arm(rig.approved[-1].q)
+    rig.loop.tick()
+    assert rig.loop.falcon_in.guard.rejected == {"stamp_backwards": 1}
+    assert rig.loop.teleop.phase is Phase.FREE
+
+
+def test_a_replayed_falcon_record_is_refused(rig, default_scene):
+    rig.arm(default_scene.home_q)
+    raw = rig.falcon_enc.encode(FalconState((0.0, 0.0, 0.125), tuple(tip_above_home(default_scene)), (0.0,) * 3, 0, 0, 0, 7))
+    rig.bus.publish(rig.keys.falcon_state, raw)
+    rig.bus.publish(rig.keys.falcon_state, raw)
+    assert rig.loop.falcon_in.guard.rejected == {"replayed": 1}
+
+
+def test_a_second_falcon_session_is_refused_while_the_first_is_live_and_followed_once_it_is_gone(rig, default_scene):
+    _ready(rig, default_scene)
+    second = Encoder("falcon-driver", KEY)  # the same identity restarted (or a second process with the key)
+    far = tip_above_home(default_scene) + np.array([0.0, 0.0, 0.05])
+    msg = FalconState(tuple(DEFAULT_MAPPING.to_device(far)), tuple(far), (0.0,) * 3, 0, 0, 0, 7)
+    now = time.monotonic_ns()
+    rig.loop.clock_ns = lambda: now
+    rig.bus.publish(rig.keys.falcon_state, second.encode(msg, now))
+    assert _refused(rig.loop.falcon_in) == 1
+    assert rig.loop._falcon.session_id == rig.falcon_enc.session_id
+    later = now + int(2 * rig.loop.config.falcon_stale_s * 1e9)  # the first session has gone quiet
+    rig.loop.clock_ns = lambda: later
+    rig.bus.publish(rig.keys.falcon_state, second.encode(msg, later))
+    assert rig.loop._falcon.session_id == second.session_id
+    rig.arm(rig.approved[-1].q, t_ns=later)
+    rig.loop.tick()
+    assert "SESSION_CHANGED" in rig.kinds()
+
+
+def test_the_twin_never_rebases_onto_an_unsafe_measured_pose_and_only_the_operator_clears_it(rig, default_scene, safety_gate):
+    unsafe = np.asarray(default_scene.home_q) + np.array([0.0, 0.6, 0.0, 0.0, 0.0, 0.0])  # tool into the phantom
+    assert not safety_gate.check_pose(unsafe).ok
+    rig.arm(unsafe)
+    rig.falcon(tip_above_home(default_scene))
+    r = rig.loop.tick()
+    assert r.blocked == "MEASURED_UNSAFE" and rig.approved == [] and len(rig.stops) == 1
+    assert rig.loop.q_base is None or np.max(np.abs(rig.loop.q_base - unsafe)) > 0.1
+    rig.arm(default_scene.home_q)  # back at a safe pose: still latched
+    rig.falcon(tip_above_home(default_scene))
+    assert rig.loop.tick().blocked == "MEASURED_UNSAFE"
+    rig.operator(OperatorOp.RESET_ERROR)
+    rig.arm(default_scene.home_q)
+    rig.falcon(tip_above_home(default_scene))
+    assert rig.loop.tick().approved is not None
+
+
+def test_no_stop_is_sent_while_the_driver_waits_for_the_operator_so_a_resume_is_not_undone(rig, default_scene):
+    rig.arm(default_scene.home_q, flags=READY & ~int(RobotFlags.ARMED))
+    rig.falcon(tip_above_home(default_scene))
+    for _ in range(5):
+        assert rig.loop.tick().blocked == "ROBOT_DISARMED"
+    assert rig.stops == [] and rig.approved == []
+    rig.arm(default_scene.home_q)  # the operator resumed
+    rig.falcon(tip_above_home(default_scene))
+    assert rig.loop.tick().approved is not None
+
+
+def test_stopping_the_loop_sends_a_stop(rig, default_scene):
+    _ready(rig, default_scene)
+    rig.loop.stop()
+    assert len(rig.stops) == 1
+
+
+def test_a_flood_of_valid_records_is_cut_before_verification_and_the_newest_wins(rig, default_scene):
+    _ready(rig, default_scene)
+    target = tip_above_home(default_scene)
+    inp = rig.loop.falcon_in
+    accepted0 = inp.decoder.accepted
+    t0 = time.monotonic()
+    for i in range(5000):
+        rig.falcon(target + np.array([0.0, 0.0, 1e-6 * i]))
+    elapsed_s = time.monotonic() - t0
+    verified = inp.decoder.accepted - accepted0
+    budget = rig.loop.config.input_burst + rig.loop.config.max_input_rate_hz * elapsed_s + 1
+    assert verified <= budget and inp.flood_dropped == 5000 - verified
+    assert inp.superseded == verified - 1  # no tick ran: every accepted record but the first replaced an unread one
+    assert rig.loop.stats()["falcon_flood_dropped"] == inp.flood_dropped
+    assert rig.loop._falcon.message.position_workspace_m[2] > target[2]  # the slot holds a record of the flood, not an old one
+
+
+def test_a_flood_of_bad_operator_records_gives_one_event_per_interval(rig, default_scene):
+    rig.arm(default_scene.home_q)
+    rogue = Encoder("operator", AuthKey.generate())
+    for _ in range(2000):
+        rig.operator(OperatorOp.RESET_ERROR, rogue)
+    rig.loop.tick()
+    rig.loop.tick()
+    assert rig.kinds().count("REJECTED_OPERATOR") == 1
+    assert next(e for e in rig.events if e.kind == "REJECTED_OPERATOR").code == 2000
+
+
+def test_the_twin_publishes_its_status_for_the_console(rig, default_scene):
+    rig.arm(default_scene.home_q, flags=READY & ~int(RobotFlags.ARMED))
+    rig.falcon(tip_above_home(default_scene))
+    rig.loop.tick()
+    assert rig.status and rig.status[-1].blocked == "ROBOT_DISARMED" and "operator" in rig.status[-1].detail

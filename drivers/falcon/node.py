@@ -28,7 +28,10 @@ import time
 import numpy as np
 
 from drivers import wire
+from drivers.auth import AuthKey, KeyFileError, resolve_key_file
 from drivers.bus import Bus
+from drivers.guard import Binding, StreamGuard
+from drivers.throttle import Throttle
 
 from . import firmware as fw
 from .device import DeviceConfig, FalconDevice, ForceCommandError, GripSample
@@ -47,15 +50,20 @@ def _fit(text: str, n: int) -> str:
 class FalconNode:
     """Wires a device to a bus: decode force, call the device, encode state."""
 
-    def __init__(self, bus: Bus, device: FalconDevice, keys: wire.Keys = wire.Keys(), name: str = NODE_NAME):
+    def __init__(self, bus: Bus, device: FalconDevice, key: AuthKey, keys: wire.Keys = wire.Keys(), name: str = NODE_NAME,
+                 force_sender: str = "twin-node/telemetry"):
         self.bus = bus
         self.device = device
         self.keys = keys
         self.mapping: WorkspaceMapping = device.mapping
-        self.encoder = wire.Encoder(name)
-        self.force_decoder = wire.Decoder(wire.FalconForce)
+        self.encoder = wire.Encoder(name, key)
+        self.force_decoder = wire.Decoder(wire.FalconForce, key)
+        # forces only from the twin, in order, not from the future; a restarted twin is followed
+        # once the old one has gone quiet (a force is advisory and zeroed when stale anyway)
+        self.force_guard = StreamGuard("Falcon force", binding=Binding.FOLLOW, senders=frozenset({wire.sender_id_for(force_sender)}),
+                                       rebind_after_s=device.config.stale_force_s)
         self.rejected_forces = 0
-        self._last_reject_event = 0.0
+        self._reject_throttle = Throttle(1.0)
         device.on_sample = self._on_sample
         device.on_fault = self._on_fault
         bus.subscribe(keys.falcon_force, self._on_force)
@@ -68,17 +76,21 @@ class FalconNode:
             log.warning("could not publish event %s: %s", kind, exc)
 
     def _reject(self, text: str) -> None:
+        """Count every rejection; say so (event and log line) at most once a second, with the count."""
         self.rejected_forces += 1
-        log.warning("force command rejected: %s", text)
-        now = time.monotonic()
-        if now - self._last_reject_event > 1.0:
-            self._last_reject_event = now
-            self.event(wire.Severity.WARNING, "BAD_FORCE_RECORD", f"force command rejected: {text}")
+        n = self._reject_throttle.report(time.monotonic())
+        if n is not None:
+            log.warning("force command rejected (%d since the last report): %s", n, text)
+            self.event(wire.Severity.WARNING, "BAD_FORCE_RECORD", f"{n} force commands rejected; last: {text}", n)
 
     def _on_force(self, payload: bytes) -> None:
         rec = self.force_decoder.decode(payload)
         if rec is None:
             self._reject(self.force_decoder.last_error or "undecodable record")
+            return
+        verdict = self.force_guard.check(rec, self.device.clock_ns())
+        if not verdict.ok:
+            self._reject(verdict.text)
             return
         try:
             self.device.set_force_workspace(rec.message.force_workspace_n, rec.t_mono_ns)
@@ -136,6 +148,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="mock, --hand-path waypoints: grip at workspace point X Y Z (m, robot base frame) T s after the homing "
                           "gesture; linear in between, held after the last; the first is also the rest point (repeatable)")
     src.add_argument("--homing-start-s", type=float, default=0.3, help="mock: when the hand starts the homing gesture, s of mock time (default %(default)s)")
+    src.add_argument("--mock-unplug-after-s", type=float, default=None, metavar="T",
+                     help="mock: the device disappears (USB unplug) T s after the device loop starts (fault tests)")
     src.add_argument("--mock-press", type=_press_spec, action="append", default=[], metavar="BUTTON@T[:DUR]", help="mock: hold a button at T s (mock time) for DUR s (default 0.3)")
     net = p.add_argument_group("bus")
     net.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="loopback Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
@@ -152,6 +166,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     loop.add_argument("--loop-hz", type=float, default=1000.0)
     loop.add_argument("--stale-force-ms", type=float, default=20.0, help="zero the torque when the force stream is older than this (default %(default)s)")
     loop.add_argument("--max-force", type=float, default=8.0, help="force magnitude limit, N (default %(default)s)")
+    net.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument("--duration-s", type=float, default=0.0, help="stop after this many seconds (0: run until SIGINT/SIGTERM)")
 
 
@@ -198,6 +213,7 @@ def run(args) -> int:
     from drivers.bus import ZenohBus
 
     try:
+        key = resolve_key_file(args.key_file)
         mapping = build_mapping(args)
         config = DeviceConfig(loop_hz=args.loop_hz, stale_force_s=args.stale_force_ms * 1e-3, max_force_n=args.max_force)
         keys = wire.Keys(args.prefix)
@@ -213,17 +229,21 @@ def run(args) -> int:
         report = fw.ensure_firmware(transport, image, force=args.force_firmware)
         log.info("firmware: %s", "already running" if report.already_running else f"loaded in {report.attempts} attempt(s)")
         bus = ZenohBus(listen=args.listen, connect=args.connect)
-    except (fw.FirmwareError, MappingError, ValueError, OSError) as exc:
+    except (fw.FirmwareError, MappingError, KeyFileError, ValueError, OSError) as exc:
         print(f"falcon-driver: error: {exc}", file=sys.stderr)
         return 2
     device = FalconDevice(transport, config, mapping)
-    node = FalconNode(bus, device, keys)
+    node = FalconNode(bus, device, key, keys)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     if args.mock:
         transport.restart_clock()  # scripted gestures count from the loop's start
     device.start()
+    if args.mock and args.mock_unplug_after_s is not None:
+        unplug = threading.Timer(max(0.0, args.mock_unplug_after_s), transport.unplug)
+        unplug.daemon = True
+        unplug.start()
     log.info("falcon-driver running (%s), publishing on %s", "mock" if args.mock else "device", keys.falcon_state)
     deadline = time.monotonic() + args.duration_s if args.duration_s > 0 else math.inf
     while not stop.is_set() and device.running and time.monotonic() < deadline:

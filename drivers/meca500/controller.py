@@ -19,12 +19,22 @@ deceleration ``|qd| / a_max``; between the last approval and the stop the P
 law is already converging on the last approved target, so ``|qd|`` at the stop
 is ``exp(-Kp * staleness)`` of the tracking speed.
 
-Approvals are accepted only if they are :class:`ApprovedCommand` records that
-are fresh (``0 <= age <= min(staleness_s, valid_for_s)``, with a small
-tolerance for a timestamp slightly ahead), newer than the last one accepted
-from that sender, inside the joint limits, and only while the supervisor is not
-halted. A stale stream, a robot fault or an operator stop halts the supervisor;
-only :meth:`MotionSupervisor.resume` (the operator's ResumeMotion) re-arms it.
+Approvals (verified :class:`ApprovedCommand` records, see :mod:`drivers.wire`)
+are accepted only if they come from the approver's identity, are fresh
+(``0 <= age <= min(staleness_s, valid_for_s)``, with a small tolerance for a
+timestamp slightly ahead), are inside the joint limits, and the supervisor is
+armed; and then only from ONE session of the approver: the first that offers a
+valid approval after the operator armed the supervisor
+(:class:`drivers.guard.StreamGuard`, ``Binding.EXPLICIT``), in strictly
+increasing ``seq``. A restarted twin (a new session) is not obeyed until the
+operator re-arms.
+
+The supervisor starts *halted* (``NOT_ARMED``): a starting or restarted driver
+never moves the arm by itself. A stale stream, a robot fault, an operator stop
+or the approver's own ``STOP`` (``ApprovalAction.STOP``, the twin's active stop
+on a fault; accepted from any fresh session of the approver, since stopping is
+always safe) halts it; only :meth:`MotionSupervisor.resume` (the operator's
+ResumeMotion) re-arms it.
 """
 
 from __future__ import annotations
@@ -33,7 +43,8 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
-from drivers.wire import ApprovedCommand, Record, Severity
+from drivers.guard import Binding, StreamGuard
+from drivers.wire import ApprovalAction, ApprovedCommand, Record, Severity
 from ik.params import DEFAULT_LIMITS, JOINT_SPEED_LIMITS_RAD_S, N_JOINTS, JointLimits
 
 
@@ -70,7 +81,7 @@ def velocity_command(q_measured, q_target, config: ControllerConfig = Controller
 
 
 class Mode(Enum):
-    WAITING = "waiting"  # armed, no approved stream yet: nothing commanded
+    WAITING = "waiting"  # armed by the operator, no approved stream yet: nothing commanded
     TRACKING = "tracking"  # following fresh approvals
     HALTED = "halted"  # stopped; only the operator's resume re-arms
 
@@ -86,15 +97,6 @@ class EventSpec:
 
 
 @dataclass(frozen=True)
-class Verdict:
-    """The decision on one offered approval."""
-
-    accepted: bool
-    reason: str  # "ok" or a stable reject code
-    text: str
-
-
-@dataclass(frozen=True)
 class Step:
     """What the driver must do this tick: ``move`` (send ``qd``), ``stop`` (zero velocity and
     pause, once) or ``none`` (send nothing)."""
@@ -104,31 +106,53 @@ class Step:
     events: tuple[EventSpec, ...] = ()
 
 
+@dataclass(frozen=True)
+class Verdict:
+    """The decision on one offered approval; ``step`` is what to carry out at once (a STOP's stop)."""
+
+    accepted: bool
+    reason: str  # "ok", "stop" or a stable reject code
+    text: str
+    step: Step | None = None
+
+
+NOT_ARMED = "NOT_ARMED"
+
+
 class MotionSupervisor:
     """Turns approved records into velocity commands, and halts on anything unsafe."""
 
     def __init__(
         self,
+        approver_id: int,
         limits: JointLimits = DEFAULT_LIMITS,
-        staleness_s: float = 0.05,
+        staleness_s: float = 0.03,
         controller: ControllerConfig = ControllerConfig(),
         future_tolerance_s: float = 0.005,
-        approver_id: int | None = None,
     ):
         if not (math.isfinite(staleness_s) and staleness_s > 0):
             raise ValueError(f"staleness_s must be positive and finite, got {staleness_s}")
+        if not isinstance(approver_id, int):
+            raise ValueError("the supervisor obeys one approver identity: give its sender id")
         self.limits = limits
         self.staleness_s = float(staleness_s)
         self.controller = controller
         self.future_tolerance_s = float(future_tolerance_s)
         self.approver_id = approver_id
-        self.mode = Mode.WAITING
-        self.halt_reason: str | None = None
+        self.guard = StreamGuard("approved command", binding=Binding.EXPLICIT, senders=frozenset({approver_id}),
+                                 future_tolerance_s=future_tolerance_s)
+        self.guard.disarm()
+        self.mode = Mode.HALTED
+        self.halt_reason: str | None = NOT_ARMED
         self.target: tuple[float, ...] | None = None
         self.expires_ns = 0
         self.approved_seq = 0
-        self._last_seq: dict[int, int] = {}
         self.rejected: dict[str, int] = {}
+
+    @property
+    def armed(self) -> bool:
+        """True unless halted (the operator re-armed it since the last stop)."""
+        return self.mode is not Mode.HALTED
 
     # ----------------------------------------------------------------- approvals
 
@@ -137,11 +161,11 @@ class MotionSupervisor:
         return Verdict(False, reason, text)
 
     def offer(self, record: Record, now_ns: int) -> Verdict:
-        """Consider one decoded record as the new target; never raises on bad content."""
+        """Consider one verified record as the new target (or a stop); never raises on bad content."""
         msg = record.message
         if not isinstance(msg, ApprovedCommand):
             return self._reject("wrong_schema", f"a {type(msg).__name__} is not an approved command")
-        if self.approver_id is not None and record.sender_id != self.approver_id:
+        if record.sender_id != self.approver_id:
             return self._reject("wrong_sender", f"sender 0x{record.sender_id:08x} is not the approver")
         if not (math.isfinite(msg.valid_for_s) and msg.valid_for_s > 0):
             return self._reject("bad_validity", f"valid_for_s must be positive, got {msg.valid_for_s}")
@@ -151,16 +175,18 @@ class MotionSupervisor:
         window_s = min(self.staleness_s, msg.valid_for_s)
         if age_s > window_s:
             return self._reject("stale", f"approval is {age_s * 1e3:.1f} ms old, limit {window_s * 1e3:.1f} ms")
-        prev = self._last_seq.get(record.sender_id)
-        if prev is not None:
-            gap = (record.seq - prev) & 0xFFFFFFFF
-            if gap == 0 or gap >= 0x80000000:
-                return self._reject("replayed", f"approval seq {record.seq} is not newer than {prev}")
+        if msg.action == ApprovalAction.STOP:
+            step = self.halt("STOPPED_BY_TWIN", 0, "the twin stopped the arm (a fault on its side); the operator must resume")
+            return Verdict(True, "stop", "stopped by the approver", step)
+        if msg.action != ApprovalAction.MOVE:
+            return self._reject("bad_action", f"unknown approval action {msg.action}")
         if not self.limits.contains(msg.q, strict=False):
             return self._reject("outside_limits", "approved target is outside the joint limits")
         if self.mode is Mode.HALTED:
             return self._reject("halted", f"motion is halted ({self.halt_reason}); the operator must resume")
-        self._last_seq[record.sender_id] = record.seq
+        g = self.guard.check(record, now_ns)
+        if not g.ok:
+            return self._reject(g.reason, g.text)
         self.target = tuple(float(v) for v in msg.q)
         self.expires_ns = record.t_mono_ns + int(window_s * 1e9)
         self.approved_seq = record.seq
@@ -191,14 +217,60 @@ class MotionSupervisor:
         self.mode = Mode.HALTED
         self.halt_reason = kind
         self.target = None
+        self.guard.disarm()
         event = EventSpec(int(severity), int(code), kind, text)
         return Step("none" if was_halted else "stop", events=(event,))
 
     def resume(self) -> None:
-        """The operator's explicit ResumeMotion: re-arm; motion restarts with the next fresh approval.
+        """The operator's explicit ResumeMotion: re-arm; motion restarts with the next fresh approval,
+        and the session that sends it is the only one obeyed until the next stop.
         A no-op unless halted (resuming never cuts short the stale check of a running stream)."""
         if self.mode is not Mode.HALTED:
             return
         self.mode = Mode.WAITING
         self.halt_reason = None
         self.target = None
+        self.guard.arm()
+
+
+class ErrorReport:
+    """The ROBOT_ERROR event, with the robot's own error code.
+
+    The robot's status flag (``[2007]`` es=1) and its error message (``[code][text]``) come
+    in either order, and mecademicpy delivers them on different threads. The driver stops
+    the arm on whichever comes first; this class holds the event until the code is known,
+    or ``wait_s`` after the flag (then it says the code was not reported).
+    """
+
+    def __init__(self, wait_s: float = 0.2):
+        self.wait_s = float(wait_s)
+        self._code = 0
+        self._flag_since: float | None = None
+        self._reported = False
+
+    def on_message(self, code: int, now_s: float) -> None:
+        """An error message arrived (``code`` != 0)."""
+        if not self._reported:
+            self._code = int(code)
+
+    def on_flag(self, now_s: float) -> None:
+        """The status says the robot is in error."""
+        if self._flag_since is None:
+            self._flag_since = now_s
+
+    def due(self, now_s: float) -> EventSpec | None:
+        """The event to publish now, once per error; None until the code is known or the wait ran out."""
+        if self._reported or self._flag_since is None:
+            return None
+        if self._code == 0 and now_s - self._flag_since < self.wait_s:
+            return None
+        self._reported = True
+        if self._code:
+            return EventSpec(int(Severity.ERROR), self._code, "ROBOT_ERROR", f"the robot reported error {self._code}; motion stopped")
+        return EventSpec(int(Severity.ERROR), 0, "ROBOT_ERROR", "the robot reported an error but no error code; motion stopped")
+
+    def clear(self) -> None:
+        """The operator reset the error."""
+        self._code = 0
+        self._flag_since = None
+        self._reported = False

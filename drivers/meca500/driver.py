@@ -9,18 +9,24 @@ A thin I/O shell around :class:`drivers.meca500.controller.MotionSupervisor`:
   with the measured joint positions and velocities (2210, 2212), and publishes a
   :class:`~drivers.wire.RobotState` on ``Keys.robot_state`` for each new robot
   sample, stamped with the robot's own timestamp;
-- accepts motion only from ``Keys.approved_command`` records decoded by the wire
-  :class:`~drivers.wire.Decoder` (bad ones are counted and never acted on), and
-  streams ``MoveJointsVel`` at ``loop_rate_hz`` with the robot's velocity timeout
-  set, so the arm stops by itself if the driver dies;
+- accepts motion only from ``Keys.approved_command`` records verified and decoded by
+  the wire :class:`~drivers.wire.Decoder` (the deployment key; bad ones are counted
+  and never acted on) from the approver's identity and the one session of it that
+  the operator armed, and streams ``MoveJointsVel`` at ``loop_rate_hz`` with the
+  robot's velocity timeout set, so the arm stops by itself if the driver dies;
+- starts halted (``NOT_ARMED``) and never calls ``ResumeMotion`` on its own: a
+  started or restarted driver moves nothing until the operator's RESUME_MOTION;
 - a robot error, a safety stop, a lost connection, frozen monitoring, a pause it did
-  not ask for, or a stale approved stream stops motion at once (zero velocity, then
-  ``PauseMotion``) and is published on ``Keys.robot_event``; recovery is only the
-  operator's :class:`~drivers.wire.OperatorCommand` (RESET_ERROR, RESUME_MOTION).
+  not ask for, the twin's STOP or a stale approved stream stops motion at once (zero
+  velocity, then ``PauseMotion``) and is published on ``Keys.robot_event``; recovery
+  is only the operator's authenticated :class:`~drivers.wire.OperatorCommand`
+  (RESET_ERROR, RESUME_MOTION), fresh (at most ``operator_max_age_s`` old) and never
+  replayed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import logging
 import math
@@ -29,7 +35,10 @@ import threading
 import time
 from dataclasses import dataclass
 
-from drivers.meca500.controller import ControllerConfig, EventSpec, Mode, MotionSupervisor, Step
+from drivers.auth import AuthKey
+from drivers.guard import Binding, StreamGuard
+from drivers.meca500.controller import ControllerConfig, ErrorReport, EventSpec, Mode, MotionSupervisor, Step
+from drivers.throttle import Throttle
 from drivers.wire import (
     ApprovedCommand,
     Decoder,
@@ -42,6 +51,7 @@ from drivers.wire import (
     RobotState,
     Severity,
     TEXT_BYTES,
+    sender_id_for,
 )
 from ik.params import DEFAULT_LIMITS, JointLimits
 
@@ -82,22 +92,31 @@ class DriverConfig:
     activate: bool = True
     loop_rate_hz: float = 500.0
     monitoring_interval_s: float = 0.002
-    staleness_s: float = 0.05
-    vel_timeout_s: float = 0.05
+    staleness_s: float = 0.03
+    vel_timeout_s: float = 0.03
     monitor_stale_s: float = 0.25
     kp_per_s: float = 40.0
     speed_scale: float = 0.5
     limits: JointLimits = DEFAULT_LIMITS
-    approver: str | None = None  # sender name of the only node allowed to approve (None: any)
+    approver: str = "twin-node"  # sender identity of the only node allowed to approve
+    operators: tuple[str, ...] = ("operator",)  # sender identities whose operator commands are obeyed
+    operator_max_age_s: float = 1.0
     setup_timeout_s: float = 10.0
+    key: AuthKey | None = None  # the deployment key; the driver refuses to run without one
 
     def __post_init__(self) -> None:
         parse_robot_address(self.robot_address)
+        if not isinstance(self.key, AuthKey):
+            raise DriverConfigError("no deployment key: the driver trusts no one without one (pcnl-twin keygen, --key-file)")
+        if not self.approver:
+            raise DriverConfigError("approver identity is empty")
+        if not self.operators or not all(self.operators):
+            raise DriverConfigError("operators: give at least one operator identity")
         if not 10.0 <= self.loop_rate_hz <= 1000.0:
             raise DriverConfigError(f"loop_rate_hz {self.loop_rate_hz} is not in [10, 1000]")
         if not 0.001 <= self.monitoring_interval_s <= 0.004:
             raise DriverConfigError(f"monitoring_interval_s {self.monitoring_interval_s} is not in [0.001, 0.004]")
-        for name in ("staleness_s", "vel_timeout_s", "monitor_stale_s", "setup_timeout_s"):
+        for name in ("staleness_s", "vel_timeout_s", "monitor_stale_s", "setup_timeout_s", "operator_max_age_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise DriverConfigError(f"{name} must be positive and finite, got {v}")
@@ -113,8 +132,6 @@ class Meca500Driver:
     ``mecademicpy.robot.Robot`` (replaceable in tests)."""
 
     def __init__(self, config: DriverConfig, bus, robot_factory=None):
-        from drivers.wire import sender_id_for
-
         self.config = config
         self.bus = bus
         self.keys = Keys(config.prefix)
@@ -124,15 +141,25 @@ class Meca500Driver:
             robot_factory = mdr.Robot
         self._robot_factory = robot_factory
         self.robot = None
-        self.encoder = Encoder(SENDER)
-        self.approved_decoder = Decoder(ApprovedCommand)
-        self.operator_decoder = Decoder(OperatorCommand)
+        key = config.key
+        self.encoder = Encoder(SENDER, key)
+        self.approved_decoder = Decoder(ApprovedCommand, key)
+        self.operator_decoder = Decoder(OperatorCommand, key)
         self.supervisor = MotionSupervisor(
+            approver_id=sender_id_for(config.approver),
             limits=config.limits,
             staleness_s=config.staleness_s,
             controller=ControllerConfig(kp_per_s=config.kp_per_s, speed_scale=config.speed_scale),
-            approver_id=None if config.approver is None else sender_id_for(config.approver),
         )
+        self.operator_guard = StreamGuard(
+            "operator command",
+            binding=Binding.ANY,
+            senders=frozenset(sender_id_for(name) for name in config.operators),
+            max_age_s=config.operator_max_age_s,
+        )
+        self.error_report = ErrorReport()
+        self._reject_throttle = Throttle(0.2)
+        self._operator_throttle = Throttle(0.2)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._ops: queue.Queue = queue.Queue()
@@ -146,7 +173,6 @@ class Meca500Driver:
         self._last_flags = None
         self._published_ts = None
         self._operator_pause = False
-        self._last_reject_event = 0.0
         self.ticks = 0
         self.commands_sent = 0
 
@@ -214,10 +240,9 @@ class Meca500Driver:
                 robot.Home()
                 robot.WaitHomed(timeout=t)
             robot.SetVelTimeout(cfg.vel_timeout_s)
+            # never ResumeMotion here: a (re)started driver leaves a paused robot paused and stays halted
+            # (NOT_ARMED) until the operator's RESUME_MOTION
             status = robot.GetStatusRobot(synchronous_update=True, timeout=t)
-            if initial and cfg.activate and status.pause_motion_status and not status.error_status:
-                robot.ResumeMotion()
-                robot.WaitMotionResumed(timeout=t)
             if status.error_status:
                 with self._lock:
                     step = self.supervisor.halt("ROBOT_ERROR", self._last_error_code, "the robot is in error at connection; the operator must reset it")
@@ -235,6 +260,7 @@ class Meca500Driver:
             # 1011 "already in error" answers commands sent while in error: a consequence, never the cause
             if int(message.id) != 1011:
                 self._last_error_code = int(message.id)
+                self.error_report.on_message(int(message.id), time.monotonic())
             self._robot_errors.put((int(message.id), str(message.data)))
 
     # ------------------------------------------------------------------ bus inputs
@@ -247,29 +273,37 @@ class Meca500Driver:
             return
         with self._lock:
             verdict = self.supervisor.offer(rec, now)
+            if verdict.step is not None:
+                self._carry_out(verdict.step)
         if not verdict.accepted:
             self._reject_event(verdict.reason, verdict.text)
 
     def _reject_event(self, reason: str, text: str) -> None:
-        now = time.monotonic()
-        if now - self._last_reject_event < 0.2:
+        """One REJECTED_COMMAND event per 0.2 s at most, whatever a peer sends; the count says how many."""
+        n = self._reject_throttle.report(time.monotonic())
+        if n is None:
             return
-        self._last_reject_event = now
         total = self.approved_decoder.rejected_total + sum(self.supervisor.rejected.values())
-        self._publish_event(EventSpec(Severity.WARNING, 0, "REJECTED_COMMAND", f"{reason}: {text} ({total} rejected so far)"))
+        self._publish_event(EventSpec(Severity.WARNING, n, "REJECTED_COMMAND", f"{reason}: {text} ({n} since the last report, {total} in all)"))
+
+    def _reject_operator(self, text: str) -> None:
+        n = self._operator_throttle.report(time.monotonic())
+        if n is not None:
+            self._publish_event(EventSpec(Severity.WARNING, n, "REJECTED_OPERATOR", f"{text} ({n} since the last report)"))
 
     def _on_operator(self, payload: bytes) -> None:
         rec = self.operator_decoder.decode(payload)
         if rec is None:
-            self._publish_event(EventSpec(Severity.WARNING, 0, "REJECTED_OPERATOR", self.operator_decoder.last_error or "bad record"))
+            self._reject_operator(self.operator_decoder.last_error or "bad record")
             return
-        if rec.age_s() > 1.0 or rec.age_s() < -0.01:
-            self._publish_event(EventSpec(Severity.WARNING, 0, "REJECTED_OPERATOR", f"operator command is {rec.age_s():.2f} s old"))
+        verdict = self.operator_guard.check(rec, time.monotonic_ns())
+        if not verdict.ok:
+            self._reject_operator(verdict.text)
             return
         try:
             op = OperatorOp(rec.message.op)
         except ValueError:
-            self._publish_event(EventSpec(Severity.WARNING, 0, "REJECTED_OPERATOR", f"unknown operator op {rec.message.op}"))
+            self._reject_operator(f"unknown operator op {rec.message.op}")
             return
         if op in (OperatorOp.STOP, OperatorOp.PAUSE_MOTION):
             # a stop never waits behind other operator work
@@ -326,6 +360,7 @@ class Meca500Driver:
                 r.ResetError()
                 r.WaitErrorReset(timeout=t)
             self._last_error_code = 0
+            self.error_report.clear()
         elif op == OperatorOp.RESUME_MOTION:
             status = r.GetStatusRobot(synchronous_update=True, timeout=t)
             if status.error_status:
@@ -402,6 +437,9 @@ class Meca500Driver:
         while not self._robot_errors.empty():
             code, text = self._robot_errors.get_nowait()
             self._publish_event(EventSpec(Severity.ERROR, code, "ROBOT_ERROR_MESSAGE", f"[{code}] {text}"))
+        report = self.error_report.due(time.monotonic())
+        if report is not None:
+            self._publish_event(report)
         if not self._connected or self._disconnected_flag.is_set() or not robot.IsConnected():
             if self._connected:
                 self._connected = False
@@ -419,7 +457,12 @@ class Meca500Driver:
             self._last_rt_change = now
         q = [math.radians(v) for v in pos.data[:6]]
         if status.error_status:
-            self._fault("ROBOT_ERROR", self._last_error_code, f"the robot reported an error (code {self._last_error_code}); motion stopped")
+            # stop at once; the event waits (briefly) for the error message that carries the code,
+            # which the robot may deliver after the status flag
+            self.error_report.on_flag(now)
+            with self._lock:
+                step = self.supervisor.halt("ROBOT_ERROR", 0, "the robot reported an error")
+                self._carry_out(dataclasses.replace(step, events=()))
         elif safety.stop_mask:
             self._fault("SAFETY_STOP", 0, f"safety stop active (mask 0x{int(safety.stop_mask):x}); motion stopped")
         elif now - self._last_rt_change > self.config.monitor_stale_s:
@@ -454,6 +497,8 @@ class Meca500Driver:
             f |= RobotFlags.SAFETY_STOP
         if self.supervisor.mode is Mode.TRACKING:
             f |= RobotFlags.MOTION_ENABLED
+        if self.supervisor.armed:
+            f |= RobotFlags.ARMED
         return int(f)
 
     def _publish_state(self, status, safety, pos, vel) -> None:

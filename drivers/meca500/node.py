@@ -1,7 +1,9 @@
 """``pcnl-twin meca500-driver``: the Meca500 driver as a node (thin shell over :class:`Meca500Driver`).
 
-    pcnl-twin meca500-driver --robot 127.0.0.1:10100 --connect tcp/127.0.0.1:7447 --prefix pcnl [--sim]
+    pcnl-twin meca500-driver --robot 127.0.0.1:10100 --connect tcp/127.0.0.1:7447 --key-file lab.key [--sim]
 
+Needs the deployment key (``--key-file`` or ``$PCNL_KEY_FILE``) and refuses to run without it.
+Starts halted: nothing moves until the operator's ``pcnl-twin operator resume``.
 Runs until SIGTERM/SIGINT; on exit it stops the arm (zero velocity, PauseMotion) and disconnects.
 """
 
@@ -24,16 +26,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-activate", action="store_true", help="do not activate and home at start")
     p.add_argument("--loop-rate-hz", type=float, default=500.0)
     p.add_argument("--monitoring-interval-s", type=float, default=0.002)
-    p.add_argument("--staleness-s", type=float, default=0.05, help="age beyond which an approval is stale")
-    p.add_argument("--vel-timeout-s", type=float, default=0.05, help="the robot's own velocity-mode timeout")
-    p.add_argument("--approver", default=None, help="sender name of the only node allowed to approve motion")
+    p.add_argument("--staleness-s", type=float, default=0.03, help="age beyond which an approval is stale (default %(default)s)")
+    p.add_argument("--vel-timeout-s", type=float, default=0.03, help="the robot's own velocity-mode timeout (default %(default)s)")
+    p.add_argument("--approver", default="twin-node", help="identity of the only node allowed to approve motion (default %(default)s)")
+    p.add_argument("--operator", action="append", default=None, metavar="NAME",
+                   help="identity whose operator commands are obeyed, repeatable (default: operator)")
+    p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
 
 
 def run(args: argparse.Namespace) -> int:
+    from drivers.auth import KeyFileError, resolve_key_file
     from drivers.bus import ZenohBus
     from drivers.meca500.driver import DriverConfig, DriverConfigError, Meca500Driver, RobotSetupError
 
     try:
+        key = resolve_key_file(args.key_file)
         cfg = DriverConfig(
             robot_address=args.robot,
             prefix=args.prefix,
@@ -44,14 +51,20 @@ def run(args: argparse.Namespace) -> int:
             staleness_s=args.staleness_s,
             vel_timeout_s=args.vel_timeout_s,
             approver=args.approver,
+            operators=tuple(args.operator or ("operator",)),
+            key=key,
         )
-    except DriverConfigError as exc:
+    except (DriverConfigError, KeyFileError) as exc:
         print(f"meca500-driver: {exc}", file=sys.stderr)
         return 2
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
-    bus = ZenohBus(listen=args.listen, connect=args.connect)
+    try:
+        bus = ZenohBus(listen=args.listen, connect=args.connect)
+    except ValueError as exc:
+        print(f"meca500-driver: {exc}", file=sys.stderr)
+        return 2
     driver = Meca500Driver(cfg, bus)
     try:
         driver.start()
@@ -59,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"meca500-driver: {exc}", file=sys.stderr)
         bus.close()
         return 1
-    print(f"meca500-driver: running, robot {cfg.robot_address}, prefix {cfg.prefix!r}", flush=True)
+    print(f"meca500-driver: running, robot {cfg.robot_address}, prefix {cfg.prefix!r}, key {key.key_id}; "
+          "halted until the operator resumes", flush=True)
     try:
         done.wait()
     finally:

@@ -1,0 +1,154 @@
+"""Order, replay, stamp and session rules for verified records, shared by every consumer.
+
+:func:`drivers.wire.decode` proves who may speak (the deployment key); a
+:class:`StreamGuard` decides whether one verified record may be *acted on*:
+
+- it comes from an allowed sender (``senders``; None allows any key holder);
+- it is not stamped in the future beyond ``future_tolerance_s`` (a broken or
+  hostile clock cannot make a record look fresh for longer than it is);
+- it is not older than ``max_age_s`` (if set);
+- within its stream ``(sender_id, session_id)`` its ``seq`` is strictly newer
+  and its stamp not older than the last accepted one (no replay, no re-order);
+- it belongs to the *bound* session, following the guard's :class:`Binding`:
+
+  * ``ANY``: every stream is accepted (e.g. operator consoles); streams are
+    remembered (bounded) so that none can be replayed;
+  * ``FOLLOW``: one stream is followed; another is taken over only after the
+    followed one has been silent for ``rebind_after_s`` (a restarted Falcon or
+    robot driver), never while it is alive (``foreign_session``);
+  * ``EXPLICIT``: nothing is accepted until :meth:`arm` is called; the first
+    accepted stream after it is bound, and no other stream is accepted until the
+    next :meth:`arm` (the robot driver's approver: a restarted twin is obeyed only
+    after the operator re-arms).
+
+No wall-clock: callers pass ``now_ns`` (``time.monotonic_ns()``, the clock the
+records are stamped with). Thread-safe.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from enum import Enum
+
+from drivers.wire import Record
+
+
+class Binding(Enum):
+    ANY = "any"
+    FOLLOW = "follow"
+    EXPLICIT = "explicit"
+
+
+@dataclass(frozen=True)
+class GuardVerdict:
+    """``ok``, or a stable ``reason`` code with a sentence; ``rebound`` when this record moved the binding."""
+
+    ok: bool
+    reason: str
+    text: str
+    rebound: bool = False
+
+
+_OK = GuardVerdict(True, "ok", "accepted")
+_MAX_STREAMS = 64
+
+
+class StreamGuard:
+    def __init__(
+        self,
+        what: str,
+        *,
+        binding: Binding = Binding.FOLLOW,
+        senders: frozenset[int] | None = None,
+        future_tolerance_s: float = 0.005,
+        max_age_s: float | None = None,
+        rebind_after_s: float = 0.1,
+    ):
+        self.what = what
+        self.binding = binding
+        self.senders = senders
+        self.future_tolerance_ns = int(future_tolerance_s * 1e9)
+        self.max_age_ns = None if max_age_s is None else int(max_age_s * 1e9)
+        self.rebind_after_ns = int(rebind_after_s * 1e9)
+        self._streams: OrderedDict[tuple[int, int], tuple[int, int]] = OrderedDict()  # stream -> (seq, t_mono_ns)
+        self._bound: tuple[int, int] | None = None
+        self._bound_seen_ns = 0  # receive time of the bound stream's last accepted record
+        self._armed = binding is not Binding.EXPLICIT
+        self.rejected: dict[str, int] = {}
+        self.accepted = 0
+        self.rebinds = 0
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def bound_stream(self) -> tuple[int, int] | None:
+        return self._bound
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def arm(self) -> None:
+        """EXPLICIT binding: accept the next stream that offers a valid record, and only it."""
+        with self._lock:
+            self._bound = None
+            self._armed = True
+
+    def disarm(self) -> None:
+        """EXPLICIT binding: accept nothing until the next :meth:`arm`."""
+        with self._lock:
+            self._armed = False
+
+    # ------------------------------------------------------------------ the rules
+
+    def _reject(self, reason: str, text: str) -> GuardVerdict:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        return GuardVerdict(False, reason, f"{self.what}: {text}")
+
+    def check(self, rec: Record, now_ns: int) -> GuardVerdict:
+        """Accept or refuse ``rec`` (received at ``now_ns``); an accepted record advances its stream."""
+        with self._lock:
+            if self.senders is not None and rec.sender_id not in self.senders:
+                return self._reject("wrong_sender", f"sender 0x{rec.sender_id:08x} may not publish here")
+            ahead = rec.t_mono_ns - now_ns
+            if ahead > self.future_tolerance_ns:
+                return self._reject("from_future", f"record stamped {ahead * 1e-6:.1f} ms in the future")
+            if self.max_age_ns is not None and now_ns - rec.t_mono_ns > self.max_age_ns:
+                return self._reject("stale", f"record is {(now_ns - rec.t_mono_ns) * 1e-6:.1f} ms old (limit {self.max_age_ns * 1e-6:.1f} ms)")
+            stream = rec.stream
+            last = self._streams.get(stream)
+            if last is not None:
+                if rec.seq <= last[0]:
+                    return self._reject("replayed", f"seq {rec.seq} is not newer than {last[0]} of its session")
+                if rec.t_mono_ns < last[1]:
+                    return self._reject("stamp_backwards", "record stamped before the previous one of its session")
+            rebound = False
+            if self.binding is Binding.FOLLOW:
+                if self._bound is not None and stream != self._bound:
+                    if now_ns - self._bound_seen_ns <= self.rebind_after_ns:
+                        return self._reject("foreign_session", "another session of this stream is live; the live one is followed")
+                    rebound = True
+                if self._bound != stream:
+                    self._bound = stream
+                    self.rebinds += rebound
+            elif self.binding is Binding.EXPLICIT:
+                if not self._armed:
+                    return self._reject("not_armed", "not armed: the operator must re-arm before any session is obeyed")
+                if self._bound is None:
+                    self._bound = stream
+                    rebound = True
+                elif stream != self._bound:
+                    return self._reject("foreign_session", "a session other than the one armed by the operator")
+            self._streams[stream] = (rec.seq, rec.t_mono_ns)
+            self._streams.move_to_end(stream)
+            while len(self._streams) > _MAX_STREAMS:
+                old, _ = self._streams.popitem(last=False)
+                if old == self._bound:  # never forget the bound stream
+                    self._streams[old] = _
+            if stream == self._bound:
+                self._bound_seen_ns = now_ns
+            self.accepted += 1
+            return GuardVerdict(True, "ok", "accepted", rebound) if rebound else _OK

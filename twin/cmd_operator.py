@@ -1,0 +1,64 @@
+"""``pcnl-twin operator``: the operator console (authenticated operator commands, system state).
+
+    pcnl-twin operator --connect tcp/127.0.0.1:7447 --connect tcp/127.0.0.1:7448 --key-file lab.key status
+    pcnl-twin operator ... resume        # re-arm the robot driver after a start, a stop or a fault
+    pcnl-twin operator ... reset         # reset a robot error and the twin's latches (divergence, unsafe pose)
+    pcnl-twin operator ... stop          # stop the arm now
+    pcnl-twin operator ... home          # home the robot
+
+Connect to every node that must hear the command (the Meca500 driver for all of them, the twin
+for ``reset``): Zenoh peers do not forward for each other. Exit status: 0 done, 1 refused or
+failed (the driver's sentence is printed), 2 bad arguments, key or no answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from drivers.wire import DEFAULT_PREFIX
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from twin.console import VERBS
+
+    p.add_argument("action", choices=["status", *VERBS], help="what to do")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint of a node, repeatable")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on, repeatable")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
+    p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
+    p.add_argument("--name", default="operator", help="operator identity the nodes obey (default %(default)s)")
+    p.add_argument("--timeout-s", type=float, default=10.0, help="how long to wait for the nodes (default %(default)s)")
+    p.add_argument("--listen-s", type=float, default=1.0, help="status: how long to gather events (default %(default)s)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from drivers.auth import KeyFileError, resolve_key_file
+    from drivers.bus import ZenohBus
+    from drivers.wire import Keys
+    from twin.console import VERBS, ConsoleError, OperatorConsole
+
+    try:
+        key = resolve_key_file(args.key_file)
+        bus = ZenohBus(listen=args.listen, connect=args.connect)
+    except (KeyFileError, ValueError) as exc:
+        print(f"operator: {exc}", file=sys.stderr)
+        return 2
+    try:
+        console = OperatorConsole(bus, key, Keys(args.prefix), name=args.name)
+        if args.action == "status":
+            console.wait_for(lambda: console.robot is not None and console.twin is not None, args.timeout_s)
+            time.sleep(max(0.0, args.listen_s))  # gather what the nodes say for a moment (a display, not a synchronisation)
+            for line in console.status_lines():
+                print(line)
+            return 0 if console.robot is not None else 1
+        result = console.send(VERBS[args.action], timeout_s=args.timeout_s)
+        print(f"{args.action}: {'done' if result.ok else 'refused'}: {result.kind}: {result.text}")
+        return 0 if result.ok else 1
+    except ConsoleError as exc:
+        print(f"operator: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        bus.close()
