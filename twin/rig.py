@@ -1,0 +1,347 @@
+"""Start a shadow-mode rig of real node processes on loopback: the HIL tests', the fault suite's,
+the soak's and the benchmarks' one way to bring the system up (and a user's, to try it).
+
+Pieces:
+
+- :func:`free_tcp_port`, :func:`wait_until`, :func:`wait_for_port`: loopback ports and waits on a
+  condition, each with a timeout.
+- :class:`NodeProcess`: one node as a child process (``python -m twin.cli ...``), output to a
+  log file, stopped (SIGTERM, then SIGKILL) at the end; ``kill()``, ``pause()``/``resume()``
+  (SIGSTOP/SIGCONT) for fault injection.
+- :class:`ShadowRig`: the four processes of shadow mode (mock Meca500 with its fault port, the
+  Meca500 driver, the mock Falcon driver, the twin node) sharing a deployment key made for the
+  run, and this process as listener and operator console, all on 127.0.0.1.
+
+Topology (Zenoh peers do not forward): this process listens on E0, the twin listens on E1 and
+connects to E0, the drivers connect to E0 and E1.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PYTHON = sys.executable
+CLI = [PYTHON, "-m", "twin.cli"]
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout_s: float, what: str, poll_s: float = 0.005, context=None):
+    """Poll ``predicate`` until it returns something truthy (returned), or raise TimeoutError.
+
+    ``context`` (a callable returning text, e.g. the nodes' logs) is added to the error."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    extra = f"\n{context()}" if context is not None else ""
+    raise TimeoutError(f"{what} not seen within {timeout_s} s{extra}")
+
+
+def wait_for_port(port: int, timeout_s: float = 10.0) -> None:
+    """Wait until something accepts TCP connections on 127.0.0.1:port."""
+
+    def listening() -> bool:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return True
+        except OSError:
+            return False
+
+    wait_until(listening, timeout_s, f"a listener on 127.0.0.1:{port}", poll_s=0.05)
+
+
+class NodeProcess:
+    """A child process running one node, with its output captured to a log file."""
+
+    def __init__(self, args: list[str], log_path: Path, env: dict | None = None):
+        self.args = args
+        self.log_path = Path(log_path)
+        self._log = open(self.log_path, "wb")
+        full_env = dict(os.environ)
+        full_env["PYTHONUNBUFFERED"] = "1"
+        if env:
+            full_env.update(env)
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO_ROOT, env=full_env)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def kill(self) -> None:
+        """SIGKILL, and reap it."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=10.0)
+
+    def pause(self) -> None:
+        self.proc.send_signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        self.proc.send_signal(signal.SIGCONT)
+
+    def rss_bytes(self) -> int | None:
+        """The process's resident set size (Linux /proc), None if it is gone."""
+        try:
+            for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+        except OSError:
+            return None
+        return None
+
+    def stop(self, timeout_s: float = 5.0) -> int | None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.send_signal(signal.SIGCONT)  # a paused process cannot handle SIGTERM
+                self.proc.terminate()
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=timeout_s)
+        self._log.close()
+        return self.proc.returncode
+
+
+# ----------------------------------------------------------------------------- the shadow-mode rig
+
+
+@dataclass
+class FalconScript:
+    """What the mock Falcon's hand does: ``--hand-path`` and its options (see ``falcon-driver --help``)."""
+
+    hand_path: str = "circle"
+    waypoints: tuple = ()  # ((t_s, (x, y, z)), ...) for hand_path "waypoints"
+    presses: tuple = ()  # ("CENTER@21.1:0.3", ...)
+    homing_start_s: float = 1.5
+    extra: tuple = ()
+
+    def args(self) -> list[str]:
+        out = ["--mock", "--grip", "scripted", "--hand-path", self.hand_path, "--homing-start-s", str(self.homing_start_s)]
+        for t, p in self.waypoints:
+            out += ["--waypoint", str(t), *map(str, p)]
+        for press in self.presses:
+            out += ["--mock-press", press]
+        return out + list(self.extra)
+
+
+class ShadowRig:
+    """The four shadow-mode processes plus this process as listener and operator (see module doc).
+
+    ``start()`` brings up mock robot, twin, Meca500 driver and Falcon; ``arm()`` is the operator's
+    reset + resume (the driver starts halted). ``close()`` stops everything.
+    """
+
+    STREAMS = (
+        ("approved", "approved_command", "ApprovedCommand"),
+        ("state", "robot_state", "RobotState"),
+        ("robot_event", "robot_event", "Event"),
+        ("twin_event", "twin_event", "Event"),
+        ("verdict", "gate_verdict", "GateVerdict"),
+        ("falcon", "falcon_state", "FalconState"),
+        ("status", "twin_status", "TwinStatus"),
+    )
+
+    def __init__(self, log_dir: Path | None = None, falcon: FalconScript = FalconScript(), twin_args: tuple = (),
+                 driver_args: tuple = (), keep_s: float = 120.0):
+        from drivers.auth import write_key_file
+        from drivers.bus import ZenohBus
+        from drivers.wire import Keys
+
+        self._tmp = None
+        if log_dir is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="pcnl-rig-")
+            log_dir = Path(self._tmp.name)
+        self.log_dir = Path(log_dir)
+        self.key_file = self.log_dir / "deploy.key"
+        self.key = write_key_file(self.key_file, overwrite=True)
+        self.falcon_script = falcon
+        self.twin_args = tuple(twin_args)
+        self.driver_args = tuple(driver_args)
+        self.robot_port, self.fault_port, e0, e1 = (free_tcp_port() for _ in range(4))
+        self.e0, self.e1_port = f"tcp/127.0.0.1:{e0}", e1
+        self.e1 = f"tcp/127.0.0.1:{e1}"
+        self.keys = Keys(f"rig{e0}")
+        self.keep_s = keep_s
+        self.nodes: dict[str, NodeProcess] = {}
+        self._all: list[NodeProcess] = []
+        self._lock = threading.Lock()
+        self.received: dict[str, list] = {name: [] for name, _, _ in self.STREAMS}
+        self.bus = ZenohBus(listen=[self.e0])
+        self._subscribe()
+        from twin.console import OperatorConsole
+
+        self.console = OperatorConsole(self.bus, self.key, self.keys)
+
+    def _subscribe(self) -> None:
+        from drivers import wire
+
+        for name, key_attr, cls_name in self.STREAMS:
+            dec = wire.Decoder(getattr(wire, cls_name), self.key)
+            self.bus.subscribe(getattr(self.keys, key_attr), lambda b, dec=dec, name=name: self._add(name, dec.decode(b)))
+
+    def _add(self, name: str, rec) -> None:
+        if rec is None:
+            return
+        now = time.monotonic()
+        with self._lock:
+            lst = self.received[name]
+            lst.append((now, rec))
+            if len(lst) > 400_000:  # a long soak: keep the recent past only (the analysis windows are seconds)
+                del lst[: len(lst) // 2]
+
+    # ------------------------------------------------------------------ nodes
+
+    def _spawn(self, name: str, args: list[str]) -> NodeProcess:
+        n = NodeProcess(CLI + args, self.log_dir / f"{name}-{len(self._all)}.log", env={"PCNL_KEY_FILE": str(self.key_file)})
+        self.nodes[name] = n
+        self._all.append(n)
+        return n
+
+    def start_mock_robot(self) -> NodeProcess:
+        n = self._spawn("mock-meca500", ["mock-meca500", "--port", str(self.robot_port), "--fault-port", str(self.fault_port)])
+        wait_for_port(self.fault_port, 20.0)
+        return n
+
+    def start_twin(self) -> NodeProcess:
+        n = self._spawn("twin-node", ["twin-node", "--listen", self.e1, "--connect", self.e0, "--prefix", self.keys.prefix, *self.twin_args])
+        wait_until(lambda: "twin-node: running" in n.log() or not n.alive(), 90.0, "the twin node running", poll_s=0.05, context=self.logs)
+        if not n.alive():
+            raise RuntimeError(f"the twin node exited:\n{n.log()[-3000:]}")
+        return n
+
+    def start_driver(self) -> NodeProcess:
+        return self._spawn("meca500-driver", ["meca500-driver", "--robot", f"127.0.0.1:{self.robot_port}", "--connect", self.e0,
+                                              "--connect", self.e1, "--prefix", self.keys.prefix, *self.driver_args])
+
+    def start_falcon(self, script: FalconScript | None = None) -> NodeProcess:
+        s = script or self.falcon_script
+        return self._spawn("falcon-driver", ["falcon-driver", *s.args(), "--connect", self.e0, "--connect", self.e1,
+                                             "--prefix", self.keys.prefix])
+
+    def start(self) -> "ShadowRig":
+        try:
+            self.start_mock_robot()
+            self.start_twin()
+            self.start_driver()
+            self.wait(lambda: (s := self.last("state")) is not None and s.flags & _flag("HOMED"), "a homed robot from the driver")
+            self.start_falcon()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {name}\n{n.log()[-2500:]}" for name, n in self.nodes.items())
+
+    # ------------------------------------------------------------------ observation
+
+    def get(self, name: str, since_s: float = -1.0) -> list:
+        with self._lock:
+            return [(t, r) for t, r in self.received[name] if t >= since_s]
+
+    def last(self, name: str):
+        with self._lock:
+            lst = self.received[name]
+            return lst[-1][1].message if lst else None
+
+    def wait(self, predicate, what: str, timeout_s: float = 30.0):
+        return wait_until(predicate, timeout_s, what, poll_s=0.005, context=self.logs)
+
+    def events(self, stream: str, since_s: float = -1.0) -> list[str]:
+        return [r.message.kind for _, r in self.get(stream, since_s)]
+
+    def wait_event(self, stream: str, kind: str, since_s: float, timeout_s: float = 30.0):
+        return self.wait(lambda: kind in self.events(stream, since_s), f"event {kind} on {stream}", timeout_s)
+
+    def motion_record(self, since_s: float) -> list:
+        """The mock robot's own record of its joints: [(t_mono_s, q (6,) rad)]."""
+        from drivers.meca500.mock import fault_request
+
+        return [(t, np.asarray(q)) for t, q in fault_request(self.fault_port, f"record {since_s}")["record"]]
+
+    def fault(self, line: str) -> None:
+        from drivers.meca500.mock import fault_request
+
+        reply = fault_request(self.fault_port, line)
+        if not reply.get("ok"):
+            raise RuntimeError(f"mock fault {line!r} refused: {reply}")
+
+    def arm_moving(self, window: int = 20) -> bool:
+        """True if the measured joints changed over the last ``window`` robot states."""
+        st = self.get("state")[-window:]
+        return len(st) == window and float(np.max(np.abs(np.subtract(st[-1][1].message.q, st[0][1].message.q)))) > 1e-4
+
+    # ------------------------------------------------------------------ the operator
+
+    def arm(self, timeout_s: float = 30.0) -> None:
+        """The operator's re-arm: reset (robot error, twin latches), then resume; wait until armed."""
+        from drivers.wire import OperatorOp
+
+        for op in (OperatorOp.RESET_ERROR, OperatorOp.RESUME_MOTION):
+            result = self.console.send(op, timeout_s=timeout_s)
+            if not result.ok:
+                raise RuntimeError(f"operator {op.name} refused: {result.kind}: {result.text}\n{self.logs()}")
+        self.wait(lambda: (s := self.last("state")) is not None and s.flags & _flag("ARMED"), "the driver armed", timeout_s)
+
+    def close(self) -> None:
+        for n in reversed(self._all):
+            n.stop()
+        try:
+            self.bus.close()
+        finally:
+            if self._tmp is not None:
+                self._tmp.cleanup()
+
+    def __enter__(self) -> "ShadowRig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _flag(name: str) -> int:
+    from drivers.wire import RobotFlags
+
+    return int(RobotFlags[name])
+
+
+def time_to_rest(record: list, t_fault_s: float, still_for_s: float = 0.2, tol_rad: float = 1e-6) -> float | None:
+    """Seconds from ``t_fault_s`` to the last joint change after it, if the arm then stayed still for
+    ``still_for_s`` (None if it was still moving at the end of the record)."""
+    after = [(t, q) for t, q in record if t >= t_fault_s]
+    if len(after) < 2:
+        return None
+    last_change = t_fault_s
+    for (t0, q0), (t1, q1) in zip(after, after[1:]):
+        if float(np.max(np.abs(q1 - q0))) > tol_rad:
+            last_change = t1
+    if after[-1][0] - last_change < still_for_s:
+        return None
+    return last_change - t_fault_s
