@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: test rehearse bench unit hil clean
+.PHONY: test rehearse bench soak unit hil clean
 
 $(STAMP): pyproject.toml setup.py ik/_ckernel.c
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ rehearse: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+# ten minutes of shadow-mode teleoperation with faults injected at random (loopback rig)
+soak: $(STAMP)
+	$(VENV)/bin/pcnl-twin soak --minutes 10 --out out/soak
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_tests.conftest import free_tcp_port, wait_until
+from twin.rig import free_tcp_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 N_STEPS = 40
@@ -60,6 +60,7 @@ def _wait(pred, what: str, timeout_s: float = 30.0):
 
 def run_bench() -> dict:
     from bench.common import stats_us
+    from drivers.auth import write_key_file
     from drivers.bus import ZenohBus
     from drivers.falcon.mapping import DEFAULT_MAPPING
     from drivers.wire import ApprovedCommand, Decoder, Encoder, FalconState, Keys, RobotFlags, RobotState
@@ -73,7 +74,8 @@ def run_bench() -> dict:
     bus = ZenohBus(listen=[endpoint])
     tmp = Path(tempfile.mkdtemp(prefix="bench-twin-node-"))
     stats_path = tmp / "stats.json"
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    key = write_key_file(tmp / "deploy.key")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", PCNL_KEY_FILE=str(tmp / "deploy.key"))
     twin_log, echo_log = open(tmp / "twin.log", "wb"), open(tmp / "echo.log", "wb")
     twin = subprocess.Popen([sys.executable, "-m", "twin.cli", "twin-node", "--connect", endpoint, "--prefix", keys.prefix,
                              "--rate-hz", "500", "--stats-json", str(stats_path)], cwd=REPO, env=env, stdout=twin_log, stderr=subprocess.STDOUT)
@@ -82,12 +84,14 @@ def run_bench() -> dict:
     lock = threading.Lock()
     approvals: list[tuple[int, int, tuple]] = []  # (arrival ns, stamp ns, q)
     pongs: dict[int, int] = {}
-    dec = Decoder(ApprovedCommand)
+    dec = Decoder(ApprovedCommand, key)
 
     def on_approved(b: bytes) -> None:
         t = time.monotonic_ns()
         rec = dec.decode(b)
         if rec is not None:
+            if rec.message.action != 1:
+                return  # a STOP (before the streams are fresh): not an approval to time
             with lock:
                 approvals.append((t, rec.t_mono_ns, rec.message.q))
 
@@ -100,8 +104,8 @@ def run_bench() -> dict:
     bus.subscribe(f"{keys.prefix}/bench/pong", on_pong)
     stop = threading.Event()
     target = {"p": robot.tip(scene.home_q).copy(), "first_stamp": None, "gen": 0, "stamped_gen": -1}
-    falcon_enc, robot_enc = Encoder("falcon-driver"), Encoder("meca500-driver")
-    flags = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.MOTION_ENABLED)
+    falcon_enc, robot_enc = Encoder("falcon-driver", key), Encoder("meca500-driver", key)
+    flags = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.MOTION_ENABLED | RobotFlags.ARMED)
 
     def falcon_loop() -> None:
         next_t = time.monotonic()
@@ -129,7 +133,7 @@ def run_bench() -> dict:
     rtts: list[float] = []
 
     def ping_loop() -> None:
-        pad = bytes(ApprovedCommand((0.0,) * 6)._struct.size + 28 - 8)
+        pad = bytes(len(Encoder("ping", key).encode(ApprovedCommand((0.0,) * 6))) - 8)
         k = 0
         while not stop.is_set():
             k += 1

@@ -23,6 +23,11 @@
 
 No wall-clock: callers pass ``now_ns`` (``time.monotonic_ns()``, the clock the
 records are stamped with). Thread-safe.
+
+:class:`InputStream` puts a decoder, a guard and a flood budget together for one input key:
+``offer(payload, now_ns)`` drops what can be dropped *before* the tag is verified (records
+older than the stream's age limit, other sessions while the followed one is live, the
+followed session's surplus over its rate), then verifies, decodes and guards the rest.
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from enum import Enum
 
-from drivers.wire import Record
+from drivers.auth import AuthKey
+from drivers.wire import Decoder, Message, Record, peek_header
 
 
 class Binding(Enum):
@@ -152,3 +158,82 @@ class StreamGuard:
                 self._bound_seen_ns = now_ns
             self.accepted += 1
             return GuardVerdict(True, "ok", "accepted", rebound) if rebound else _OK
+
+
+class InputStream:
+    """One input key: decoder, guard, flood budget, counters (newest wins; nothing dropped uncounted).
+
+    The flood budget is a token bucket of ``burst`` records refilled at ``rate_hz`` (about twice
+    the device's rate): only an *accepted* record spends a token, so records that fail their tag
+    cannot exhaust it; while it is empty the followed session's surplus is dropped before the
+    (costlier) verification. Records of another session are dropped unverified while the
+    followed one is live, and records stamped older than ``max_age_s`` (a backlog after a pause)
+    are dropped unverified too: they could not be acted on and must not spend the budget.
+    The pre-verification drops read the unverified header: they only ever drop, never accept.
+    """
+
+    def __init__(self, cls: type[Message], key: AuthKey, guard: StreamGuard, rate_hz: float, burst: int, max_age_s: float):
+        self.decoder = Decoder(cls, key)
+        self.guard = guard
+        self.max_age_ns = int(max_age_s * 1e9)
+        self.rate_per_ns = rate_hz * 1e-9
+        self.burst = float(burst)
+        self._tokens = float(burst)
+        self._refill_ns = 0
+        self._last_accept_ns = -(1 << 62)
+        self._unread = False
+        self.old_dropped = 0  # before verification: stamped older than the age limit
+        self.foreign_dropped = 0  # before verification: not the live session
+        self.flood_dropped = 0  # before verification: the flood budget was spent
+        self.superseded = 0  # accepted, then replaced before the consumer read it
+        self._lock = threading.Lock()
+
+    def _admit(self, payload: bytes, now_ns: int) -> bool:
+        h = peek_header(payload)
+        if h is None:
+            return True  # the decoder says what is wrong with it
+        bound = self.guard.bound_stream
+        if bound is None:
+            return True
+        if now_ns - h.t_mono_ns > self.max_age_ns:
+            self.old_dropped += 1
+            return False
+        if (h.sender_id, h.session_id) != bound:
+            if now_ns - self._last_accept_ns <= self.guard.rebind_after_ns:
+                self.foreign_dropped += 1
+                return False
+            return True
+        self._tokens = min(self.burst, self._tokens + (now_ns - self._refill_ns) * self.rate_per_ns)
+        self._refill_ns = now_ns
+        if self._tokens < 1.0:
+            self.flood_dropped += 1
+            return False
+        return True
+
+    def offer(self, payload: bytes, now_ns: int) -> tuple[Record | None, bool]:
+        """(the record if it may be acted on, whether it moved the guard's binding)."""
+        with self._lock:
+            if not self._admit(payload, now_ns):
+                return None, False
+        rec = self.decoder.decode(payload)
+        if rec is None:
+            return None, False
+        verdict = self.guard.check(rec, now_ns)
+        if not verdict.ok:
+            return None, False
+        with self._lock:
+            self._tokens -= 1.0
+            self._last_accept_ns = now_ns
+            if self._unread:
+                self.superseded += 1
+            self._unread = True
+        return rec, verdict.rebound
+
+    def mark_read(self) -> None:
+        """The consumer took the newest record (the next accepted one does not count as superseding)."""
+        with self._lock:
+            self._unread = False
+
+    @property
+    def rejected_total(self) -> int:
+        return self.decoder.rejected_total + self.guard.rejected_total

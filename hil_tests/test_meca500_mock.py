@@ -358,7 +358,7 @@ def test_the_fault_server_rejects_requests_it_does_not_know(mock):
     try:
         assert fault_request(srv.port, "explode now") == {"ok": False, "error": "unknown fault request 'explode now'"}
         assert not fault_request(srv.port, "latency soon")["ok"]
-        assert fault_request(srv.port, "latency 0.01") == {"ok": True}
+        assert fault_request(srv.port, "latency 0.01")["ok"] is True
         assert mock.faults.reply_latency_s == 0.01
     finally:
         srv.close()
@@ -377,3 +377,41 @@ def test_clear_motion_of_a_move_already_under_way_still_reaches_end_of_block(rea
     ready.ResumeMotion()
     ready.MoveJoints(0, 0, 0, 0, 0, 0)
     ready.WaitIdle(timeout=30)
+
+
+# ----------------------------------------------------------------------------- activate and home back to back
+
+
+def test_vendor_activate_and_home_without_waiting_between_ends_activated_and_homed(connect):
+    """``Robot.ActivateAndHome()`` sends Home right after ActivateRobot; the robot queues it."""
+    r = connect()
+    r.ActivateAndHome()
+    r.WaitHomed(timeout=T)
+    s = r.GetStatusRobot(synchronous_update=True, timeout=T)
+    assert s.activation_state and s.homing_state and not s.error_status
+
+
+def test_home_sent_during_activation_answers_activated_then_homed_in_that_order(raw):
+    raw.send(b"SetCtrlPortMonitoring(1)")
+    raw.send(b"ActivateRobot")
+    raw.send(b"Home")
+    events: list[str] = []
+    deadline = time.monotonic() + T
+    while len(events) < 6:  # every reply and push up to the hs=1 push, none of them an error
+        assert time.monotonic() < deadline, f"not all replies within {T} s; saw {events}"
+        msg = raw.read()
+        if not msg.startswith("[22"):  # skip the cyclic monitoring stream
+            events.append(msg)
+    assert events == [
+        "[2096][1]",
+        "[2007][0,0,0,0,0,1,1]",
+        "[2000][Motors activated.]",
+        "[2007][1,0,0,0,0,1,1]",
+        "[2002][Homing done.]",
+        "[2007][1,1,0,0,0,1,1]",
+    ]
+
+
+def test_home_before_any_activate_robot_is_still_refused_as_not_activated(raw):
+    raw.send(b"Home")
+    assert raw.read().startswith("[1005][")

@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "twin-node": ("twin.node", "the twin's shadow-mode live loop: Falcon -> teleop -> safety gate -> approved commands, haptic force"),
     "operator": ("twin.cmd_operator", "operator console: status, reset, resume, stop, home (authenticated operator commands)"),
     "keygen": ("twin.cmd_keygen", "make the deployment key that the twin, the drivers and the console share"),
+    "soak": ("twin.cmd_soak", "soak test: shadow-mode teleoperation on a loopback rig with faults injected at random"),
 }
 
 

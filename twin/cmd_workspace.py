@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 #: Gate codes that make a point unreachable in the sense of Fig. 6.
-FIG6_CODES = ("JOINT_LIMIT", "COLLISION_TABLE", "COLLISION_SELF", "COLLISION_NOGO", "COLLISION_PHANTOM",
+FIG6_CODES = ("JOINT_LIMIT", "COLLISION_TABLE", "COLLISION_SELF", "COLLISION_NOGO", "COLLISION_PHANTOM", "COLLISION_PORT",
               "TOOL_OUTSIDE_PORT", "RCM_DRIFT", "SURFACE_ANGLE", "BAD_INPUT", "INTERNAL_ERROR")
 
 

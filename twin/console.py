@@ -80,6 +80,8 @@ class OperatorConsole:
         self.robot: RobotState | None = None
         self.twin: TwinStatus | None = None
         self.events: deque[tuple[float, str, Event]] = deque(maxlen=500)  # (receive time, key, event)
+        self.event_records: deque = deque(maxlen=500)  # the same events as verified records (their stamps)
+        self.last_sent: bytes | None = None  # the last operator record published (the fault suite replays it)
         bus.subscribe(keys.robot_state, self._on_robot)
         bus.subscribe(keys.twin_status, self._on_status)
         for k in (keys.robot_event, keys.twin_event, keys.falcon_event):
@@ -106,6 +108,7 @@ class OperatorConsole:
         if rec is not None:
             with self._cond:
                 self.events.append((time.monotonic(), key, rec.message))
+                self.event_records.append(rec)
                 self._cond.notify_all()
 
     def wait_for(self, predicate, timeout_s: float):
@@ -137,7 +140,8 @@ class OperatorConsole:
         per_try = timeout_s / attempts
         for attempt in range(1, attempts + 1):
             sent = time.monotonic()
-            self.bus.publish(self.keys.robot_operator, self.encoder.encode(OperatorCommand(int(op), self.name)))
+            self.last_sent = self.encoder.encode(OperatorCommand(int(op), self.name))
+            self.bus.publish(self.keys.robot_operator, self.last_sent)
 
             def answer():
                 for t, key, ev in reversed(self.events):

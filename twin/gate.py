@@ -13,11 +13,20 @@ Checks (issue 4), on every sub-sample of the step (see "Swept motion" below):
    the command period (default 1 ms).
 2. ``COLLISION_TABLE``, ``COLLISION_PHANTOM``, ``COLLISION_SELF``: the link shapes of
    ``twin.robot_geometry`` and the tool holder clear of the table, the phantom (tissue block
-   and the port collar) and each other (pairs not in ``robot_geometry.ADJACENT_PAIRS``; the
+   and the port collar's mesh) and each other (pairs not in ``robot_geometry.ADJACENT_PAIRS``; the
    shaft is also checked against the forearm and wrist) by ``link_margin_m`` /
    ``self_margin_m``. The tool shaft is checked against the table too. Links 0 and 1 are not
    checked against the table: link 0 is bolted to it and link 1 only turns about the
    vertical axis above it, so their distance to it never changes.
+   ``COLLISION_PORT``: the tool shaft (a cylinder of the tool's radius with a flat tip) never
+   enters the material of the port collar (``scene.port_mesh``): only the sheath bore of
+   radius ``port.radius_m`` is free. This holds whether or not the rcm is engaged. The collar
+   is judged as the round tube around ``port.axis`` it models (inner radius ``port.radius_m``,
+   outer radius and height from its mesh; ``gate_geometry.CollarTube``), exactly
+   (``gate_geometry.CollarCheck``: the shaft's largest distance from the port axis within the
+   collar's height against the bore radius, from the two end rims and the two slab cuts of its
+   side; and, where the shaft reaches beyond the outer radius, a boolean test against the
+   collar's outer cylinder). No margin: touching the wall is not entering it.
 3. ``COLLISION_NOGO:<name>``: the shaft (a cylinder, inflated by ``nogo_margin_m``) never
    touches a no-go structure.
 4. ``TOOL_OUTSIDE_PORT``: the shaft may enter the phantom (cross the tissue surface, or
@@ -40,16 +49,17 @@ Swept motion (no tunnelling). Between sub-samples every point of the robot moves
 joint ``i``'s axis (the sum of the MDH link spans after joint ``i`` plus the farthest shape
 on the chain, the tool tip included): a point's velocity is ``sum_i dq_i z_i x (p - o_i)``.
 The gate picks ``N = ceil(D_step / delta)`` with ``delta = (t_min / 2 + r_shaft) / 2``,
-``t_min`` the thinnest structure the shaft is checked against (estimated from the meshes,
-e.g. the 4 mm pleura) and ``r_shaft`` the shaft radius. A shaft passing *through* a
+``t_min`` the thinnest structure the shaft is checked against (the no-go structures and the
+table estimated from their meshes, e.g. the 4 mm pleura, and the port collar's height or wall,
+3 mm in the default scene) and ``r_shaft`` the shaft radius. A shaft passing *through* a
 structure must carry a centre-line point across its mid-surface, where it is ``t/2`` deep;
 the next sub-sample is at most ``delta`` away, so that point is still ``t/2 - delta >= -r``
 from inside, i.e. the shaft overlaps the structure by at least
 ``t/2 + r - delta = delta > 0`` there and the collision is caught. More generally, any
-intermediate shaft penetration deeper than ``delta - nogo_margin_m`` is seen at the next
-sub-sample. The samples are at s = k/N, k = 1..N: the start ``q_from`` is the state the
-robot is already in (the previous accepted command), so a retreat out of a bad state is not
-blocked by that state. The same bound covers the links (thicker than the shaft) against the
+intermediate shaft penetration deeper than ``delta - nogo_margin_m`` (``delta`` for the port
+collar, judged without a margin) is seen at the next sub-sample. The samples are at
+s = k/N, k = 1..N: the start ``q_from`` is the state the robot is already in (the previous
+accepted command), so a retreat out of a bad state is not blocked by that state. The same bound covers the links (thicker than the shaft) against the
 table and the phantom (thicker than ``t_min``).
 
 ``min_clearance_m``: the smallest distance between the shaft and any no-go structure over
@@ -79,6 +89,8 @@ from ik.params import JOINT_SPEED_LIMITS_RAD_S, N_JOINTS
 
 from . import robot_geometry as rg
 from .gate_geometry import (
+    CollarCheck,
+    CollarTube,
     SurfaceSet,
     bvh_from_mesh,
     estimate_thickness_m,
@@ -100,6 +112,7 @@ CODES = (
     "COLLISION_SELF",
     "COLLISION_NOGO",  # reported as COLLISION_NOGO:<name>
     "COLLISION_PHANTOM",
+    "COLLISION_PORT",
     "TOOL_OUTSIDE_PORT",
     "RCM_DRIFT",
     "SURFACE_ANGLE",
@@ -355,6 +368,10 @@ class SafetyGate:
         self._table = _Static("table", prepared_mesh(scene.table.mesh, "table"))
         self._phantom = [_Static("tissue block", tissue), _Static("port collar", prepared_mesh(scene.port_mesh.mesh, "port"))]
         self._tissue = self._phantom[0]
+        # The collar as an exact tube around the port axis, for the shaft (the links meet its
+        # mesh above, with their margin).
+        self._collar_tube = CollarTube.from_mesh(scene.port_mesh.mesh, port.center_m, port.axis, port.radius_m)
+        self._collar = CollarCheck(self._collar_tube, L, r)
         self._phantom_lo = tuple(min(st.lo[k] for st in self._phantom) for k in range(3))
         self._phantom_hi = tuple(max(st.hi[k] for st in self._phantom) for k in range(3))
         self._nogo = [_Static(name, prepared_mesh(m.mesh, name)) for name, m in scene.nogo.items()]
@@ -376,6 +393,7 @@ class SafetyGate:
         else:
             cands = [estimate_thickness_m(prepared_mesh(m.mesh, n)) for n, m in scene.nogo.items()]
             cands.append(float(np.min(np.asarray(scene.table.mesh.extents))))
+            cands.append(self._collar_tube.thickness_m)
             t_min = min(cands)
         self.min_structure_thickness_m = t_min
         self.substep_m = (t_min / 2.0 + r) / 2.0
@@ -706,6 +724,11 @@ class SafetyGate:
                             Reason("COLLISION_SELF", f"{p.name} and tool_shaft would come within {cfg.self_margin_m * 1e3:.3g} mm of each other")
                         )
 
+        # 2b. shaft vs the port collar's material (exact; the bore is free).
+        rho = self._collar.penetration(root, u)
+        if rho is not None:
+            reasons.append(Reason("COLLISION_PORT", self._collar_text(rho)))
+
         # 3. shaft vs no-go structures, and the clearance.
         clearance = cfg.clearance_horizon_m
         if self._nogo_all is not None and segment_aabb_gap(
@@ -796,6 +819,19 @@ class SafetyGate:
                     )
                 )
         return reasons, clearance, angle
+
+    def _collar_text(self, rho: float) -> str:
+        tube = self._collar_tube
+        bore = tube.inner_radius_m
+        if rho < tube.outer_radius_m:
+            return (
+                f"the tool would cut into the port collar: within the collar it reaches {rho * 1e3:.2f} mm from the "
+                f"port axis, {(rho - bore) * 1e3:.2f} mm past the wall of the bore ({bore * 1e3:.2f} mm radius, the only free part)"
+            )
+        return (
+            f"the tool would cut into the port collar from outside its {tube.outer_radius_m * 1e3:.2f} mm radius rim "
+            f"(only the bore, {bore * 1e3:.2f} mm in radius, is free)"
+        )
 
     def _port_coords(self, p):
         c, ax = self._port_c, self._port_ax

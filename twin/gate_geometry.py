@@ -1,5 +1,5 @@
 """Geometry helpers of the safety gate: fcl objects from trimesh meshes, shaft-vs-surface
-crossings, point-segment distances, structure thickness.
+crossings, the exact shaft-vs-port-collar test, point-segment distances, structure thickness.
 
 Everything here is built once when the gate is constructed, except the small scalar
 functions at the bottom, which are the gate's hot path (plain ``math`` on Python floats:
@@ -291,6 +291,292 @@ def estimate_thickness_m(mesh: trimesh.Trimesh, max_faces: int = 600, seed: int 
     return best
 
 
+# --------------------------------------------------------------------------- port collar
+
+
+@dataclass(frozen=True)
+class CollarTube:
+    """The port's sheath collar as the solid round tube the gate judges it by.
+
+    In port coordinates (``alpha`` = signed distance along ``axis`` from ``center_m``, positive
+    into the body; ``rho`` = distance from the axis) the material is
+    ``inner_radius_m <= rho <= outer_radius_m`` and ``axial_lo_m <= alpha <= axial_hi_m``; the bore
+    ``rho < inner_radius_m`` is free. Built by :meth:`from_mesh`: the inner radius is the port's
+    nominal sheath radius, the outer radius and the axial extent are those of the mesh's vertices
+    (so the tube contains the mesh's outside; the mesh's faceted bore stands at most the sagitta of
+    its chords, 29 um for the 32-gon of the default phantom, inside the nominal bore)."""
+
+    center_m: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    inner_radius_m: float
+    outer_radius_m: float
+    axial_lo_m: float
+    axial_hi_m: float
+
+    @classmethod
+    def from_mesh(cls, mesh: trimesh.Trimesh, center_m, axis, bore_radius_m: float, tol_m: float = 1e-6) -> "CollarTube":
+        """The tube of a collar mesh (base frame) around the port axis. GeometryError if the mesh
+        reaches into the nominal bore (closer than ``bore_radius_m - tol_m`` to the axis)."""
+        c = np.asarray(center_m, float)
+        n = np.asarray(axis, float)
+        n = n / np.linalg.norm(n)
+        v = np.asarray(mesh.vertices, float) - c
+        if len(v) == 0 or not np.all(np.isfinite(v)):
+            raise GeometryError("the port collar mesh is empty or not finite")
+        a = v @ n
+        rho = np.linalg.norm(v - a[:, None] * n[None, :], axis=1)
+        r_in = float(bore_radius_m)
+        if float(rho.min()) < r_in - tol_m:
+            raise GeometryError(
+                f"the port collar mesh comes {float(rho.min()) * 1e3:.3f} mm from the port axis, inside the "
+                f"{r_in * 1e3:.3f} mm sheath bore: it must be a ring around the port axis"
+            )
+        r_out = float(rho.max())
+        if not (r_out > r_in and float(a.max()) > float(a.min())):
+            raise GeometryError("the port collar mesh has no wall outside its bore")
+        return cls(tuple(c.tolist()), tuple(n.tolist()), r_in, r_out, float(a.min()), float(a.max()))
+
+    @property
+    def thickness_m(self) -> float:
+        """The collar's thinnest dimension: its height or its wall (outer minus inner radius)."""
+        return min(self.axial_hi_m - self.axial_lo_m, self.outer_radius_m - self.inner_radius_m)
+
+    def bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Axis-aligned bounding box (lo, hi) of the tube, exact for a round tube."""
+        c, n, R = self.center_m, self.axis, self.outer_radius_m
+        lo, hi = [], []
+        for i in range(3):
+            e = R * math.sqrt(max(0.0, 1.0 - n[i] * n[i]))
+            p0, p1 = c[i] + self.axial_lo_m * n[i], c[i] + self.axial_hi_m * n[i]
+            lo.append(min(p0, p1) - e)
+            hi.append(max(p0, p1) + e)
+        return tuple(lo), tuple(hi)
+
+
+class CollarCheck:
+    """Does a shaft cylinder (flat ends) enter the material of a :class:`CollarTube`? Exact.
+
+    Let S be the collar's slab (its axial extent) and C the shaft; C and S are convex, so C n S
+    is convex and the distance to the port axis takes on it every value between its minimum and
+    its maximum. The shaft penetrates the collar iff that range meets [inner, outer] radius: iff
+    ``rho_max(C n S) > inner`` and ``rho_min(C n S) < outer``.
+
+    ``rho_max``: rho is convex, so its maximum over C n S is at an extreme point, and every
+    extreme point lies on the shaft's side surface, on one of four curves: the two end rims
+    (circles, where they lie in S) and the two cuts of the side by the slab's faces (ellipses,
+    where they lie within the shaft's length). On each curve, in the plane across the port axis,
+    the point is ``(mu + A cos phi, mv + B sin phi)``; the critical points of its squared distance
+    are the roots of a quartic in cos phi (the evolute condition). The maximum over the roots and
+    the arc ends in the allowed range of cos phi is exact (to rounding).
+
+    The hot path does not need the quartic. First, the centre line's distance from the axis at
+    the two ends of the stretch that can reach the slab, plus the shaft radius, bounds
+    ``rho_max`` (a shaft well inside the bore ends there, in about a microsecond). Then the
+    distance of each curve's centre plus its largest semi-axis bounds ``rho_max`` (exact for a
+    shaft pivoting about a point on the port axis), and the centre line's closest approach minus
+    the shaft radius bounds ``rho_min`` from below. Only when those bounds do not decide is the
+    quartic solved; and only when the shaft also reaches beyond the outer radius (so that
+    ``rho_min`` decides) is fcl asked whether the shaft cylinder meets the collar's outer solid
+    cylinder (GJK, boolean).
+
+    Touching is not penetrating: the material is taken shrunk by ``EPS_M`` (1 nm) on every side.
+    """
+
+    EPS_M = 1e-9
+
+    def __init__(self, tube: CollarTube, shaft_length_m: float, shaft_radius_m: float):
+        self.tube = tube
+        self.length_m = L = float(shaft_length_m)
+        self.radius_m = float(shaft_radius_m)
+        self._c = tube.center_m
+        self._n = n = tube.axis
+        eps = self.EPS_M
+        self._a0 = tube.axial_lo_m + eps
+        self._a1 = tube.axial_hi_m - eps
+        self._rin = tube.inner_radius_m + eps
+        self._rout = tube.outer_radius_m - eps
+        # A unit vector across the axis, for a shaft parallel to it.
+        helper = (1.0, 0.0, 0.0) if abs(n[0]) < 0.9 else (0.0, 1.0, 0.0)
+        h = sum(x * y for x, y in zip(helper, n))
+        d0 = tuple(x - h * y for x, y in zip(helper, n))
+        nd = math.sqrt(sum(x * x for x in d0))
+        self._d0 = tuple(x / nd for x in d0)
+        self.lo, self.hi = tube.bounds()
+        mid = 0.5 * (tube.axial_lo_m + tube.axial_hi_m)
+        self._outer = fcl.CollisionObject(
+            fcl.Cylinder(tube.outer_radius_m, tube.axial_hi_m - tube.axial_lo_m),
+            fcl.Transform(rotation_with_z(n), np.array([self._c[i] + mid * n[i] for i in range(3)])),
+        )
+        self._shaft = fcl.CollisionObject(fcl.Cylinder(self.radius_m, L), fcl.Transform())
+        self._req = fcl.CollisionRequest()
+
+    # The four curves, each as (mu, mv, A, B, x_lo, x_hi): the point (mu + A x, mv + B y) with
+    # x = cos phi in [x_lo, x_hi], y = +-sin phi, in the port-axis plane basis (d, e2).
+    def _curves(self, root, u):
+        c, n, r, L = self._c, self._n, self.radius_m, self.length_m
+        a0, a1 = self._a0, self._a1
+        vx, vy, vz = root[0] - c[0], root[1] - c[1], root[2] - c[2]
+        alpha_o = vx * n[0] + vy * n[1] + vz * n[2]
+        px, py, pz = vx - alpha_o * n[0], vy - alpha_o * n[1], vz - alpha_o * n[2]
+        k = u[0] * n[0] + u[1] * n[1] + u[2] * n[2]
+        qx, qy, qz = u[0] - k * n[0], u[1] - k * n[1], u[2] - k * n[2]
+        s = math.sqrt(qx * qx + qy * qy + qz * qz)
+        if s > 1e-12:
+            dx, dy, dz = qx / s, qy / s, qz / s
+        else:
+            dx, dy, dz = self._d0
+        # e2 = n x d
+        ex, ey, ez = n[1] * dz - n[2] * dy, n[2] * dx - n[0] * dz, n[0] * dy - n[1] * dx
+        pd = px * dx + py * dy + pz * dz
+        pe = px * ex + py * ey + pz * ez
+        rs = r * s
+        out = []
+        # End rims at t = 0 and t = L: alpha = alpha_e - rs x must be within [a0, a1].
+        for t_e in (0.0, L):
+            alpha_e = alpha_o + t_e * k
+            if rs > 1e-15:
+                lo, hi = (alpha_e - a1) / rs, (alpha_e - a0) / rs
+            elif a0 <= alpha_e <= a1:
+                lo, hi = -1.0, 1.0
+            else:
+                continue
+            lo, hi = max(lo, -1.0), min(hi, 1.0)
+            if lo <= hi:
+                out.append((pd + t_e * s, pe, r * k, r, lo, hi))
+        # Cuts of the side by the slab faces alpha = a: t = (a - alpha_o + rs x) / k within [0, L].
+        # (For a shaft across the axis, |k| tiny, the cuts are the side's straight lines, whose
+        # extreme points are on the rims: skipped.)
+        if abs(k) >= 1e-9:
+            for a in (a0, a1):
+                if rs > 1e-15:
+                    x0, xl = (alpha_o - a) / rs, (k * L + alpha_o - a) / rs
+                    lo, hi = (x0, xl) if x0 <= xl else (xl, x0)
+                else:
+                    t = (a - alpha_o) / k
+                    if not 0.0 <= t <= L:
+                        continue
+                    lo, hi = -1.0, 1.0
+                lo, hi = max(lo, -1.0), min(hi, 1.0)
+                if lo <= hi:
+                    out.append((pd + (a - alpha_o) * s / k, pe, r / k, r, lo, hi))
+        # Centre line's closest approach to the axis over the t where the shaft can reach the slab.
+        if abs(k) > 1e-15:
+            t_lo, t_hi = (a0 - rs - alpha_o) / k, (a1 + rs - alpha_o) / k
+            if t_lo > t_hi:
+                t_lo, t_hi = t_hi, t_lo
+            t_lo, t_hi = max(t_lo, 0.0), min(t_hi, L)
+        elif a0 - rs <= alpha_o <= a1 + rs:
+            t_lo, t_hi = 0.0, L
+        else:
+            t_lo, t_hi = 1.0, 0.0
+        if t_lo <= t_hi:
+            t = -pd / s if s > 1e-12 else t_lo
+            t = t_lo if t < t_lo else (t_hi if t > t_hi else t)
+            centre_min = math.hypot(pd + t * s, pe)
+        else:
+            centre_min = math.inf
+        return out, centre_min
+
+    def max_radius(self, root, u) -> float | None:
+        """Exact largest distance from the port axis of the shaft's points within the collar's
+        axial extent (shrunk by ``EPS_M``); None when the shaft does not reach that extent."""
+        curves, _ = self._curves(root, u)
+        if not curves:
+            return None
+        return max(_ellipse_arc_max(*cv) for cv in curves)
+
+    def penetration(self, root, u) -> float | None:
+        """None when the shaft (root, unit direction u) stays out of the collar's material; else
+        the largest distance from the port axis it reaches within the collar's height (m)."""
+        # Fast path (the shaft through the bore, or nowhere near the collar): the centre line over
+        # the t where the shaft can reach the slab, within the bore by the shaft radius (rho is
+        # convex along the line: its ends decide), or beyond the outer wall.
+        c, n, r, L = self._c, self._n, self.radius_m, self.length_m
+        vx, vy, vz = root[0] - c[0], root[1] - c[1], root[2] - c[2]
+        alpha_o = vx * n[0] + vy * n[1] + vz * n[2]
+        k = u[0] * n[0] + u[1] * n[1] + u[2] * n[2]
+        rs = r * math.sqrt(max(0.0, 1.0 - k * k))
+        if k > 1e-15 or k < -1e-15:
+            t_lo, t_hi = (self._a0 - rs - alpha_o) / k, (self._a1 + rs - alpha_o) / k
+            if t_lo > t_hi:
+                t_lo, t_hi = t_hi, t_lo
+            if t_lo < 0.0:
+                t_lo = 0.0
+            if t_hi > L:
+                t_hi = L
+            if t_lo > t_hi:
+                return None  # the shaft does not reach the collar's height
+            px, py, pz = vx - alpha_o * n[0], vy - alpha_o * n[1], vz - alpha_o * n[2]
+            qx, qy, qz = u[0] - k * n[0], u[1] - k * n[1], u[2] - k * n[2]
+            ax, ay, az = px + t_lo * qx, py + t_lo * qy, pz + t_lo * qz
+            bx, by, bz = px + t_hi * qx, py + t_hi * qy, pz + t_hi * qz
+            reach = r + math.sqrt(max(ax * ax + ay * ay + az * az, bx * bx + by * by + bz * bz))
+            if reach <= self._rin:
+                return None
+        curves, centre_min = self._curves(root, u)
+        if not curves:
+            return None
+        rin = self._rin
+        ub = 0.0
+        for mu, mv, A, B, _, _ in curves:
+            b = math.hypot(mu, mv) + (abs(A) if abs(A) > B else B)
+            if b > ub:
+                ub = b
+        if ub <= rin:
+            return None  # all within the bore
+        if centre_min - self.radius_m >= self._rout:
+            return None  # all beyond the outer wall
+        X = max(_ellipse_arc_max(*cv) for cv in curves)
+        if X <= rin:
+            return None
+        if X < self._rout:
+            return X
+        # The shaft spans beyond the outer wall: it is in the material iff it meets the collar's
+        # outer solid cylinder.
+        L = self.length_m
+        self._shaft.setTransform(
+            fcl.Transform(rotation_with_z(tuple(u)), np.array([root[i] + 0.5 * L * u[i] for i in range(3)]))
+        )
+        if fcl.collide(self._shaft, self._outer, self._req, fcl.CollisionResult()):
+            return X
+        return None
+
+
+def _ellipse_arc_max(mu, mv, A, B, x_lo, x_hi) -> float:
+    """Largest |(mu + A x, mv + B y)| over x in [x_lo, x_hi] (subset of [-1, 1]), y = +-sqrt(1 - x^2).
+
+    Critical points: d/dphi of the squared distance is zero where
+    ``mv B x + y ((B^2 - A^2) x - mu A) = 0``; squared, a quartic in x. Every root (real part,
+    clipped) and both arc ends are tried with both signs of y; extra candidates are harmless
+    (each is a point of the curve), so the maximum is exact."""
+    D = B * B - A * A
+    muA, mvB = mu * A, mv * B
+    coeffs = (-D * D, 2.0 * D * muA, D * D - muA * muA - mvB * mvB, -2.0 * D * muA, muA * muA)
+    xs = [x_lo, x_hi]
+    big = max(abs(cf) for cf in coeffs)
+    if big > 0.0:
+        # Leading terms negligible next to the rest (a near-circle) only add roots far outside
+        # [-1, 1]; dropping them keeps the companion matrix well scaled.
+        i = 0
+        while abs(coeffs[i]) <= 1e-13 * big:
+            i += 1
+        poly = coeffs[i:]
+        for z in np.roots(poly) if len(poly) > 1 else ():
+            x = float(z.real)
+            if x_lo <= x <= x_hi:
+                xs.append(x)
+    best = 0.0
+    for x in xs:
+        y = math.sqrt(max(0.0, 1.0 - x * x))
+        ax = mu + A * x
+        for yy in (y, -y):
+            by = mv + B * yy
+            f = ax * ax + by * by
+            if f > best:
+                best = f
+    return math.sqrt(best)
+
+
 # --------------------------------------------------------------------------- scalar helpers
 
 
@@ -355,14 +641,16 @@ def segment_segment_distance(p1, q1, p2, q2) -> float:
     e = d2x * d2x + d2y * d2y + d2z * d2z
     f = d2x * rx + d2y * ry + d2z * rz
     eps = 1e-18
-    if a <= eps and e <= eps:
+    # Only a zero-length segment is a point (an absolute threshold on a or e would treat a
+    # nanometre-long segment as its start point, off by up to its length).
+    if a == 0.0 and e == 0.0:
         s = t = 0.0
-    elif a <= eps:
+    elif a == 0.0:
         s = 0.0
         t = min(1.0, max(0.0, f / e))
     else:
         c = d1x * rx + d1y * ry + d1z * rz
-        if e <= eps:
+        if e == 0.0:
             t = 0.0
             s = min(1.0, max(0.0, -c / a))
         else:

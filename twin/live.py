@@ -80,7 +80,7 @@ from enum import Enum
 import numpy as np
 
 from drivers.auth import AuthKey
-from drivers.guard import Binding, StreamGuard
+from drivers.guard import Binding, InputStream, StreamGuard
 from drivers.throttle import Throttle
 from drivers.wire import (
     TEXT_BYTES,
@@ -101,7 +101,6 @@ from drivers.wire import (
     TwinStatus,
     RobotState,
     Severity,
-    peek_header,
     sender_id_for,
 )
 from ik import RcmSolver
@@ -133,8 +132,8 @@ class LiveConfig:
     """Settings of the live loop (SI units)."""
 
     rate_hz: float = 500.0
-    falcon_stale_s: float = 0.02  # the Falcon publishes at 1 kHz
-    robot_stale_s: float = 0.025  # the driver publishes every robot sample (2 ms monitoring)
+    falcon_stale_s: float = 0.03  # the Falcon publishes at 1 kHz
+    robot_stale_s: float = 0.04  # the driver publishes every robot sample (2 ms monitoring)
     divergence_rad: float = 0.05
     button_mask: int = CENTER_BUTTON
     valid_for_s: float = 0.03
@@ -205,62 +204,6 @@ def _clip(text: str, n: int) -> str:
     return text.encode("utf-8")[:n].decode("utf-8", "ignore")
 
 
-class _Input:
-    """One input stream: decoder, guard, flood budget and the newest accepted record (newest wins, counted).
-
-    The flood budget is a token bucket of ``burst`` records refilled at ``rate_hz`` (twice the
-    device's rate by default): only an *accepted* record spends a token, so records that fail
-    their tag cannot exhaust it, and while it is empty the followed session's surplus is dropped
-    before the (costlier) verification. Records of another session are dropped unverified while
-    the followed one is live."""
-
-    def __init__(self, cls, key: AuthKey, guard: StreamGuard, rate_hz: float, burst: int):
-        self.decoder = Decoder(cls, key)
-        self.guard = guard
-        self.rate_per_ns = rate_hz * 1e-9
-        self.burst = float(burst)
-        self._tokens = float(burst)
-        self._refill_ns = 0
-        self.latest = None
-        self.unread = False
-        self.superseded = 0  # accepted records replaced before a tick read them
-        self.flood_dropped = 0  # dropped before verification: the flood budget was spent
-        self.foreign_dropped = 0  # dropped before verification: not the live session
-        self._last_accept_ns = -(1 << 62)
-
-    def prefilter(self, payload: bytes, now_ns: int) -> bool:
-        """Cheap admission before the tag is verified: only ever drops, never accepts."""
-        h = peek_header(payload)
-        if h is None:
-            return True  # the decoder says what is wrong with it
-        bound = self.guard.bound_stream
-        if bound is None:
-            return True
-        if (h.sender_id, h.session_id) != bound:
-            if now_ns - self._last_accept_ns <= self.guard.rebind_after_ns:
-                self.foreign_dropped += 1
-                return False
-            return True
-        self._tokens = min(self.burst, self._tokens + (now_ns - self._refill_ns) * self.rate_per_ns)
-        self._refill_ns = now_ns
-        if self._tokens < 1.0:
-            self.flood_dropped += 1
-            return False
-        return True
-
-    def accepted(self, rec, now_ns: int) -> None:
-        self._tokens -= 1.0
-        self._last_accept_ns = now_ns
-        if self.unread:
-            self.superseded += 1
-        self.latest = rec
-        self.unread = True
-
-    @property
-    def rejected_total(self) -> int:
-        return self.decoder.rejected_total + self.guard.rejected_total
-
-
 class TwinLoop:
     """The live loop on ``bus``; see the module docstring.
 
@@ -293,12 +236,12 @@ class TwinLoop:
         self.approval_encoder = Encoder(config.sender, key)
         self.request_encoder = Encoder(config.sender + "/request", key)
         self.telemetry_encoder = Encoder(config.sender + "/telemetry", key)
-        self.falcon_in = _Input(FalconState, key, StreamGuard(
+        self.falcon_in = InputStream(FalconState, key, StreamGuard(
             "Falcon state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.falcon_sender)}),
-            rebind_after_s=config.falcon_stale_s), config.max_input_rate_hz, config.input_burst)
-        self.robot_in = _Input(RobotState, key, StreamGuard(
+            rebind_after_s=config.falcon_stale_s), config.max_input_rate_hz, config.input_burst, config.falcon_stale_s)
+        self.robot_in = InputStream(RobotState, key, StreamGuard(
             "robot state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.robot_sender)}),
-            rebind_after_s=config.robot_stale_s), config.max_input_rate_hz, config.input_burst)
+            rebind_after_s=config.robot_stale_s), config.max_input_rate_hz, config.input_burst, config.robot_stale_s)
         self.operator_decoder = Decoder(OperatorCommand, key)
         self.operator_guard = StreamGuard("operator command", binding=Binding.ANY,
                                           senders=frozenset(sender_id_for(n) for n in config.operators), max_age_s=1.0)
@@ -332,6 +275,7 @@ class TwinLoop:
         self.overruns = 0
         self.tick_errors = 0
         self.stops_sent = 0
+        self._last_stop_why: str | None = None
         self.compute_s: deque = deque(maxlen=config.timing_samples)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -341,27 +285,20 @@ class TwinLoop:
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
-    def _accept(self, inp: _Input, payload: bytes):
-        """Prefilter, verify, decode and guard one record; the record if it may be acted on."""
-        now_ns = self.clock_ns()
-        if not inp.prefilter(payload, now_ns):
-            return None
-        rec = inp.decoder.decode(payload)
-        if rec is None:
-            return None
-        verdict = inp.guard.check(rec, now_ns)
-        if not verdict.ok:
-            return None
-        if verdict.rebound:
+    def _accept(self, inp: InputStream, payload: bytes):
+        """Prefilter, verify, decode and guard one record (no loop lock held); the record if it may be acted on."""
+        rec, rebound = inp.offer(payload, self.clock_ns())
+        if rebound:
             self._session_events.append((inp.guard.what, f"{inp.guard.what}: a new session (a restarted node) is followed"))
-        inp.accepted(rec, now_ns)
         return rec
 
     def _on_falcon(self, payload: bytes) -> None:
+        rec = self._accept(self.falcon_in, payload)
+        if rec is None:
+            return
         with self._lock:
-            rec = self._accept(self.falcon_in, payload)
-            if rec is None:
-                return
+            if self._falcon is not None and rec.stream == self._falcon.stream and rec.seq <= self._falcon.seq:
+                return  # two callback threads raced: an older one of the same session lost
             buttons = rec.message.buttons
             if self._falcon_buttons is not None:
                 self._pressed |= buttons & ~self._falcon_buttons & self.config.button_mask
@@ -369,9 +306,11 @@ class TwinLoop:
             self._falcon = rec
 
     def _on_robot(self, payload: bytes) -> None:
+        rec = self._accept(self.robot_in, payload)
+        if rec is None:
+            return
         with self._lock:
-            rec = self._accept(self.robot_in, payload)
-            if rec is not None:
+            if self._robot is None or rec.stream != self._robot.stream or rec.seq > self._robot.seq:
                 self._robot = rec
 
     def _on_operator(self, payload: bytes) -> None:
@@ -420,12 +359,16 @@ class TwinLoop:
         self.approvals += 1
         return qt
 
-    def send_stop(self, q=None) -> None:
-        """The active stop: an approval with ``action = STOP`` (the driver halts at once)."""
+    def send_stop(self, why: str, q=None) -> None:
+        """The active stop: an approval with ``action = STOP`` (the driver halts at once); ``why`` goes
+        on a (rate-limited) STOP_SENT event when the cause changes."""
         qt = tuple(float(v) for v in (q if q is not None else (self.q_base if self.q_base is not None else (0.0,) * 6)))
         msg = ApprovedCommand(qt, self.request_encoder.last_seq, self.config.valid_for_s, ApprovalAction.STOP)
         self.bus.publish(self.keys.approved_command, self.approval_encoder.encode(msg))
         self.stops_sent += 1
+        if why != self._last_stop_why:
+            self._last_stop_why = why
+            self.event(Severity.WARNING, "STOP_SENT", f"the twin stopped the arm: {why}")
 
     # ------------------------------------------------------------------ the tick
 
@@ -435,9 +378,6 @@ class TwinLoop:
         age = (now_ns - robot.t_mono_ns) * 1e-9
         if age > self.config.robot_stale_s:
             return "ROBOT_STALE", f"robot state is {age * 1e3:.0f} ms old (limit {self.config.robot_stale_s * 1e3:.0f} ms)"
-        flags = RobotFlags(robot.message.flags)
-        if (flags & REQUIRED_ROBOT_FLAGS) != REQUIRED_ROBOT_FLAGS or flags & BLOCKING_ROBOT_FLAGS:
-            return "ROBOT_NOT_READY", f"robot not connected, activated, homed and running (flags {flags!r})"
         if falcon is None:
             return "NO_FALCON_STATE", "no Falcon state received yet"
         age = (now_ns - falcon.t_mono_ns) * 1e-9
@@ -445,6 +385,10 @@ class TwinLoop:
             return "FALCON_STALE", f"Falcon state is {age * 1e3:.0f} ms old (limit {self.config.falcon_stale_s * 1e3:.0f} ms)"
         if falcon.message.homing != FalconHoming.ALL:
             return "FALCON_NOT_HOMED", f"Falcon not homed (homing bits {falcon.message.homing:#x}, need 0x7)"
+        # last, so that these two mean "all else is ready: waiting for the robot or the operator"
+        flags = RobotFlags(robot.message.flags)
+        if (flags & REQUIRED_ROBOT_FLAGS) != REQUIRED_ROBOT_FLAGS or flags & BLOCKING_ROBOT_FLAGS:
+            return "ROBOT_NOT_READY", f"robot not connected, activated, homed and running (flags {flags!r})"
         if not flags & RobotFlags.ARMED:
             return "ROBOT_DISARMED", "the robot driver is halted: the operator must resume (pcnl-twin operator resume)"
         return None
@@ -494,6 +438,7 @@ class TwinLoop:
             return
         self._blocked_code = code
         if cause is None:
+            self._last_stop_why = None
             self.event(Severity.INFO, "UNBLOCKED", "all inputs fresh and the arm mirrored: approvals resume")
         else:
             self.event(Severity.WARNING, f"BLOCKED:{code}", f"no approvals: {cause[1]}")
@@ -535,7 +480,8 @@ class TwinLoop:
         with self._lock:
             falcon, robot, pressed = self._falcon, self._robot, self._pressed
             self._pressed = 0
-            self.falcon_in.unread = self.robot_in.unread = False
+            self.falcon_in.mark_read()
+            self.robot_in.mark_read()
             reset, self._reset_requested = self._reset_requested, False
         self._input_events(now_s)
         if reset and self._latched is not None:
@@ -565,7 +511,7 @@ class TwinLoop:
         self._publish_status(now_s)
         if cause is not None:
             if cause[0] not in NO_STOP_CAUSES:
-                self.send_stop(measured)
+                self.send_stop(cause[0], measured)
             if fresh_robot and self._latched is None:
                 self.q_base = measured.copy()
             return self._done(t0, cause[0], None, None, (), force)
@@ -623,7 +569,7 @@ class TwinLoop:
             seq = self.request_encoder.last_seq
         if hold.ok:
             return self._done(t0, None, self._approve(self.q_base, seq), verdict_ok, tuple(codes), force)
-        self.send_stop()
+        self.send_stop("HOLD_UNSAFE")
         if now_s - self._last_reject_event >= self.config.event_interval_s:
             self._last_reject_event = now_s
             self.event(Severity.ERROR, "HOLD_UNSAFE", "the held pose fails the gate: the arm is stopped; the operator must resume")
@@ -651,7 +597,7 @@ class TwinLoop:
             self._thread.join(timeout=timeout_s)
             self._thread = None
         try:
-            self.send_stop()
+            self.send_stop("SHUTDOWN")
         except Exception as exc:  # noqa: BLE001 - the bus is closing: the driver's stale stop halts the arm
             log.warning("final stop not sent: %s", exc)
 
@@ -694,6 +640,8 @@ class TwinLoop:
             "falcon_foreign_dropped": self.falcon_in.foreign_dropped,
             "robot_superseded": self.robot_in.superseded,
             "robot_flood_dropped": self.robot_in.flood_dropped,
+            "falcon_old_dropped": self.falcon_in.old_dropped,
+            "robot_old_dropped": self.robot_in.old_dropped,
             "stage": self.stage.value,
         }
         if a.size:

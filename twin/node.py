@@ -34,8 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="loopback zenoh endpoint to connect to, repeatable")
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     p.add_argument("--rate-hz", type=float, default=500.0, help="loop rate (default %(default)s)")
-    p.add_argument("--falcon-stale-ms", type=float, default=20.0, help="a Falcon stream older than this stops the arm (default %(default)s)")
-    p.add_argument("--robot-stale-ms", type=float, default=25.0, help="a robot-state stream older than this stops the arm (default %(default)s)")
+    p.add_argument("--falcon-stale-ms", type=float, default=30.0, help="a Falcon stream older than this stops the arm (default %(default)s)")
+    p.add_argument("--robot-stale-ms", type=float, default=40.0, help="a robot-state stream older than this stops the arm (default %(default)s)")
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument("--operator", action="append", default=None, metavar="NAME",
                    help="identity whose operator commands (reset) the twin obeys, repeatable (default: operator)")

@@ -26,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,6 +71,10 @@ def wait_for_port(port: int, timeout_s: float = 10.0) -> None:
     wait_until(listening, timeout_s, f"a listener on 127.0.0.1:{port}", poll_s=0.05)
 
 
+class RearmError(RuntimeError):
+    """The operator's re-arm was refused (the driver's sentence says why)."""
+
+
 class NodeProcess:
     """A child process running one node, with its output captured to a log file."""
 
@@ -88,7 +93,8 @@ class NodeProcess:
         return self.proc.pid
 
     def log(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors="replace")
 
     def alive(self) -> bool:
@@ -158,14 +164,16 @@ class ShadowRig:
     reset + resume (the driver starts halted). ``close()`` stops everything.
     """
 
+    #: (name, key, schema, sender identity): the listener keeps only what the genuine node published
+    #: (the fault suite publishes forgeries on the same keys), with the nodes' own stream rules
     STREAMS = (
-        ("approved", "approved_command", "ApprovedCommand"),
-        ("state", "robot_state", "RobotState"),
-        ("robot_event", "robot_event", "Event"),
-        ("twin_event", "twin_event", "Event"),
-        ("verdict", "gate_verdict", "GateVerdict"),
-        ("falcon", "falcon_state", "FalconState"),
-        ("status", "twin_status", "TwinStatus"),
+        ("approved", "approved_command", "ApprovedCommand", "twin-node"),
+        ("state", "robot_state", "RobotState", "meca500-driver"),
+        ("robot_event", "robot_event", "Event", "meca500-driver"),
+        ("twin_event", "twin_event", "Event", "twin-node/telemetry"),
+        ("verdict", "gate_verdict", "GateVerdict", "twin-node/telemetry"),
+        ("falcon", "falcon_state", "FalconState", "falcon-driver"),
+        ("status", "twin_status", "TwinStatus", "twin-node/telemetry"),
     )
 
     def __init__(self, log_dir: Path | None = None, falcon: FalconScript = FalconScript(), twin_args: tuple = (),
@@ -192,7 +200,8 @@ class ShadowRig:
         self.nodes: dict[str, NodeProcess] = {}
         self._all: list[NodeProcess] = []
         self._lock = threading.Lock()
-        self.received: dict[str, list] = {name: [] for name, _, _ in self.STREAMS}
+        self.received: dict[str, list] = {name: [] for name, _, _, _ in self.STREAMS}
+        self.raw_approvals: deque = deque(maxlen=2000)  # (receive time, bytes) of approvals, for replay faults
         self.bus = ZenohBus(listen=[self.e0])
         self._subscribe()
         from twin.console import OperatorConsole
@@ -201,15 +210,20 @@ class ShadowRig:
 
     def _subscribe(self) -> None:
         from drivers import wire
+        from drivers.guard import Binding, InputStream, StreamGuard
 
-        for name, key_attr, cls_name in self.STREAMS:
-            dec = wire.Decoder(getattr(wire, cls_name), self.key)
-            self.bus.subscribe(getattr(self.keys, key_attr), lambda b, dec=dec, name=name: self._add(name, dec.decode(b)))
+        for name, key_attr, cls_name, sender in self.STREAMS:
+            guard = StreamGuard(f"rig {name}", binding=Binding.FOLLOW, senders=frozenset({wire.sender_id_for(sender)}), rebind_after_s=0.3)
+            inp = InputStream(getattr(wire, cls_name), self.key, guard, rate_hz=5000.0, burst=256, max_age_s=1.0)
+            self.bus.subscribe(getattr(self.keys, key_attr), lambda b, inp=inp, name=name: self._add(name, inp, b))
 
-    def _add(self, name: str, rec) -> None:
+    def _add(self, name: str, inp, raw: bytes) -> None:
+        rec, _ = inp.offer(raw, time.monotonic_ns())
         if rec is None:
             return
         now = time.monotonic()
+        if name == "approved":
+            self.raw_approvals.append((now, raw))
         with self._lock:
             lst = self.received[name]
             lst.append((now, rec))
@@ -286,12 +300,14 @@ class ShadowRig:
 
         return [(t, np.asarray(q)) for t, q in fault_request(self.fault_port, f"record {since_s}")["record"]]
 
-    def fault(self, line: str) -> None:
+    def fault(self, line: str) -> float:
+        """Apply a mock-robot fault; returns when it took effect (the mock's CLOCK_MONOTONIC, s)."""
         from drivers.meca500.mock import fault_request
 
         reply = fault_request(self.fault_port, line)
         if not reply.get("ok"):
             raise RuntimeError(f"mock fault {line!r} refused: {reply}")
+        return float(reply.get("t_applied", time.monotonic()))
 
     def arm_moving(self, window: int = 20) -> bool:
         """True if the measured joints changed over the last ``window`` robot states."""
@@ -304,11 +320,12 @@ class ShadowRig:
         """The operator's re-arm: reset (robot error, twin latches), then resume; wait until armed."""
         from drivers.wire import OperatorOp
 
+        t0 = time.monotonic()
         for op in (OperatorOp.RESET_ERROR, OperatorOp.RESUME_MOTION):
             result = self.console.send(op, timeout_s=timeout_s)
             if not result.ok:
-                raise RuntimeError(f"operator {op.name} refused: {result.kind}: {result.text}\n{self.logs()}")
-        self.wait(lambda: (s := self.last("state")) is not None and s.flags & _flag("ARMED"), "the driver armed", timeout_s)
+                raise RearmError(f"operator {op.name} refused: {result.kind}: {result.text}")
+        self.wait(lambda: any(r.message.flags & _flag("ARMED") for _, r in self.get("state", t0)), "the driver armed", timeout_s)
 
     def close(self) -> None:
         for n in reversed(self._all):

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import example, given
+from hypothesis import strategies as st
 
 from drivers.falcon import codec
+from drivers.falcon import firmware as fw
 from drivers.falcon import kinematics as kin
 from drivers.falcon import mock as fm
 from drivers.falcon.codec import CommandFlags
-from drivers.falcon.transport import BAUD_HANDSHAKE, DeviceGone, TransportError
+from drivers.falcon.transport import BAUD_HANDSHAKE, BAUD_RUN, FT232R_CLOCK_HZ, FT232R_MIN_BAUD, DeviceGone, TransportError
 
-from .falcon_support import ManualClock, homing_path, loaded_mock
+from .falcon_support import FAST_LOADER, ManualClock, homing_path, loaded_mock
+from .test_falcon_transport import pyftdi_ft232r
 
 HOMING = CommandFlags.HOMING | CommandFlags.RED
 
@@ -64,6 +68,62 @@ def test_frames_at_the_wrong_baud_rate_are_not_understood():
     m.set_baud(BAUD_HANDSHAKE)
     m.write(cmd())
     assert m.read(64, 0.0) == b"" and m.commands == 0
+
+
+def answered_at(m: fm.MockFalcon, requested_baud: int) -> bool:
+    """Whether one quiet command frame sent at ``requested_baud`` gets a reply."""
+    m.set_baud(requested_baud)
+    m.write(cmd())
+    return len(replies(m)) == 1
+
+
+def test_run_frames_at_libnifalcons_nominal_1456312_baud_are_answered():
+    """The FT232R rounds 1456312 baud to divisor 2, the 1.5 Mbaud the firmware listens at."""
+    assert answered_at(loaded_mock(), 1456312)
+
+
+@pytest.mark.parametrize("requested_baud", [BAUD_RUN, 1456312])
+def test_run_frames_keep_being_answered_at_the_run_rates(requested_baud):
+    m = loaded_mock()
+    assert all(answered_at(m, requested_baud) for _ in range(3)) and m.commands == 3
+
+
+@pytest.mark.parametrize("requested_baud", [115200, 1454545, 1548388, 2000000, 3000000])
+def test_run_frames_at_a_baud_the_ft232r_maps_to_another_line_rate_get_no_reply(requested_baud):
+    m = loaded_mock()
+    assert not answered_at(m, requested_baud) and m.commands == 0
+    assert answered_at(m, BAUD_RUN)  # and the firmware still runs
+
+
+@given(st.integers(min_value=FT232R_MIN_BAUD, max_value=FT232R_CLOCK_HZ))
+@example(1456312)
+@example(1454545)
+@example(1454546)
+@example(1548387)
+@example(1548388)
+@example(BAUD_HANDSHAKE)
+def test_the_mock_answers_exactly_when_pyftdi_sets_the_ft232r_to_the_run_line_rate(requested_baud):
+    run_word, _ = pyftdi_ft232r(BAUD_RUN)
+    word, _ = pyftdi_ft232r(requested_baud)
+    assert answered_at(loaded_mock(), requested_baud) == (word == run_word)
+
+
+def test_a_loader_asking_for_libnifalcons_nominal_rates_boots_and_runs_the_mock(monkeypatch):
+    """libnifalcon asks for 140000 (upload; the boot ROM autobauds on 'A') and 1456312 (run)."""
+    monkeypatch.setattr(fw, "BAUD_UPLOAD", 140000)
+    monkeypatch.setattr(fw, "BAUD_RUN", 1456312)
+    m = fm.MockFalcon(clock=ManualClock())
+    fw.load_firmware(m, fw.synthetic_image(), FAST_LOADER)
+    assert m.state is fm.MockState.RUN and m.baud == 1456312
+    assert answered_at(m, 1456312)
+
+
+@pytest.mark.parametrize("requested_baud", [0, FT232R_MIN_BAUD - 1, FT232R_CLOCK_HZ + 1])
+def test_a_baud_the_ft232r_cannot_be_set_to_is_a_transport_error(requested_baud):
+    m = loaded_mock()
+    with pytest.raises(TransportError, match="cannot run at"):
+        m.set_baud(requested_baud)
+    assert answered_at(m, BAUD_RUN)  # the old rate is kept
 
 
 def test_encoders_stay_frozen_until_homed_then_follow_the_grip_through_the_ik():

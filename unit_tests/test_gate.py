@@ -11,7 +11,16 @@ from ik.params import JOINT_SPEED_LIMITS_RAD_S
 from twin.gate import GateConfig, SafetyGate, Verdict
 from twin.meshtools import inside, segment_crossings
 
-from .gate_support import approach, scene_solver, through_port, upward_faces
+from .gate_support import (
+    across_port,
+    approach,
+    collar_geometry,
+    scene_solver,
+    shaft_reach_in_collar,
+    through_port,
+    tilted_line_at_collar_wall,
+    upward_faces,
+)
 
 
 @pytest.fixture(scope="module")
@@ -235,6 +244,96 @@ def test_tip_past_the_collecting_system_far_wall_is_outside_the_allowed_region(s
     v = safety_gate.check(past_kidney, past_kidney, rcm_point=p)
     assert set(v.codes) == {"TIP_OUTSIDE_ALLOWED"}
     assert any("kidney" in r.text for r in v.reasons)
+
+
+# ------------------------------------------------------------------ port collar (only its bore is free)
+
+
+def _collar_cut_reason(v: Verdict) -> str:
+    (reason,) = [r for r in v.reasons if r.code == "COLLISION_PORT"]
+    return reason.text
+
+
+def test_tip_1_5_mm_into_the_port_collar_is_rejected_as_a_pose_and_as_a_step(scene, ik, safety_gate):
+    c, n, bore, outer, top, _ = collar_geometry(scene)
+    d = across_port(scene)
+    mid_wall = 0.5 * (bore + outer)
+    q_in = approach(ik, c + mid_wall * d + (top + 0.0015) * n, n, scene.home_q)  # tool along the axis
+    q_above = approach(ik, c + mid_wall * d + (top - 0.002) * n, n, q_in)  # 2 mm above the collar
+    assert safety_gate.check_pose(q_above).ok
+    v = safety_gate.check_pose(q_in)
+    assert not v.ok and v.codes == ("COLLISION_PORT",)
+    assert "port collar" in _collar_cut_reason(v)
+    v = safety_gate.check(q_above, q_in, period_s=1.0)
+    assert not v.ok and v.codes == ("COLLISION_PORT",)
+    assert "of the step" in v.reasons[0].text
+
+
+def test_shaft_tilted_22_deg_cutting_0_3_mm_into_the_collar_wall_is_rejected_as_a_pose_and_as_a_step(scene, ik, safety_gate):
+    r = safety_gate.tool_radius_m
+    bore = collar_geometry(scene)[2]
+    tip, u = tilted_line_at_collar_wall(scene, 22.0, 0.0003)
+    q_cut = approach(ik, tip, u, scene.home_q)
+    tip, u = tilted_line_at_collar_wall(scene, 22.0, -0.0003)
+    q_clear = approach(ik, tip, u, q_cut)
+    reach = shaft_reach_in_collar(scene, *safety_gate.tool_points(q_cut), r)
+    assert reach - bore == pytest.approx(0.0003, abs=2e-5)  # brute force: the side is 0.3 mm into the wall
+    v = safety_gate.check_pose(q_cut)  # no rcm: the rule is about the hardware
+    assert not v.ok and v.codes == ("COLLISION_PORT",)
+    assert "0.30 mm past the wall" in _collar_cut_reason(v)
+    v = safety_gate.check(q_clear, q_cut, period_s=1.0)
+    assert not v.ok and v.codes == ("COLLISION_PORT",)
+
+
+def test_shaft_tilted_22_deg_passing_0_3_mm_clear_of_the_collar_wall_is_accepted(scene, ik, safety_gate):
+    r = safety_gate.tool_radius_m
+    bore = collar_geometry(scene)[2]
+    tip, u = tilted_line_at_collar_wall(scene, 22.0, -0.0003)
+    q_clear = approach(ik, tip, u, scene.home_q)
+    tip, u = tilted_line_at_collar_wall(scene, 22.0, -0.0006)
+    q_clearer = approach(ik, tip, u, q_clear)
+    assert bore - shaft_reach_in_collar(scene, *safety_gate.tool_points(q_clear), r) == pytest.approx(0.0003, abs=2e-5)
+    assert safety_gate.check_pose(q_clear).ok
+    assert safety_gate.check(q_clearer, q_clear, period_s=1.0).ok
+    assert safety_gate.check(q_clear, q_clearer, period_s=1.0).ok
+
+
+def test_with_the_rcm_engaged_a_tilt_about_the_port_centre_into_the_collar_edge_is_rejected_and_0_3_mm_less_is_not(
+    scene, ik, safety_gate
+):
+    """Pivoting about the port centre (on the skin, the collar's foot), the shaft's side meets the
+    collar's top inner edge at the tilt where h tan(t) + r / cos(t) = bore radius (h the collar's height)."""
+    from scipy.optimize import brentq
+
+    c, n, bore, _, top, _ = collar_geometry(scene)
+    d = across_port(scene)
+    r = safety_gate.tool_radius_m
+
+    def pose(past_wall_m, q0):
+        th = brentq(lambda t: -top * math.tan(t) + r / math.cos(t) - (bore + past_wall_m), 0.05, 1.4)
+        u = math.cos(th) * n + math.sin(th) * d
+        return through_port(ik, scene, c + 0.02 / math.cos(th) * u, q0)
+
+    q_cut = pose(0.0003, scene.home_q)
+    q_clear = pose(-0.0003, q_cut)
+    assert shaft_reach_in_collar(scene, *safety_gate.tool_points(q_cut), r) - bore == pytest.approx(0.0003, abs=2e-5)
+    v = safety_gate.check_pose(q_cut, rcm_point=c)
+    assert not v.ok and v.codes == ("COLLISION_PORT",)
+    assert not safety_gate.check(q_clear, q_cut, rcm_point=c, period_s=1.0).ok
+    assert safety_gate.check_pose(q_clear, rcm_point=c).ok
+
+
+def test_a_sideways_sweep_of_the_tip_through_the_collar_wall_is_rejected_though_both_ends_are_clear(scene, ik, safety_gate):
+    # Tool along the axis, tip 1.5 mm below the collar's top: from the bore (4 mm off the axis,
+    # its side 0.5 mm clear of the wall) to 2 mm beyond the outer wall; the wall lies between.
+    c, n, bore, outer, top, _ = collar_geometry(scene)
+    d = across_port(scene)
+    r = safety_gate.tool_radius_m
+    q_a = approach(ik, c + (bore - r - 0.0005) * d + (top + 0.0015) * n, n, scene.home_q)
+    q_b = approach(ik, c + (outer + r + 0.002) * d + (top + 0.0015) * n, n, q_a)
+    assert safety_gate.check_pose(q_a).ok and safety_gate.check_pose(q_b).ok
+    v = safety_gate.check(q_a, q_b, period_s=1.0)
+    assert v.codes == ("COLLISION_PORT",) and v.samples_checked > 1
 
 
 # ------------------------------------------------------------------ joints and input

@@ -13,7 +13,16 @@ from hypothesis import strategies as st
 
 from ik import DEFAULT_LIMITS, Meca500
 from twin.gate import GateConfig, GateConfigError
-from twin.gate_geometry import SurfaceSet, estimate_thickness_m, is_box, point_segment_distance, segment_segment_distance
+from twin.gate_geometry import (
+    CollarCheck,
+    CollarTube,
+    GeometryError,
+    SurfaceSet,
+    estimate_thickness_m,
+    is_box,
+    point_segment_distance,
+    segment_segment_distance,
+)
 from twin.gate_kin import chain, tool_axis
 from twin.meshtools import segment_crossings
 
@@ -137,7 +146,7 @@ def test_no_robot_point_moves_more_than_the_substep_between_sub_samples(safety_g
 
 def test_substep_comes_from_the_thinnest_structure_and_the_shaft_radius(safety_gate):
     g = safety_gate
-    assert g.min_structure_thickness_m == pytest.approx(0.004, rel=1e-3)  # the pleura
+    assert g.min_structure_thickness_m == pytest.approx(0.003, rel=1e-3)  # the port collar's height (the pleura: 4 mm)
     assert g.substep_m == pytest.approx((g.min_structure_thickness_m / 2 + g.tool_radius_m) / 2)
 
 
@@ -266,3 +275,155 @@ def test_broad_phase_bounds_contain_every_inflated_robot_shape(margin_m):
             a, b = part.seg
             d = max(point_segment_distance(p, a, b) for p in v)
             assert d <= part.seg_r_env + 1e-12, (shape.name, d, part.seg_r_env)
+
+
+# ------------------------------------------------------------------ the port collar tube
+
+
+def test_the_default_collar_is_a_3_mm_tube_from_the_6_mm_bore_to_10_mm_around_the_port_axis(default_scene):
+    port = default_scene.port
+    mesh = default_scene.port_mesh.mesh
+    tube = CollarTube.from_mesh(mesh, port.center_m, port.axis, port.radius_m)
+    assert tube.inner_radius_m == port.radius_m
+    assert tube.outer_radius_m == pytest.approx(0.010, abs=1e-8)
+    assert (tube.axial_lo_m, tube.axial_hi_m) == pytest.approx((-0.003, 0.0), abs=1e-8)  # out of the skin
+    assert tube.thickness_m == pytest.approx(0.003, abs=1e-8)
+    lo, hi = tube.bounds()
+    assert np.all(mesh.bounds[0] >= np.array(lo) - 1e-12) and np.all(mesh.bounds[1] <= np.array(hi) + 1e-12)
+
+
+def test_a_collar_mesh_reaching_into_the_sheath_bore_is_refused():
+    ring = trimesh.creation.annulus(r_min=0.004, r_max=0.010, height=0.003, sections=32)
+    with pytest.raises(GeometryError, match="bore"):
+        CollarTube.from_mesh(ring, (0.0, 0.0, 0.0015), (0.0, 0.0, -1.0), 0.006)
+
+
+#: A synthetic collar with a slanted axis, and a short shaft (dense sampling stays fine).
+_AXIS = np.array([0.3, -0.2, -0.93]) / np.linalg.norm([0.3, -0.2, -0.93])
+_TUBE = CollarTube((0.01, 0.02, 0.03), tuple(_AXIS.tolist()), 0.006, 0.010, -0.003, 0.0)
+_SHAFT_L, _SHAFT_R = 0.03, 0.0015
+
+
+def _tube_frame():
+    c = np.array(_TUBE.center_m)
+    d = np.cross(_AXIS, [1.0, 0.0, 0.0])
+    d /= np.linalg.norm(d)
+    return c, _AXIS, d, np.cross(_AXIS, d)
+
+
+def _sampled_shaft(root, u, radial_fractions, n_ang=360, n_t=1000):
+    """Distances from the axis of points of the shaft (side and discs at the given fractions of its
+    radius, the flat ends) within the collar's slab, sampled where the centre line can reach the
+    slab, and the t spacing used."""
+    c, n, _, _ = _tube_frame()
+    a = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(u, a)
+    alpha_o, k = float((root - c) @ n), float(u @ n)
+    lo, hi = _TUBE.axial_lo_m - _SHAFT_R, _TUBE.axial_hi_m + _SHAFT_R
+    if abs(k) > 1e-9:
+        t0, t1 = sorted(((lo - alpha_o) / k, (hi - alpha_o) / k))
+        t0, t1 = max(t0, 0.0), min(t1, _SHAFT_L)
+    else:
+        t0, t1 = (0.0, _SHAFT_L) if lo <= alpha_o <= hi else (1.0, 0.0)
+    if t0 > t1:
+        return None, None
+    ts = np.linspace(t0, t1, n_t)
+    ph = np.linspace(0.0, 2.0 * np.pi, n_ang, endpoint=False)
+    ring = np.cos(ph)[:, None] * a + np.sin(ph)[:, None] * b
+    pts = [root + ts[:, None, None] * u + _SHAFT_R * f * ring[None, :, :] for f in radial_fractions]
+    for t_end in (0.0, _SHAFT_L):  # the flat end discs
+        pts += [(root + t_end * u + _SHAFT_R * f * ring)[None] for f in np.linspace(0.0, 1.0, 16)]
+    P = np.concatenate([p.reshape(-1, 3) for p in pts]) - c
+    al = P @ n
+    rho = np.linalg.norm(P - al[:, None] * n[None, :], axis=1)
+    eps = CollarCheck.EPS_M  # touching a face is not entering: the check's slab is shrunk by 1 nm
+    keep = (al >= _TUBE.axial_lo_m + eps) & (al <= _TUBE.axial_hi_m - eps)
+    return rho[keep], (ts[1] - ts[0] if len(ts) > 1 else 0.0)
+
+
+_shaft_pose = st.tuples(
+    st.floats(0.0, 0.014), st.floats(0.0, 2 * math.pi), st.floats(-0.006, 0.003),  # a point on the centre line
+    st.floats(0.0, math.pi), st.floats(0.0, 2 * math.pi),  # direction
+    st.floats(0.0, 1.0),  # where along the shaft that point is
+)
+
+
+def _shaft_from(pose):
+    rho, az, alpha, pol, azu, f = pose
+    c, n, d, e = _tube_frame()
+    p = c + alpha * n + rho * (math.cos(az) * d + math.sin(az) * e)
+    u = math.cos(pol) * n + math.sin(pol) * (math.cos(azu) * d + math.sin(azu) * e)
+    return p - f * _SHAFT_L * u, u
+
+
+@settings(max_examples=50, deadline=None)
+@given(_shaft_pose)
+def test_collar_max_radius_is_exact_against_dense_sampling_of_the_shaft(pose):
+    root, u = _shaft_from(pose)
+    check = CollarCheck(_TUBE, _SHAFT_L, _SHAFT_R)
+    got = check.max_radius(tuple(root), tuple(u))
+    rho, dt = _sampled_shaft(root, u, (1.0,))
+    if rho is None or len(rho) == 0:
+        # Nothing sampled in the slab: the shaft at most grazes its faces (within a sample spacing).
+        assert got is None or got <= 0.03
+        return
+    assert got is not None
+    assert got >= rho.max() - 1e-12  # never below a real point of the shaft
+    assert got <= rho.max() + dt + _SHAFT_R * 2 * math.pi / 360 + 1e-12  # and within the sampling's resolution
+
+
+@settings(max_examples=60, deadline=None)
+@given(_shaft_pose)
+def test_collar_penetration_agrees_with_dense_sampling_of_the_solid_shaft(pose):
+    root, u = _shaft_from(pose)
+    check = CollarCheck(_TUBE, _SHAFT_L, _SHAFT_R)
+    got = check.penetration(tuple(root), tuple(u))
+    rho, dt = _sampled_shaft(root, u, (0.0, 0.5, 1.0), n_ang=180, n_t=500)
+    tol = (dt or 0.0) + _SHAFT_R * math.pi / 180 + 0.5 * _SHAFT_R  # t, angle and radius spacing
+    r_in, r_out = _TUBE.inner_radius_m, _TUBE.outer_radius_m
+    sampled = rho if rho is not None else np.zeros(0)
+    if got is None:
+        assert not np.any((sampled > r_in + 1e-9) & (sampled < r_out - 1e-9)), "a shaft point inside the collar was missed"
+    else:
+        assert np.any((sampled > r_in - tol) & (sampled < r_out + tol)), "a penetration no shaft point shows"
+        assert got > r_in
+
+
+def test_collar_cut_depth_of_a_tilted_shaft_is_the_ellipse_semi_axis_past_its_centre():
+    """A shaft tilted by t, centre line crossing the top face x from the axis (toward the tilt): the
+    cut of its side by that face is an ellipse of semi-axis r / cos t, so it reaches x + r / cos t."""
+    c, n, d, _ = _tube_frame()
+    check = CollarCheck(_TUBE, _SHAFT_L, _SHAFT_R)
+    for tilt_deg in (0.0, 10.0, 22.0, 40.0):
+        th = math.radians(tilt_deg)
+        u = math.cos(th) * n + math.sin(th) * d
+        x = _TUBE.inner_radius_m - _SHAFT_R / math.cos(th) + 0.0003  # 0.3 mm into the wall at the top face
+        top = c + _TUBE.axial_lo_m * n - x * d
+        root = top - 0.01 * u
+        assert check.max_radius(tuple(root), tuple(u)) == pytest.approx(x + _SHAFT_R / math.cos(th), abs=1e-8)  # (the 1 nm shrink)
+        assert check.penetration(tuple(root), tuple(u)) is not None
+        x -= 0.0006  # 0.3 mm clear
+        root = c + _TUBE.axial_lo_m * n - x * d - 0.01 * u
+        assert check.penetration(tuple(root), tuple(u)) is None
+
+
+@pytest.mark.parametrize("past_m, hit", [(0.0003, True), (-0.0003, False)])
+def test_collar_outer_wall_and_top_face_contacts_from_outside_are_exact(past_m, hit):
+    """From outside the rim (the shaft reaches beyond the outer radius, so the outer solid
+    cylinder decides): a shaft along the axis whose side is ``past_m`` inside the outer wall, and
+    a shaft lying across the top face ``past_m`` deep into it (|k| = 0: the rims decide)."""
+    c, n, d, e = _tube_frame()
+    check = CollarCheck(_TUBE, _SHAFT_L, _SHAFT_R)
+    # Along the axis, tip 1.5 mm below the top face, its side reaching past_m inside the outer radius.
+    x = _TUBE.outer_radius_m + _SHAFT_R - past_m
+    tip = c + (_TUBE.axial_lo_m + 0.0015) * n + x * d
+    got = check.penetration(tuple(tip - _SHAFT_L * n), tuple(n))
+    assert (got is not None) == hit
+    # Across the top face, over the bore and both walls, its underside past_m below the face.
+    mid = c + (_TUBE.axial_lo_m - _SHAFT_R + past_m) * n
+    root = mid - 0.5 * _SHAFT_L * e
+    got = check.penetration(tuple(root), tuple(e))
+    assert (got is not None) == hit
+    if hit:
+        assert got > _TUBE.outer_radius_m  # it spans the collar

@@ -11,7 +11,14 @@ from hypothesis import strategies as st
 
 from twin.meshtools import inside
 
-from .gate_support import port_to_stone_path, scene_solver, upward_faces
+from .gate_support import (
+    across_port,
+    collar_geometry,
+    port_to_stone_path,
+    scene_solver,
+    shaft_reach_in_collar,
+    upward_faces,
+)
 
 STONES = ("stone_upper", "stone_middle", "stone_lower")
 NOGO = ("renal_artery", "renal_vein", "colon", "pleura")
@@ -82,3 +89,49 @@ def test_random_perturbations_pushing_the_tip_into_a_nogo_structure_are_rejected
     # And a step that ends there from anywhere (here: from home, slowly) is rejected too.
     assert not safety_gate.check(default_scene.home_q, r.q, period_s=10.0).ok
     assert math.isfinite(v.check_time_s)
+
+
+def test_every_pose_and_step_of_the_port_to_stone_paths_is_accepted_through_the_collar_bore(default_scene, safety_gate, paths):
+    """The normal insertion, shaft through the port centre: never a collar contact, though the
+    path to the upper stone (about 50 degrees off the port axis) passes close to the bore's top edge."""
+    port = default_scene.port.center_m
+    bore = collar_geometry(default_scene)[2]
+    for stone, path in paths.items():
+        for k, q in enumerate(path):
+            v = safety_gate.check_pose(q, rcm_point=port)
+            assert v.ok, (stone, k, v.reasons)
+            if k:
+                v = safety_gate.check(path[k - 1], q, rcm_point=port, period_s=0.05)
+                assert v.ok, (stone, k, v.reasons)
+    root, tip = safety_gate.tool_points(paths["stone_upper"][-1])
+    assert 0.0 < bore - shaft_reach_in_collar(default_scene, root, tip, safety_gate.tool_radius_m) < 0.0005
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    tilt_deg=st.floats(0.0, 35.0),
+    azimuth=st.floats(0.0, 2 * math.pi),
+    past_wall_m=st.floats(-0.001, 0.001),
+)
+def test_a_shaft_line_through_the_collar_is_rejected_exactly_when_its_side_cuts_the_wall(
+    default_scene, safety_gate, ik, tilt_deg, azimuth, past_wall_m
+):
+    """Lines tilted toward any side and shifted so that their side reaches ``past_wall_m`` beyond the
+    bore wall at the collar's top face (negative: clear of it); no rcm. The brute-force sampled
+    shaft is the reference; lines within 0.1 mm of the wall are left out (sampling resolution)."""
+    c, n, bore, _, top, _ = collar_geometry(default_scene)
+    d0 = across_port(default_scene)
+    e0 = np.cross(n, d0)
+    d = math.cos(azimuth) * d0 + math.sin(azimuth) * e0
+    th = math.radians(tilt_deg)
+    r = safety_gate.tool_radius_m
+    u = math.cos(th) * n + math.sin(th) * d
+    x_top = -(bore + past_wall_m - r / math.cos(th))  # centre-line offset along d at the top face
+    tip = c + (x_top + (0.02 - top) * math.tan(th)) * d + 0.02 * n  # 20 mm under the skin
+    res = ik.solve(tip, tip - 0.06 * u, default_scene.home_q)
+    assume(res.converged)
+    root, tip_q = safety_gate.tool_points(res.q)
+    reach = shaft_reach_in_collar(default_scene, root, tip_q, r, n_len=500, n_ang=360)
+    assume(reach is not None and abs(reach - bore) > 1e-4)
+    v = safety_gate.check_pose(res.q)
+    assert ("COLLISION_PORT" in v.codes) == (reach > bore), (reach - bore, v.reasons)

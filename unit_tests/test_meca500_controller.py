@@ -293,3 +293,26 @@ def test_resume_while_tracking_does_not_cancel_the_stale_check():
     sup.resume()
     assert sup.mode is Mode.TRACKING
     assert sup.tick(51 * MS, (0.0,) * 6).kind == "stop"
+
+
+def test_a_fresh_approval_after_the_stream_went_stale_does_not_extend_it():
+    """The driver was frozen past the staleness limit: the first approval it hears again must not
+    keep the arm moving; its own tick then stops it, and only the operator resumes."""
+    sup = armed(staleness_s=0.05)
+    assert sup.offer(approval((0.1,) * 6, 1, 1000 * MS), 1000 * MS).accepted
+    v = sup.offer(approval((0.2,) * 6, 2, 1100 * MS), 1100 * MS)  # 100 ms later: the stream was stale meanwhile
+    assert not v.accepted and sup.target == (0.1,) * 6
+    assert sup.tick(1100 * MS, (0.0,) * 6).kind == "stop"
+    assert sup.offer(approval((0.2,) * 6, 3, 1101 * MS), 1101 * MS).reason == "halted"
+
+
+def test_alternating_stop_causes_while_halted_are_each_published_once():
+    sup = armed()
+    sup.offer(approval((0.1,) * 6, 1, 0), 0)
+    kinds = []
+    for _ in range(100):
+        for kind in ("MONITORING_STALE", "STOPPED_BY_TWIN"):
+            kinds += [e.kind for e in sup.halt(kind, 0, "x").events]
+    assert kinds == ["MONITORING_STALE", "STOPPED_BY_TWIN"]
+    sup.resume()
+    assert [e.kind for e in sup.halt("MONITORING_STALE", 0, "x").events] == ["MONITORING_STALE"]

@@ -360,7 +360,7 @@ def test_the_twin_node_refuses_to_run_without_a_deployment_key(capsys, monkeypat
 
 def _refused(inp) -> int:
     """Records an input refused, whichever rule caught them (dropped unverified, bad tag, or the guard)."""
-    return inp.foreign_dropped + inp.flood_dropped + inp.decoder.rejected_total + inp.guard.rejected_total
+    return inp.foreign_dropped + inp.flood_dropped + inp.old_dropped + inp.decoder.rejected_total + inp.guard.rejected_total
 
 
 def _ready(rig, scene):
@@ -413,6 +413,13 @@ def test_a_press_from_an_old_record_is_never_processed(default_scene, safety_gat
     old = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, CENTER, CENTER, 0, 7),
                                 time.monotonic_ns() - int(10e9))
     rig.bus.publish(rig.keys.falcon_state, old)  # newer seq, but stamped 10 s before the last accepted record
+    rig.arm(rig.approved[-1].q)
+    rig.loop.tick()
+    assert rig.loop.falcon_in.old_dropped == 1  # too old to act on: dropped before it was even verified
+    assert rig.loop.teleop.phase is Phase.FREE
+    recent = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, CENTER, CENTER, 0, 7),
+                                   rig.loop._falcon.t_mono_ns - 1)
+    rig.bus.publish(rig.keys.falcon_state, recent)  # fresh, but stamped before the last accepted record
     rig.arm(rig.approved[-1].q)
     rig.loop.tick()
     assert rig.loop.falcon_in.guard.rejected == {"stamp_backwards": 1}

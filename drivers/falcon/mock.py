@@ -11,6 +11,10 @@ sections 2, 3 and 6):
 * running, it answers each well-formed 16-byte command frame received at
   1.5 Mbaud with exactly one reply, sends nothing unsolicited and ignores
   malformed frames;
+* a UART understands bytes only at its own line rate: every requested baud is
+  turned into the FT232R's line rate (:func:`~drivers.falcon.transport.ft232r_line_rate`)
+  and compared with the device's, so libnifalcon's nominal 1456312 baud works
+  like 1500000 (both divisor 2) and 115200 does not;
 * encoders come from a simulated grip position through the inverse
   kinematics; they stay frozen at 0 until the arm is homed (as users report);
   an arm is homed after it is pulled out past ``homing_out_z_m`` and pushed
@@ -37,12 +41,16 @@ import numpy as np
 
 from . import codec, kinematics as kin
 from .firmware import HANDSHAKE_REPLY, HANDSHAKE_REQUEST, BootTableStream
-from .transport import BAUD_HANDSHAKE, BAUD_RUN, DeviceGone, TransportError
+from .transport import BAUD_HANDSHAKE, BAUD_RUN, DeviceGone, TransportError, ft232r_line_rate
 
 Path3 = Callable[[float], "np.ndarray | tuple[float, float, float]"]
 
 #: a comfortable place to hold the grip (the middle of the workspace box)
 REST_M = (0.0, 0.0, 0.125)
+
+#: the line rates the device's UARTs run at: the PIC boot loader's and the running firmware's
+HANDSHAKE_LINE_RATE_BAUD = ft232r_line_rate(BAUD_HANDSHAKE)
+RUN_LINE_RATE_BAUD = ft232r_line_rate(BAUD_RUN)
 
 
 class MockState(Enum):
@@ -203,7 +211,8 @@ class MockFalcon:
         self._cv = threading.Condition()
         self._out: deque[bytes] = deque()
         self.state = MockState.OFF
-        self.baud = BAUD_HANDSHAKE
+        self.baud = BAUD_HANDSHAKE  # as requested by the host
+        self.line_rate_baud = HANDSHAKE_LINE_RATE_BAUD  # what the FT232R makes of it
         self.latency_ms = 16
         self.dtr = True
         self.rts = True
@@ -212,7 +221,7 @@ class MockFalcon:
         self._boot_buf = bytearray()
         self._table: BootTableStream | None = None
         self._upload_index = 0
-        self._upload_baud = 0
+        self._upload_line_rate_baud = 0.0
         self._reader = codec.FrameReader(codec.decode_command)
         self._held_reply: bytes | None = None
         self._late_reply: bytes | None = None
@@ -299,14 +308,14 @@ class MockFalcon:
                 else:
                     self._send(b"\x13A" if self.faults.autobaud_prefix_13 else b"A")
                     self.state = MockState.DSP_UPLOAD
-                    self._upload_baud = self.baud  # the boot ROM autobauds on 'A'
+                    self._upload_line_rate_baud = self.line_rate_baud  # the boot ROM autobauds on 'A'
                     self._table = BootTableStream()
                     self._upload_index = 0
                     self.uploaded = bytearray()
                     if data[i + 1 :]:
                         self._upload_bytes(data[i + 1 :])
             elif st is MockState.DSP_UPLOAD:
-                if self.baud != self._upload_baud:  # garbage to the UART at another baud rate
+                if self.line_rate_baud != self._upload_line_rate_baud:  # garbage to the UART at another line rate
                     self.ignored_bytes += len(data)
                 else:
                     self._upload_bytes(data)
@@ -335,9 +344,17 @@ class MockFalcon:
             return chunk
 
     def set_baud(self, baud: int) -> None:
+        """Request ``baud``; the FT232R runs at :func:`ft232r_line_rate` of it. A rate the chip
+        cannot be set to raises :class:`TransportError` (as pyftdi's ValueError does through
+        the real transport) and keeps the old rate."""
         with self._cv:
             self._check()
+            try:
+                line_rate_baud = ft232r_line_rate(baud)
+            except ValueError as exc:
+                raise TransportError(f"mock FT232R: {exc}") from exc
             self.baud = int(baud)
+            self.line_rate_baud = line_rate_baud
 
     def set_latency_timer(self, ms: int) -> None:
         with self._cv:
@@ -386,7 +403,7 @@ class MockFalcon:
     def _handshake_bytes(self, data: bytes) -> None:
         self._boot_buf += data
         del self._boot_buf[:-64]
-        if self.baud != BAUD_HANDSHAKE or not self._boot_buf.endswith(HANDSHAKE_REQUEST):
+        if self.line_rate_baud != HANDSHAKE_LINE_RATE_BAUD or not self._boot_buf.endswith(HANDSHAKE_REQUEST):
             return
         self._boot_buf.clear()
         self.handshakes_seen += 1
@@ -422,7 +439,7 @@ class MockFalcon:
             self._send(bytes(echo))
 
     def _run_bytes(self, data: bytes) -> None:
-        if self.baud != BAUD_RUN:  # the UART sees garbage at the wrong baud rate
+        if self.line_rate_baud != RUN_LINE_RATE_BAUD:  # the UART sees garbage at another line rate
             self.ignored_bytes += len(data)
             return
         for cmd in self._reader.feed(data):

@@ -8,7 +8,8 @@ one is :class:`drivers.falcon.mock.MockFalcon`.
 Serial settings per mode (``falcon-protocol.md`` section 1.2): the FTDI stays
 in UART mode, 8N1, no flow control; 9600 baud and a 16 ms latency timer for the
 boot-loader handshake, 142857 baud (divisor 21) for the upload, 1.5 Mbaud
-(divisor 2) and a 1 ms latency timer at run time.
+(divisor 2) and a 1 ms latency timer at run time. :func:`ft232r_line_rate` is
+the one model of how the FT232R turns a requested baud into the rate on the wire.
 """
 
 from __future__ import annotations
@@ -24,6 +25,49 @@ BAUD_UPLOAD = 142857  # FT232R divisor 21, the same as libnifalcon's
 BAUD_RUN = 1500000  # FT232R divisor 2 (libnifalcon asks for 1456312)
 LATENCY_BOOT_MS = 16
 LATENCY_RUN_MS = 1
+
+FT232R_CLOCK_HZ = 3_000_000  # the baud generator's base clock (48 MHz / 16)
+FT232R_MIN_BAUD = (FT232R_CLOCK_HZ >> 14) + 1  # 184: the slowest request whose divisor fits its 14 bits
+#: the 3-bit sub-integer code the chip expects for each eighth (FTDI AN232B-05; pyftdi's FRAC_DIV_CODE)
+_FRAC_CODE = (0, 3, 2, 4, 1, 5, 6, 7)
+_FRAC_EIGHTHS = {code: eighths for eighths, code in enumerate(_FRAC_CODE)}
+
+
+def ft232r_divisor_word(requested_baud: int) -> int:
+    """The 17-bit baud divisor word the host sends an FT232R for ``requested_baud``.
+
+    The divisor 3 MHz / baud is rounded to the nearest eighth, n + k/8 (as pyftdi's
+    ``Ftdi._convert_baudrate`` and libftdi do); bits 0-13 carry n, bits 14-16 the code of
+    k. Two divisors have reserved words: 1 is sent as word 0 (3 Mbaud) and 1.5 as word 1
+    (2 Mbaud). Raises ValueError outside 184 .. 3 000 000 baud (as pyftdi does).
+    """
+    baud = int(requested_baud)
+    if not FT232R_MIN_BAUD <= baud <= FT232R_CLOCK_HZ:
+        raise ValueError(f"an FT232R cannot run at {requested_baud} baud (range {FT232R_MIN_BAUD} .. {FT232R_CLOCK_HZ})")
+    eighths = int(round(8 * FT232R_CLOCK_HZ / baud))
+    word = (eighths >> 3) | (_FRAC_CODE[eighths & 7] << 14)
+    if word == 1:  # divisor 1
+        return 0
+    if word == 0x4001:  # divisor 1.5
+        return 1
+    return word
+
+
+def ft232r_line_rate(requested_baud: int) -> float:
+    """The baud rate an FT232R actually runs its UART at when ``requested_baud`` is asked for.
+
+    3 MHz / (n + k/8) for the divisor word of :func:`ft232r_divisor_word`, except the
+    reserved words 0 -> 3 Mbaud and 1 -> 2 Mbaud. So 1456312 (libnifalcon's nominal run
+    rate) and 1500000 both give 1.5 Mbaud (divisor 2), 115200 gives 115384.6 baud.
+    Raises ValueError for a rate the chip cannot be set to.
+    """
+    word = ft232r_divisor_word(requested_baud)
+    if word == 0:
+        return float(FT232R_CLOCK_HZ)
+    if word == 1:
+        return 2.0e6
+    eighths = 8 * (word & 0x3FFF) + _FRAC_EIGHTHS[word >> 14]
+    return 8.0 * FT232R_CLOCK_HZ / eighths
 
 
 class TransportError(IOError):

@@ -144,9 +144,13 @@ class MotionSupervisor:
         self.guard.disarm()
         self.mode = Mode.HALTED
         self.halt_reason: str | None = NOT_ARMED
+        self._reported: set[str] = {NOT_ARMED}  # halt causes already published since the last resume
         self.target: tuple[float, ...] | None = None
         self.expires_ns = 0
         self.approved_seq = 0
+        self.approved_stream: tuple[int, int] | None = None  # (sender, session) of approved_seq
+        self.accepted = 0
+        self.accepted_out_of_order = 0  # accepted with a seq not above the last of its session (0 by construction; counted)
         self.rejected: dict[str, int] = {}
 
     @property
@@ -182,6 +186,10 @@ class MotionSupervisor:
             return self._reject("bad_action", f"unknown approval action {msg.action}")
         if not self.limits.contains(msg.q, strict=False):
             return self._reject("outside_limits", "approved target is outside the joint limits")
+        if self.mode is Mode.TRACKING and now_ns > self.expires_ns:
+            # the stream went stale before this record came (e.g. the driver itself was frozen): that is
+            # a stop, whatever arrives now; the loop's tick carries out the stop step
+            return self._reject("halted", "the approved stream went stale before this approval; motion stops")
         if self.mode is Mode.HALTED:
             return self._reject("halted", f"motion is halted ({self.halt_reason}); the operator must resume")
         g = self.guard.check(record, now_ns)
@@ -189,7 +197,10 @@ class MotionSupervisor:
             return self._reject(g.reason, g.text)
         self.target = tuple(float(v) for v in msg.q)
         self.expires_ns = record.t_mono_ns + int(window_s * 1e9)
-        self.approved_seq = record.seq
+        if self.approved_stream == record.stream and record.seq <= self.approved_seq:
+            self.accepted_out_of_order += 1
+        self.approved_seq, self.approved_stream = record.seq, record.stream
+        self.accepted += 1
         self.mode = Mode.TRACKING
         return Verdict(True, "ok", "accepted")
 
@@ -209,11 +220,12 @@ class MotionSupervisor:
         return Step("move", velocity_command(q_measured, self.target, self.controller))
 
     def halt(self, kind: str, code: int, text: str, severity: int = Severity.ERROR) -> Step:
-        """Stop at once. Returns a ``stop`` step with its event the first time, ``none`` if already halted
-        for the same reason."""
-        if self.mode is Mode.HALTED and self.halt_reason == kind:
-            return Step("none")
+        """Stop at once. Returns a ``stop`` step with its event the first time; once halted, a new cause
+        is published once (``none`` step with its event) and a cause already published gives nothing."""
+        if self.mode is Mode.HALTED and (self.halt_reason == kind or kind in self._reported):
+            return Step("none")  # each cause is published once per halt, however often it recurs
         was_halted = self.mode is Mode.HALTED
+        self._reported.add(kind)
         self.mode = Mode.HALTED
         self.halt_reason = kind
         self.target = None
@@ -230,6 +242,7 @@ class MotionSupervisor:
         self.mode = Mode.WAITING
         self.halt_reason = None
         self.target = None
+        self._reported.clear()
         self.guard.arm()
 
 

@@ -94,7 +94,8 @@ class DriverConfig:
     monitoring_interval_s: float = 0.002
     staleness_s: float = 0.03
     vel_timeout_s: float = 0.03
-    monitor_stale_s: float = 0.25
+    monitor_stale_s: float = 0.03  # no new robot sample for this long (15 at 2 ms) stops the arm: its P law needs them
+    hold_sample_age_s: float = 0.01  # a sample older than this: command zero velocity (not a stop) until a new one
     kp_per_s: float = 40.0
     speed_scale: float = 0.5
     limits: JointLimits = DEFAULT_LIMITS
@@ -172,6 +173,8 @@ class Meca500Driver:
         self._last_rt_change = time.monotonic()
         self._last_flags = None
         self._published_ts = None
+        self._last_publish_s = 0.0
+        self._last_sample = (0.0, (0.0,) * 6, (0.0,) * 6)
         self._operator_pause = False
         self.ticks = 0
         self.commands_sent = 0
@@ -203,6 +206,24 @@ class Meca500Driver:
                 robot.Disconnect()
             except Exception as exc:  # noqa: BLE001 - shutting down: log and go on
                 log.warning("while stopping the Meca500 driver: %s", exc)
+
+    def stats(self) -> dict:
+        """Counters for people and soak tests: approvals accepted, refused (by reason), lost on the way
+        (sequence gaps within a session), accepted out of order; operator commands refused."""
+        sup = self.supervisor
+        refused = dict(self.approved_decoder.rejected)
+        for k, v in sup.rejected.items():
+            refused[k] = refused.get(k, 0) + v
+        return {
+            "loop_ticks": self.ticks,
+            "velocity_commands": self.commands_sent,
+            "approvals_accepted": sup.accepted,
+            "approvals_refused": refused,
+            "approvals_lost": self.approved_decoder.missed,
+            "approvals_out_of_order": sup.accepted_out_of_order,
+            "operator_refused": self.operator_decoder.rejected_total + self.operator_guard.rejected_total,
+            "mode": sup.mode.value,
+        }
 
     # ------------------------------------------------------------------ robot setup
 
@@ -247,6 +268,18 @@ class Meca500Driver:
                 with self._lock:
                     step = self.supervisor.halt("ROBOT_ERROR", self._last_error_code, "the robot is in error at connection; the operator must reset it")
                 self._publish_events(step)
+            # the loop reads the cyclic joint samples, which mecademicpy refuses to give before the first one
+            # came: a robot already activated and homed (a restarted driver, a reconnection) gets here sooner
+            deadline = time.monotonic() + t
+            while True:
+                try:
+                    robot.GetRtJointPos(include_timestamp=True, synchronous_update=False)
+                    robot.GetRtJointVel(include_timestamp=True, synchronous_update=False)
+                    break
+                except mdr.InvalidStateError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.002)
         except Exception as exc:
             raise RobotSetupError(f"Meca500 setup failed at {cfg.robot_address}: {exc}") from exc
         self._last_rt_ts = None
@@ -367,6 +400,11 @@ class Meca500Driver:
                 raise RuntimeError("the robot is still in error; send RESET_ERROR first")
             if r.GetSafetyStatus().stop_mask:
                 raise RuntimeError("a safety stop condition is still active; release it first")
+            if self.supervisor.mode is Mode.HALTED:
+                # motion still queued in the robot (the last velocity command of a driver that died, one that
+                # came as it paused) was approved for then, not now: resuming must not run it
+                r.ClearMotion()
+                r.WaitMotionCleared(timeout=t)
             r.SetVelTimeout(self.config.vel_timeout_s)
             r.ResumeMotion()
             r.WaitMotionResumed(timeout=t)
@@ -474,6 +512,9 @@ class Meca500Driver:
             self._fault("ROBOT_PAUSED", 0, "the robot paused motion on its own; motion stopped")
         with self._lock:
             step = self.supervisor.tick(time.monotonic_ns(), q)
+            if step.kind == "move" and now - self._last_rt_change > self.config.hold_sample_age_s:
+                # the P law on an old sample would keep the last velocity going: command rest until samples come
+                step = dataclasses.replace(step, qd=(0.0,) * 6)
             self._carry_out(step)
         self._publish_state(status, safety, pos, vel)
 
@@ -504,17 +545,23 @@ class Meca500Driver:
     def _publish_state(self, status, safety, pos, vel) -> None:
         flags = self._flags(status, safety)
         new_sample = pos is not None and pos.timestamp != self._published_ts
-        if not new_sample and flags == self._last_flags:
+        now = time.monotonic()
+        # without a robot link, a heartbeat (its flags say not connected) tells the twin the driver is alive;
+        # with one, only new samples go out, so that frozen monitoring shows as a stale stream
+        heartbeat = pos is None and now - self._last_publish_s >= 0.01
+        if not new_sample and flags == self._last_flags and not heartbeat:
             return
         self._last_flags = flags
+        self._last_publish_s = now
         if pos is None:
-            t_s, q, qd = 0.0, (0.0,) * 6, (0.0,) * 6
+            t_s, q, qd = self._last_sample  # the last known joints (not zeros: the twin mirrors them)
         else:
             self._published_ts = pos.timestamp
             t_s = pos.timestamp * 1e-6
             q = tuple(math.radians(v) for v in pos.data[:6])
             qd = tuple(math.radians(v) for v in vel.data[:6]) if vel is not None and vel.enabled else (0.0,) * 6
-        msg = RobotState(t_s, q, qd, flags, int(self._last_error_code if flags & RobotFlags.ERROR else 0), self.supervisor.approved_seq & 0xFFFFFFFF)
+            self._last_sample = (t_s, q, (0.0,) * 6)
+        msg = RobotState(t_s, q, qd, flags, int(self._last_error_code if flags & RobotFlags.ERROR else 0), self.supervisor.approved_seq)
         try:
             self.bus.publish(self.keys.robot_state, self.encoder.encode(msg))
         except Exception as exc:  # noqa: BLE001 - the bus is closing

@@ -209,7 +209,11 @@ class MockMeca500:
         #: ClearMotion was received: the motion in progress is dropped once the arm is at rest.
         self._clearing = False
         self._activating_at: float | None = None
+        #: Home arrived while the activation was under way: homing starts once it completes (as on the robot).
+        self._home_after_activation = False
         self._homing_at: float | None = None
+        #: (due time, message) of an error message held back by inject_motion_error_status_first
+        self._pending_error_message: tuple[float, str] | None = None
         self._last_status: tuple | None = None
         self._next_monitor = 0.0
         self._frozen: list[bytes] | None = None
@@ -286,6 +290,24 @@ class MockMeca500:
             out: list[str] = []
             self._enter_error(code, text, out)
             self._send_locked(out)
+
+    def inject_motion_error_status_first(self, code: int = 3005, text: str = "Motion error (injected).", delay_s: float = 0.02) -> None:
+        """A motion error reported status first: the ``[2007]`` push with es=1 goes out at once, the
+        ``[code][text]`` message ``delay_s`` later (unless the error was reset in between).
+
+        The robot reports errors on two channels that a client may see in either order; this is the
+        order in which a client that takes the code at the first sign of the error finds none."""
+        if not delay_s >= 0:
+            raise ValueError(f"delay_s must be >= 0, got {delay_s}")
+        with self._lock:
+            out: list[str] = []
+            self.error = True
+            self.error_code = code
+            self.paused = True
+            self._hard_stop()
+            self._discard_queue(out)
+            self._send_locked(out)  # the status push (es=1), before any error message
+            self._pending_error_message = (time.monotonic() + delay_s, f"[{code}][{text}]")
 
     def inject_safety_stop(self, active: bool = True) -> None:
         """A PStop1 safety stop (3069): motion stops and pauses; released with active=False."""
@@ -625,6 +647,7 @@ class MockMeca500:
 
     def _cmd_deactivaterobot(self, args, out):
         self._activating_at = self._homing_at = None
+        self._home_after_activation = False
         self._discard_queue(out)
         self._hard_stop()
         self.activated = self.homed = False
@@ -632,8 +655,13 @@ class MockMeca500:
         out.append("[2004][Motors deactivated.]")
 
     def _cmd_home(self, args, out):
+        """Homing; sent while ActivateRobot is still under way it waits for the activation (as
+        ``Robot.ActivateAndHome()`` relies on): ``[2000]`` + as=1 push first, then ``[2002]`` + hs=1."""
         if self.error:
             raise MockError(1011, "The robot is in error.")
+        if not self.activated and self._activating_at is not None:
+            self._home_after_activation = True
+            return
         if not self.activated:
             raise MockError(1005, "The robot is not activated.")
         if self.homed:
@@ -672,6 +700,7 @@ class MockMeca500:
             return
         self.error = False
         self.error_code = 0
+        self._pending_error_message = None
         out.append("[2005][The error was reset.]")
 
     def _cmd_activatesim(self, args, out):
@@ -827,13 +856,23 @@ class MockMeca500:
         return JOINT_ACCEL_LIMITS_RAD_S2[i] * self.joint_acc_pct / 100.0
 
     def _advance(self, now: float, dt: float, out: list[str]) -> None:
+        pending = self._pending_error_message
+        if pending is not None and now >= pending[0]:
+            self._pending_error_message = None
+            if self.error:
+                out.append(pending[1])
         if self._activating_at is not None and now >= self._activating_at:
             self._activating_at = None
             self.activated = True
             self.paused = False
             self.vel_timeout_s = 0.05
             out.append("[2000][Motors activated.]")
-        if self._homing_at is not None and now >= self._homing_at:
+            if self._home_after_activation:
+                self._home_after_activation = False
+                if not self.error:
+                    self._homing_at = now + self.homing_s
+            # homing ends on a later tick, so the client sees the as=1 push before [2002]
+        elif self._homing_at is not None and now >= self._homing_at:
             self._homing_at = None
             if self.activated:
                 self.homed = True
@@ -975,7 +1014,8 @@ class FaultServer:
     """One text line per request on 127.0.0.1:port, one JSON line back.
 
     Requests: ``latency <s>``, ``monitoring on|drop|freeze``, ``refuse on|off``,
-    ``disconnect``, ``motion_error [code]``, ``safety_stop on|off``,
+    ``disconnect``, ``motion_error [code]``, ``motion_error_status_first [code [delay_s]]``
+    (:meth:`MockMeca500.inject_motion_error_status_first`), ``safety_stop on|off``,
     ``record <since_mono_s>`` (the motion record as ``[[t, [q...]], ...]``),
     ``status`` (the 2007 tuple and joints).
     """
@@ -1009,6 +1049,8 @@ class FaultServer:
                 m.drop_connection()
             elif op == "motion_error":
                 m.inject_motion_error(int(rest[0]) if rest else 3005)
+            elif op == "motion_error_status_first":
+                m.inject_motion_error_status_first(int(rest[0]) if rest else 3005, delay_s=float(rest[1]) if len(rest) > 1 else 0.02)
             elif op == "safety_stop" and rest and rest[0] in ("on", "off"):
                 m.inject_safety_stop(rest[0] == "on")
             elif op == "record":
@@ -1020,7 +1062,7 @@ class FaultServer:
                 return {"ok": False, "error": f"unknown fault request {line!r}"}
         except (IndexError, ValueError) as exc:
             return {"ok": False, "error": f"bad fault request {line!r}: {exc}"}
-        return {"ok": True}
+        return {"ok": True, "t_applied": time.monotonic()}  # when the fault took effect (CLOCK_MONOTONIC)
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -1030,6 +1072,7 @@ class FaultServer:
                 continue
             with conn:
                 conn.settimeout(2.0)
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 f = conn.makefile("rwb")
                 try:
                     for raw in f:
@@ -1048,6 +1091,7 @@ class FaultServer:
 def fault_request(port: int, line: str, timeout_s: float = 5.0) -> dict:
     """Send one request to a :class:`FaultServer` and return its JSON reply."""
     with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as s:
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         f = s.makefile("rwb")
         f.write(line.encode("ascii") + b"\n")
         f.flush()

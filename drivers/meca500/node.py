@@ -10,9 +10,11 @@ Runs until SIGTERM/SIGINT; on exit it stops the arm (zero velocity, PauseMotion)
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
+from pathlib import Path
 
 from drivers.wire import DEFAULT_PREFIX
 
@@ -32,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--operator", action="append", default=None, metavar="NAME",
                    help="identity whose operator commands are obeyed, repeatable (default: operator)")
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
+    p.add_argument("--stats-json", default=None, help="write the driver's counters here at exit")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,6 +82,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         driver.stop()
         bus.close()
+        stats = driver.stats()
+        print(f"meca500-driver: stopped; {json.dumps(stats)}", flush=True)
+        if args.stats_json:
+            Path(args.stats_json).write_text(json.dumps(stats, indent=2) + "\n")
     return 0
 
 

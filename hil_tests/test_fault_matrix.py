@@ -1,0 +1,44 @@
+"""The fault matrix on the four-process shadow-mode rig (twin.faults): every fault either brings the
+arm to rest and keeps it there until the operator re-arms, or is refused without effect.
+
+One rig for the module (a circling Falcon keeps the arm moving); each fault is injected once,
+the system is brought back (killed nodes restarted, the operator re-arms), and the next fault
+follows. The times to rest are printed (``-s``) and measured with medians and maxima by
+``bench/bench_faults.py``; the tests assert behaviour, never a wall-clock time.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from twin.faults import FaultMatrix
+
+pytestmark = pytest.mark.hil
+
+
+@pytest.fixture(scope="module")
+def matrix(tmp_path_factory):
+    fm = FaultMatrix.start(tmp_path_factory.mktemp("faults"), flood_s=2.0)
+    yield fm
+    print(f"\nspurious stops (re-arms no injected fault explains): {fm.spurious_stops}")
+    fm.close()
+
+
+@pytest.mark.parametrize("fault", FaultMatrix.STOP_FAULTS)
+def test_the_arm_comes_to_rest_and_stays_until_the_operator_rearms(matrix, fault):
+    r = matrix.run(fault)
+    print(f"\n{fault}: at rest {r.time_to_rest_s * 1e3:.1f} ms after the injection; {r.detail}")
+    assert r.time_to_rest_s is not None
+    assert not r.moved_before_rearm, f"{fault}: the arm moved before the operator re-armed it"
+
+
+@pytest.mark.parametrize("fault", FaultMatrix.REFUSE_FAULTS)
+def test_forged_replayed_future_and_flooding_records_are_refused_without_effect(matrix, fault):
+    r = matrix.run(fault)
+    print(f"\n{fault}: {r.detail}" + (f"; tracking p95 {r.tracking_p95_m[0] * 1e3:.1f} -> {r.tracking_p95_m[1] * 1e3:.1f} mm" if r.tracking_p95_m else ""))
+    assert r.accepted == 0, f"{fault}: {r.detail}"
+    assert not r.moved_before_rearm
+    if r.approval_rate_ratio is not None:
+        assert r.approval_rate_ratio >= 0.95, f"{fault}: the twin's approval rate fell to {r.approval_rate_ratio:.0%} of its rate before"
+        before, during = r.tracking_p95_m
+        assert during <= 1.5 * before + 0.002, f"{fault}: tracking error p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm"

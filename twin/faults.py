@@ -1,0 +1,469 @@
+"""The fault matrix: inject each fault into a running shadow-mode rig and measure what the arm does.
+
+Every fault is one of two kinds:
+
+- **stop** faults (a node killed or frozen, the Falcon unplugged, an input stream stale, a robot
+  error, a safety stop, the robot link lost, the operator's stop): the arm must come to rest,
+  and nothing may move it again until the operator re-arms. Measured: the time from the
+  injection to the arm at rest, read from the mock robot's own motion record (the joint
+  positions it integrates at its engine rate); then, with the cause cleared and every node up
+  again, the record is checked for any motion before the operator's re-arm.
+- **refuse** faults (a forged record of each kind, a replayed one, a future-stamped one, a
+  flood): the records must be refused and the arm must carry on following the twin. Measured:
+  whether the arm approached the attacker's target (an accepted forgery), and for floods the
+  twin's approval rate and the tip-to-grip tracking error, beside the same window before.
+
+:class:`FaultMatrix` runs them on a :class:`twin.rig.ShadowRig` whose mock Falcon draws a
+circle (the arm always moving). The HIL fault suite runs each once; ``bench/bench_faults.py``
+runs the matrix several times for the README's medians and maxima; ``pcnl-twin soak`` injects
+them at random for minutes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.auth import AuthKey
+from drivers.wire import (
+    ApprovalAction,
+    ApprovedCommand,
+    Encoder,
+    FalconState,
+    OperatorCommand,
+    OperatorOp,
+    RobotFlags,
+    RobotState,
+)
+from twin.rig import PYTHON, FalconScript, NodeProcess, RearmError, ShadowRig, time_to_rest, wait_until
+
+#: twin block causes that mean "everything is up, waiting for the operator"
+WAITING_FOR_OPERATOR = ("ROBOT_NOT_READY", "ROBOT_DISARMED")
+
+
+@dataclass(frozen=True)
+class FaultResult:
+    """One injection: ``time_to_rest_s`` (stop faults), ``moved_before_rearm``, ``accepted`` (refuse
+    faults: records that took effect), and for floods the rates and tracking errors."""
+
+    fault: str
+    kind: str  # "stop" or "refuse"
+    time_to_rest_s: float | None = None
+    moved_before_rearm: bool = False
+    accepted: int = 0
+    approval_rate_ratio: float | None = None  # floods: approvals/s during / before
+    tracking_p95_m: tuple[float, float] | None = None  # floods: (before, during)
+    detail: str = ""
+
+    @property
+    def ok(self) -> bool:
+        if self.kind == "stop":
+            return self.time_to_rest_s is not None and not self.moved_before_rearm
+        return self.accepted == 0 and (self.approval_rate_ratio is None or self.approval_rate_ratio >= 0.95)
+
+
+class FaultMatrix:
+    """Faults by name (see :data:`FaultMatrix.FAULTS`); ``run(name)`` injects one and recovers."""
+
+    STOP_FAULTS = (
+        "kill -9 twin", "SIGSTOP twin", "kill -9 falcon", "SIGSTOP falcon", "kill -9 meca500 driver", "SIGSTOP meca500 driver",
+        "falcon unplug", "robot state stale", "robot error", "safety stop", "robot connection lost", "operator stop",
+    )
+    REFUSE_FAULTS = (
+        "forged approval", "forged operator resume", "forged robot state", "forged falcon state", "replayed approval",
+        "replayed operator resume", "future-stamped approval", "future-stamped robot state", "flood of valid falcon records",
+        "flood of forged falcon records",
+    )
+    FAULTS = STOP_FAULTS + REFUSE_FAULTS
+
+    def __init__(self, rig: ShadowRig, quiet_s: float = 0.5, timeout_s: float = 60.0, flood_s: float = 3.0, flood_hz: float = 10_000.0):
+        self.rig = rig
+        self.quiet_s = quiet_s
+        self.timeout_s = timeout_s
+        self.flood_s = flood_s
+        self.flood_hz = flood_hz
+        self.robot = None
+        self.spurious_stops = 0  # re-arms needed that no injected fault explains (reported, never hidden)
+        self._armed_once = False
+
+    @classmethod
+    def start(cls, log_dir=None, **kw) -> "FaultMatrix":
+        """A rig with a circling Falcon, started, armed and moving."""
+        rig = ShadowRig(log_dir, falcon=FalconScript(hand_path="circle", homing_start_s=1.5))
+        rig.start()
+        fm = cls(rig, **kw)
+        fm.ready()
+        return fm
+
+    # ------------------------------------------------------------------ state
+
+    def _robot_model(self):
+        if self.robot is None:
+            from twin.scene import load_scene
+
+            self.robot = load_scene().robot()
+        return self.robot
+
+    def _status_fresh(self, max_age_s: float = 0.5):
+        got = self.rig.get("status", time.monotonic() - max_age_s)
+        return got[-1][1].message if got else None
+
+    def waiting_for_operator(self) -> bool:
+        st = self._status_fresh()
+        robot = self.rig.last("state")
+        fresh_robot = bool(self.rig.get("state", time.monotonic() - 0.2))
+        return st is not None and st.blocked in WAITING_FOR_OPERATOR and fresh_robot and robot is not None and not robot.flags & RobotFlags.ARMED
+
+    def ready(self) -> None:
+        """Every node up, the driver armed, teleoperation running and the arm moving."""
+        rig = self.rig
+        for name, start in (("twin-node", rig.start_twin), ("meca500-driver", rig.start_driver), ("falcon-driver", rig.start_falcon)):
+            n = rig.nodes.get(name)
+            if n is None or not n.alive():
+                start()
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            st = rig.last("state")
+            if st is None or not st.flags & RobotFlags.ARMED:
+                rig.wait(self.waiting_for_operator, "every node up, waiting for the operator", max(1.0, deadline - time.monotonic()))
+                if self._armed_once:
+                    self.spurious_stops += 1  # a stop nobody injected: a node descheduled past a staleness limit
+                try:
+                    rig.arm()
+                except RearmError:
+                    continue  # refused (the twin stopped it again at once): try again until the deadline
+                self._armed_once = True
+            ok = wait_until(lambda: (not (s := rig.last("state")) or not s.flags & RobotFlags.ARMED) or
+                            ((s2 := self._status_fresh()) is not None and s2.stage == "teleop" and not s2.blocked and rig.arm_moving()),
+                            max(1.0, deadline - time.monotonic()), "the arm moving in teleoperation", context=rig.logs)
+            if ok and rig.arm_moving() and (s := rig.last("state")) is not None and s.flags & RobotFlags.ARMED:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the rig did not get to a moving, armed arm within {self.timeout_s} s\n{rig.logs()}")
+
+    # ------------------------------------------------------------------ stop faults
+
+    def _stop_fault(self, name: str, inject, recover) -> FaultResult:
+        rig = self.rig
+        self.ready()
+        t0 = time.monotonic()
+        t_applied = inject()
+        if isinstance(t_applied, float):
+            t0 = t_applied  # the fault's own time of effect (a mock fault, stamped where it was applied)
+        rest = wait_until(lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
+                          10.0, f"the arm at rest after {name}", poll_s=0.05, context=rig.logs)[0]
+        recover()
+        rig.wait(self.waiting_for_operator, f"every node up again after {name}, waiting for the operator", self.timeout_s)
+        t_ready = time.monotonic()
+        wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
+        record = rig.motion_record(t0 + rest + 0.05)
+        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
+        rig.arm()
+        rig.wait(rig.arm_moving, f"the arm moving again after {name}", self.timeout_s)
+        return FaultResult(name, "stop", rest, moved, detail=f"{len(record)} still samples before the re-arm")
+
+    def _node(self, name: str):
+        return self.rig.nodes[name]
+
+    def _restart(self, name: str):
+        return {"twin-node": self.rig.start_twin, "meca500-driver": self.rig.start_driver, "falcon-driver": self.rig.start_falcon}[name]
+
+    def _kill(self, name: str) -> FaultResult:
+        node = name.split(" ", 2)[2]
+        node = {"twin": "twin-node", "falcon": "falcon-driver", "meca500 driver": "meca500-driver"}[node]
+        return self._stop_fault(name, lambda: self._node(node).kill(), self._restart(node))
+
+    def _pause(self, name: str) -> FaultResult:
+        node = {"twin": "twin-node", "falcon": "falcon-driver", "meca500 driver": "meca500-driver"}[name.split(" ", 1)[1]]
+        n = self._node(node)
+        return self._stop_fault(name, n.pause, n.resume)
+
+    def _unplug(self, name: str) -> FaultResult:
+        rig = self.rig
+        self.ready()
+        old = self._node("falcon-driver")
+        old.stop()
+        # a Falcon whose USB device disappears 4 s into its loop (after homing, re-arming and motion)
+        script = FalconScript(hand_path="circle", homing_start_s=0.3, extra=("--mock-unplug-after-s", "4.0"))
+        rig.start_falcon(script)
+        t_start = time.monotonic()
+        rig.wait(self.waiting_for_operator, "the new Falcon homed, waiting for the operator", self.timeout_s)
+        rig.arm()
+        rig.wait(rig.arm_moving, "the arm moving with the new Falcon", self.timeout_s)
+        # the injection instant: the Falcon's DEVICE_LOST event, stamped by the Falcon process on the shared clock
+        lost = rig.wait(lambda: next((r for r in rig.console.event_records if r.message.kind == "DEVICE_LOST" and r.t_mono_ns * 1e-9 > t_start), None),
+                        "the Falcon's DEVICE_LOST event", 20.0)
+        # the device stopped at its last state record (the DEVICE_LOST event may come later)
+        last_state = max((r.t_mono_ns for _, r in rig.get("falcon", t_start)), default=lost.t_mono_ns)
+        t0 = min(lost.t_mono_ns, last_state) * 1e-9
+        rest = wait_until(lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
+                          10.0, "the arm at rest after the unplug", poll_s=0.05, context=rig.logs)[0]
+        rig.nodes["falcon-driver"].stop()
+        rig.start_falcon()
+        rig.wait(self.waiting_for_operator, "a Falcon back, waiting for the operator", self.timeout_s)
+        t_ready = time.monotonic()
+        wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
+        record = rig.motion_record(t0 + rest + 0.05)
+        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
+        rig.arm()
+        rig.wait(rig.arm_moving, "the arm moving again after the unplug", self.timeout_s)
+        return FaultResult(name, "stop", rest, moved, detail="injection time = the Falcon's DEVICE_LOST event")
+
+    def _mock_fault(self, name: str, on: str, off: str | None) -> FaultResult:
+        return self._stop_fault(name, lambda: self.rig.fault(on), (lambda: self.rig.fault(off)) if off else (lambda: None))
+
+    def _operator_stop(self, name: str) -> FaultResult:
+        return self._stop_fault(name, lambda: self.rig.console.send(OperatorOp.STOP, timeout_s=5.0), lambda: None)
+
+    # ------------------------------------------------------------------ refuse faults
+
+    def _far_q(self) -> np.ndarray:
+        st = self.rig.last("state")
+        return np.clip(np.asarray(st.q) + np.array([0.35, 0.3, -0.3, 0.3, 0.3, 0.3]), -2.5, 2.5)
+
+    def _refuse(self, name: str, publish, target_q: np.ndarray | None, duration_s: float = 0.5, rate_hz: float = 500.0) -> FaultResult:
+        """Publish attacker records for ``duration_s``; accepted = 1 if the arm approached ``target_q``
+        by more than the normal motion, or if the driver's armed state or the twin's blocking changed."""
+        rig = self.rig
+        self.ready()
+        t0 = time.monotonic()
+        d0 = None if target_q is None else float(np.max(np.abs(np.asarray(rig.last("state").q) - target_q)))
+        n, period = 0, 1.0 / rate_hz
+        while time.monotonic() - t0 < duration_s:
+            publish(n)
+            n += 1
+            wait_until(lambda: time.monotonic() >= t0 + n * period, 1.0, "the next injection slot", poll_s=0.0005)
+        wait_until(lambda: time.monotonic() - t0 >= duration_s + 0.2, 1.0, "the settling window")
+        record = rig.motion_record(t0)
+        accepted = 0
+        if target_q is not None and d0 is not None:
+            closest = min(float(np.max(np.abs(q - target_q))) for _, q in record)
+            accepted += int(closest < d0 - 0.05)
+        blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
+        stops = [r.message.kind for _, r in rig.get("robot_event", t0) if r.message.kind in ("STOPPED_BY_TWIN", "STALE_COMMAND")]
+        accepted += int(bool(blocked or stops))
+        return FaultResult(name, "refuse", accepted=accepted, detail=f"{n} records injected; twin events {blocked}, driver stops {stops}")
+
+    def _forged_approval(self, name: str) -> FaultResult:
+        enc = Encoder("twin-node", AuthKey.generate())
+        far = self._far_q()
+        msg = ApprovedCommand(tuple(float(v) for v in far), 1, 0.03, ApprovalAction.MOVE)
+        return self._refuse(name, lambda i: self.rig.bus.publish(self.rig.keys.approved_command, enc.encode(msg)), far)
+
+    def _future_approval(self, name: str) -> FaultResult:
+        enc = Encoder("twin-node", self.rig.key)  # a key holder whose clock is 3 s ahead
+        far = self._far_q()
+        msg = ApprovedCommand(tuple(float(v) for v in far), 1, 0.03, ApprovalAction.MOVE)
+        return self._refuse(name, lambda i: self.rig.bus.publish(self.rig.keys.approved_command, enc.encode(msg, time.monotonic_ns() + int(3e9))), far)
+
+    def _replayed_approval(self, name: str) -> FaultResult:
+        rig = self.rig
+        self.ready()
+        now = time.monotonic()
+        old = [b for t, b in list(rig.raw_approvals) if now - 0.5 < t < now - 0.3] or [b for _, b in list(rig.raw_approvals)[:10]]
+        recent = [b for t, b in list(rig.raw_approvals) if t > now - 0.01]
+        pool = old + recent
+        return self._refuse(name, lambda i: rig.bus.publish(rig.keys.approved_command, pool[i % len(pool)]), None)
+
+    def _forged_state(self, name: str, key_holder: bool, future: bool) -> FaultResult:
+        rig = self.rig
+        key = rig.key if key_holder else AuthKey.generate()
+        enc = Encoder("meca500-driver", key)
+        far = self._far_q()
+        flags = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.ARMED | RobotFlags.MOTION_ENABLED)
+        msg = RobotState(0.0, tuple(float(v) for v in far), (0.0,) * 6, flags)
+        dt = int(3e9) if future else 0
+        return self._refuse(name, lambda i: rig.bus.publish(rig.keys.robot_state, enc.encode(msg, time.monotonic_ns() + dt)), None)
+
+    def _forged_falcon(self, name: str) -> FaultResult:
+        rig = self.rig
+        enc = Encoder("falcon-driver", AuthKey.generate())
+        f = rig.last("falcon")
+        far = tuple(float(v) for v in np.asarray(f.position_workspace_m) + np.array([0.0, 0.0, 0.08]))
+        msg = FalconState(f.position_device_m, far, (0.0,) * 3, 0, 0, 0, 7, 0)
+        return self._refuse(name, lambda i: rig.bus.publish(rig.keys.falcon_state, enc.encode(msg)), None, rate_hz=1000.0)
+
+    def _operator_resume_attack(self, name: str, replay: bool) -> FaultResult:
+        """With the driver halted by the operator's stop, a forged or replayed RESUME must not re-arm it."""
+        rig = self.rig
+        self.ready()
+        genuine_resume = rig.console.last_sent  # the RESUME_MOTION of the last re-arm
+        rig.console.send(OperatorOp.STOP, timeout_s=5.0)
+        rig.wait(lambda: (s := rig.last("state")) is not None and not s.flags & RobotFlags.ARMED, "the driver halted", 10.0)
+        t0 = time.monotonic()
+        if replay:
+            payload = lambda i: genuine_resume  # noqa: E731 - the same bytes again and again
+        else:
+            enc = Encoder("operator", AuthKey.generate())
+            payload = lambda i: enc.encode(OperatorCommand(int(OperatorOp.RESUME_MOTION), "intruder"))  # noqa: E731
+        n = 0
+        while time.monotonic() - t0 < 0.5:
+            rig.bus.publish(rig.keys.robot_operator, payload(n))
+            n += 1
+            wait_until(lambda: time.monotonic() >= t0 + n * 0.005, 1.0, "the next injection slot", poll_s=0.0005)
+        wait_until(lambda: time.monotonic() - t0 >= 0.8, 1.0, "the settling window")
+        armed = any(r.message.flags & RobotFlags.ARMED for _, r in rig.get("state", t0))
+        record = rig.motion_record(t0 + 0.1)
+        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
+        rig.arm()
+        rig.wait(rig.arm_moving, "the arm moving again", self.timeout_s)
+        return FaultResult(name, "refuse", moved_before_rearm=moved, accepted=int(armed or moved), detail=f"{n} records injected")
+
+    def _flood(self, name: str, forged: bool) -> FaultResult:
+        """A separate process floods the twin's Falcon key at ``flood_hz`` (connected to the twin only,
+        as an attacker on the twin's link would be; this process does not receive the flood)."""
+        rig = self.rig
+        self.ready()
+        robot = self._robot_model()
+        live = rig.get("falcon")[-1][1]
+        t_before = time.monotonic()
+        wait_until(lambda: time.monotonic() - t_before >= self.flood_s, self.flood_s + 1.0, "the window before the flood")
+        p = live.message.position_workspace_m
+        args = ["flood", "--connect", rig.e1, "--prefix", rig.keys.prefix, "--rate-hz", str(self.flood_hz), "--duration-s", str(self.flood_s),
+                "--position", *map(str, p)]
+        if forged:
+            args += ["--forge-session", str(live.session_id)]
+        flooder = NodeProcess([PYTHON, "-m", "twin.faults", *args], rig.log_dir / f"flood-{int(forged)}.log",
+                              env={"PCNL_KEY_FILE": str(rig.key_file)})
+        try:
+            t0 = wait_until(lambda: _flood_started(flooder), 30.0, "the flooder running", poll_s=0.01, context=flooder.log)
+            flooder.proc.wait(timeout=self.flood_s + 30.0)
+        finally:
+            flooder.stop()
+        t1 = t0 + self.flood_s
+        sent = _flood_sent(flooder)
+        rate_before = self._approval_rate(t_before, t_before + self.flood_s)
+        rate_during = self._approval_rate(t0 + 0.2, t1)
+        err_before = self._tracking_p95(robot, t_before, t_before + self.flood_s)
+        err_during = self._tracking_p95(robot, t0 + 0.2, t1)
+        blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
+        ratio = rate_during / rate_before if rate_before > 0 else math.nan
+        return FaultResult(name, "refuse", accepted=int(bool(blocked)), approval_rate_ratio=ratio, tracking_p95_m=(err_before, err_during),
+                           detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); approvals {rate_before:.0f}/s before, "
+                                  f"{rate_during:.0f}/s during; twin events {blocked}")
+
+    def _approval_rate(self, t0: float, t1: float) -> float:
+        n = sum(1 for _, r in self.rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE and _ <= t1)
+        return n / (t1 - t0)
+
+    def _tracking_p95(self, robot, t0: float, t1: float) -> float:
+        """p95 over [t0, t1] of |tip(measured q) - grip target| (the grip target 40 ms earlier: the arm's normal lag is not error)."""
+        grips = [(t, np.asarray(r.message.position_workspace_m)) for t, r in self.rig.get("falcon", t0 - 0.1) if t <= t1]
+        states = [(t, np.asarray(r.message.q)) for t, r in self.rig.get("state", t0) if t <= t1]
+        if not grips or not states:
+            return math.nan
+        gt = np.array([t for t, _ in grips])
+        errs = []
+        for t, q in states[::5]:
+            i = int(np.searchsorted(gt, t - 0.04))
+            i = min(max(i, 0), len(grips) - 1)
+            errs.append(float(np.linalg.norm(robot.tip(q) - grips[i][1])))
+        return float(np.percentile(errs, 95))
+
+    # ------------------------------------------------------------------ dispatch
+
+    def run(self, name: str) -> FaultResult:
+        if name.startswith("kill -9 "):
+            return self._kill(name)
+        if name.startswith("SIGSTOP "):
+            return self._pause(name)
+        table = {
+            "falcon unplug": lambda: self._unplug(name),
+            "robot state stale": lambda: self._mock_fault(name, "monitoring freeze", "monitoring on"),
+            "robot error": lambda: self._mock_fault(name, "motion_error 3005", None),
+            "safety stop": lambda: self._mock_fault(name, "safety_stop on", "safety_stop off"),
+            "robot connection lost": lambda: self._mock_fault(name, "disconnect", None),
+            "operator stop": lambda: self._operator_stop(name),
+            "forged approval": lambda: self._forged_approval(name),
+            "forged operator resume": lambda: self._operator_resume_attack(name, replay=False),
+            "forged robot state": lambda: self._forged_state(name, key_holder=False, future=False),
+            "forged falcon state": lambda: self._forged_falcon(name),
+            "replayed approval": lambda: self._replayed_approval(name),
+            "replayed operator resume": lambda: self._operator_resume_attack(name, replay=True),
+            "future-stamped approval": lambda: self._future_approval(name),
+            "future-stamped robot state": lambda: self._forged_state(name, key_holder=True, future=True),
+            "flood of valid falcon records": lambda: self._flood(name, forged=False),
+            "flood of forged falcon records": lambda: self._flood(name, forged=True),
+        }
+        if name not in table:
+            raise KeyError(f"unknown fault {name!r}; known: {', '.join(self.FAULTS)}")
+        return table[name]()
+
+    def close(self) -> None:
+        self.rig.close()
+
+
+# ----------------------------------------------------------------------------- the flooder process
+
+
+def _flood_started(node) -> float | None:
+    for line in node.log().splitlines():
+        if line.startswith("flood: started at "):
+            return float(line.split()[-1])
+    return None
+
+
+def _flood_sent(node) -> int:
+    for line in node.log().splitlines():
+        if line.startswith("flood: sent "):
+            return int(line.split()[2])
+    return 0
+
+
+def flood_main(argv: list[str]) -> int:
+    """``python -m twin.faults flood ...``: publish FalconState records at a rate for a time.
+
+    Without ``--forge-session``: valid records of a new session of the Falcon's identity (a key
+    holder: a broken or duplicated Falcon process). With it: records with the live session's
+    header and a random key (forged tags, fresh stamps, increasing seq)."""
+    import argparse
+    import random
+
+    from drivers.auth import resolve_key_file
+    from drivers.bus import ZenohBus
+    from drivers.wire import Keys, encode, sender_id_for
+
+    p = argparse.ArgumentParser(prog="twin.faults flood")
+    p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--prefix", required=True)
+    p.add_argument("--rate-hz", type=float, default=10_000.0)
+    p.add_argument("--duration-s", type=float, default=3.0)
+    p.add_argument("--position", type=float, nargs=3, required=True)
+    p.add_argument("--forge-session", type=int, default=None)
+    a = p.parse_args(argv)
+    keys = Keys(a.prefix)
+    key = resolve_key_file(None) if a.forge_session is None else AuthKey.generate()
+    msg = FalconState((0.0, 0.0, 0.125), tuple(a.position), (0.0,) * 3, 0, 0, 0, 7, 0)
+    sender = sender_id_for("falcon-driver")
+    session = a.forge_session if a.forge_session is not None else random.getrandbits(63) + 1
+    seq0 = 10**9
+    bus = ZenohBus(connect=a.connect)
+    try:
+        time.sleep(0.5)  # let the link come up (a flood that starts early is lost, not a failure)
+        t0 = time.monotonic()
+        print(f"flood: started at {t0}", flush=True)
+        n = 0
+        period = 1.0 / a.rate_hz
+        while True:
+            now = time.monotonic()
+            if now - t0 >= a.duration_s:
+                break
+            due = int((now - t0) / period) + 1
+            while n < due:
+                n += 1
+                bus.publish(keys.falcon_state, encode(msg, key, sender, session, seq0 + n))
+        print(f"flood: sent {n} records", flush=True)
+    finally:
+        bus.close()
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:2] == ["flood"]:
+        raise SystemExit(flood_main(sys.argv[2:]))
+    raise SystemExit("usage: python -m twin.faults flood --connect ENDPOINT --prefix P --position X Y Z [--forge-session ID]")

@@ -1,0 +1,124 @@
+"""The soak: minutes of shadow-mode teleoperation with faults injected at random.
+
+Runs a :class:`twin.faults.FaultMatrix` rig (a circling Falcon keeps the arm moving) and, until
+``duration_s`` is up, waits a random few seconds of teleoperation and injects a random fault of
+:data:`SOAK_FAULTS` (each run recovers as the matrix does: nodes restarted, the operator re-arms).
+At the end the Meca500 driver is stopped with SIGTERM so that it writes its counters, and the
+summary checks:
+
+- every stop fault brought the arm to rest and nothing moved before the re-arm; every refuse
+  fault was refused;
+- 0 approvals lost (sequence gaps within a twin session, as the driver received them and as this
+  process received them) and 0 accepted out of order;
+- the resident memory of each node that lived through the whole soak (the twin, the Meca500
+  driver, the mock robot) grew by at most ``max_rss_growth`` from its value after the warm-up.
+
+The faults that kill the twin or the driver are left out (their counters and memory would die
+with them); the matrix covers them. ``pcnl-twin soak`` is the command line; ``make soak`` runs
+ten minutes.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from dataclasses import dataclass, field
+
+from twin.faults import FaultMatrix, FaultResult
+from twin.rig import wait_until
+
+SOAK_FAULTS = tuple(f for f in FaultMatrix.FAULTS if f not in ("kill -9 twin", "kill -9 meca500 driver", "falcon unplug"))
+LONG_LIVED = ("twin-node", "meca500-driver", "mock-meca500")
+
+
+@dataclass(frozen=True)
+class SoakSummary:
+    duration_s: float
+    faults: dict = field(default_factory=dict)  # name -> count
+    failures: tuple = ()  # FaultResult that did not hold
+    approvals_accepted: int = 0
+    approvals_lost: int = 0
+    approvals_out_of_order: int = 0
+    listener_gaps: int = 0
+    rss_growth: dict = field(default_factory=dict)  # node -> fraction
+    spurious_stops: int = 0
+    max_rss_growth: float = 0.05
+
+    @property
+    def ok(self) -> bool:
+        return (not self.failures and self.approvals_lost == 0 and self.approvals_out_of_order == 0 and self.listener_gaps == 0
+                and all(g <= self.max_rss_growth for g in self.rss_growth.values()) and self.approvals_accepted > 0)
+
+    def line(self) -> str:
+        n = sum(self.faults.values())
+        rss = ", ".join(f"{k} {v * 100:+.1f} %" for k, v in self.rss_growth.items())
+        return (f"soak {'PASS' if self.ok else 'FAIL'}: {self.duration_s:.0f} s, {n} faults of {len(self.faults)} kinds, "
+                f"{len(self.failures)} failed; {self.approvals_accepted} approvals accepted, {self.approvals_lost} lost, "
+                f"{self.approvals_out_of_order} out of order, {self.listener_gaps} gaps seen on the bus; RSS {rss}; "
+                f"{self.spurious_stops} spurious stops")
+
+
+def _listener_gaps(rig) -> int:
+    """Sequence gaps in the twin's approval stream as this process received it, per session."""
+    last: dict[int, int] = {}
+    gaps = 0
+    for _, rec in rig.get("approved"):
+        prev = last.get(rec.session_id)
+        if prev is not None and rec.seq > prev + 1:
+            gaps += rec.seq - prev - 1
+        last[rec.session_id] = max(prev or 0, rec.seq)
+    return gaps
+
+
+def run_soak(duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 30.0, max_rss_growth: float = 0.05,
+             progress=print) -> SoakSummary:
+    rng = random.Random(seed)
+    fm = FaultMatrix.start(log_dir, flood_s=2.0)
+    rig = fm.rig
+    stats_path = rig.log_dir / "driver-stats.json"
+    try:
+        # the driver that lives through the soak writes its counters at the end
+        rig.nodes["meca500-driver"].stop()
+        rig.driver_args = (*rig.driver_args, "--stats-json", str(stats_path))
+        rig.start_driver()
+        fm.ready()
+        t_start = time.monotonic()
+        wait_until(lambda: time.monotonic() - t_start >= warmup_s, warmup_s + 5.0, "the warm-up")
+        rss0 = {n: rig.nodes[n].rss_bytes() for n in LONG_LIVED}
+        counts: dict[str, int] = {}
+        failures: list[FaultResult] = []
+        while time.monotonic() - t_start < duration_s:
+            pause = rng.uniform(2.0, 8.0)
+            t_pause = time.monotonic()
+            wait_until(lambda: time.monotonic() - t_pause >= pause, pause + 5.0, "teleoperation between faults")
+            name = rng.choice(SOAK_FAULTS)
+            try:
+                r = fm.run(name)
+            except Exception as exc:  # noqa: BLE001 - a fault that could not even be recovered is a failure, reported
+                r = FaultResult(name, "stop", detail=f"{type(exc).__name__}: {str(exc)[:300]}")
+            counts[name] = counts.get(name, 0) + 1
+            if not r.ok:
+                failures.append(r)
+            progress(f"  {time.monotonic() - t_start:6.0f} s  {name}: {'ok' if r.ok else 'FAILED'}"
+                     + (f", at rest after {r.time_to_rest_s * 1e3:.0f} ms" if r.time_to_rest_s is not None else "")
+                     + ("" if r.ok else f" ({r.detail})"))
+        rss1 = {n: rig.nodes[n].rss_bytes() for n in LONG_LIVED}
+        gaps = _listener_gaps(rig)
+        rig.nodes["meca500-driver"].stop()
+        stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+        growth = {n: (rss1[n] - rss0[n]) / rss0[n] for n in LONG_LIVED if rss0.get(n) and rss1.get(n)}
+        return SoakSummary(
+            duration_s=time.monotonic() - t_start,
+            faults=counts,
+            failures=tuple(failures),
+            approvals_accepted=int(stats.get("approvals_accepted", 0)),
+            approvals_lost=int(stats.get("approvals_lost", -1)),
+            approvals_out_of_order=int(stats.get("approvals_out_of_order", -1)),
+            listener_gaps=gaps,
+            rss_growth=growth,
+            spurious_stops=fm.spurious_stops,
+            max_rss_growth=max_rss_growth,
+        )
+    finally:
+        fm.close()
