@@ -25,7 +25,49 @@ class Bus(Protocol):
 
     def subscribe(self, key: str, callback: Callback) -> object: ...
 
+    def mailbox(self, key: str, capacity: int) -> "Mailbox": ...
+
     def close(self) -> None: ...
+
+
+class Mailbox(Protocol):
+    """The newest ``capacity`` payloads of a key, kept without running any Python per sample
+    (Zenoh's ring channel; a bounded deque in-process). ``drain()`` returns them oldest first and
+    empties the box; older ones were overwritten (a consumer that needs a count of those follows
+    the records' sequence numbers)."""
+
+    def drain(self) -> list[bytes]: ...
+
+
+class _DequeMailbox:
+    def __init__(self, capacity: int):
+        from collections import deque
+
+        self._q: deque = deque(maxlen=capacity)
+        self._lock = threading.Lock()
+
+    def put(self, payload: bytes) -> None:
+        with self._lock:
+            self._q.append(bytes(payload))
+
+    def drain(self) -> list[bytes]:
+        with self._lock:
+            out = list(self._q)
+            self._q.clear()
+        return out
+
+
+class _RingMailbox:
+    def __init__(self, subscriber):
+        self._sub = subscriber
+
+    def drain(self) -> list[bytes]:
+        out = []
+        while True:
+            sample = self._sub.try_recv()
+            if sample is None:
+                return out
+            out.append(sample.payload.to_bytes())
 
 
 class LocalBus:
@@ -48,6 +90,11 @@ class LocalBus:
         with self._lock:
             self._subs[key].append(callback)
         return (key, callback)
+
+    def mailbox(self, key: str, capacity: int) -> _DequeMailbox:
+        box = _DequeMailbox(capacity)
+        self.subscribe(key, box.put)
+        return box
 
     def close(self) -> None:
         self.closed = True
@@ -120,6 +167,11 @@ class ZenohBus:
         sub = self.session.declare_subscriber(key, _on_sample)
         self._subs.append(sub)
         return sub
+
+    def mailbox(self, key: str, capacity: int) -> _RingMailbox:
+        sub = self.session.declare_subscriber(key, self._zenoh.handlers.RingChannel(capacity))
+        self._subs.append(sub)
+        return _RingMailbox(sub)
 
     def close(self) -> None:
         for sub in self._subs:

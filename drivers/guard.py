@@ -229,6 +229,40 @@ class InputStream:
             self._unread = True
         return rec, verdict.rebound
 
+    def take(self, payloads: list[bytes], now_ns: int, max_verify: int = 32) -> tuple[Record | None, bool]:
+        """The newest acceptable record of a batch (oldest first, e.g. a drained mailbox).
+
+        Scans from the newest back: records too old or of another live session are skipped on
+        their unverified header; at most ``max_verify`` are verified (the rest of a forged flood is
+        dropped and counted); the first that verifies and passes the guard wins, and every older
+        one is superseded. Bounded work whatever arrives."""
+        verified = 0
+        for i in range(len(payloads) - 1, -1, -1):
+            payload = payloads[i]
+            h = peek_header(payload)
+            bound = self.guard.bound_stream
+            if h is not None and bound is not None:
+                if now_ns - h.t_mono_ns > self.max_age_ns:
+                    self.old_dropped += 1
+                    continue
+                if (h.sender_id, h.session_id) != bound and now_ns - self._last_accept_ns <= self.guard.rebind_after_ns:
+                    self.foreign_dropped += 1
+                    continue
+            if verified >= max_verify:
+                self.flood_dropped += i + 1
+                return None, False
+            verified += 1
+            rec = self.decoder.decode(payload)
+            if rec is None:
+                continue
+            verdict = self.guard.check(rec, now_ns)
+            if not verdict.ok:
+                continue
+            self.superseded += i
+            self._last_accept_ns = now_ns
+            return rec, verdict.rebound
+        return None, False
+
     def mark_read(self) -> None:
         """The consumer took the newest record (the next accepted one does not count as superseding)."""
         with self._lock:

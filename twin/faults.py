@@ -455,6 +455,7 @@ def flood_main(argv: list[str]) -> int:
             while n < due:
                 n += 1
                 bus.publish(keys.falcon_state, encode(msg, key, sender, session, seq0 + n))
+            time.sleep(0.001)  # send in 1 ms batches: this process must not eat the CPU the rig runs on
         print(f"flood: sent {n} records", flush=True)
     finally:
         bus.close()

@@ -9,8 +9,11 @@ pybullet :class:`twin.world.TwinWorld`; here the arm is the live one.
 Inputs (verified and decoded by :class:`drivers.wire.Decoder` with the deployment key, then
 judged by a :class:`drivers.guard.StreamGuard`: the right sender identity, not from the future,
 in order within its session, and from the one session followed; a bad record is counted and
-never acted on; a flood is cut before verification: at most ``max_input_rate_hz`` records of
-the followed session are processed (bursts of ``input_burst``), the rest are dropped and counted):
+never acted on). The two device streams arrive in mailboxes (:meth:`drivers.bus.Bus.mailbox`)
+that keep the newest ``input_mailbox`` records without running any Python per record; each tick
+scans them from the newest back and takes the newest acceptable one, verifying at most
+``max_verify_per_tick`` (:meth:`drivers.guard.InputStream.take`): a flood of any kind costs
+the loop bounded work, the newest genuine record wins, and what was skipped is counted:
 
 - ``Keys.falcon_state`` (:class:`~drivers.wire.FalconState`): ``position_workspace_m`` is the
   trainee's tip target, valid only when ``homing == 7``; presses of one button
@@ -137,8 +140,8 @@ class LiveConfig:
     divergence_rad: float = 0.05
     button_mask: int = CENTER_BUTTON
     valid_for_s: float = 0.03
-    max_input_rate_hz: float = 2000.0  # per input stream; the surplus of a flood is dropped before verification
-    input_burst: int = 16
+    input_mailbox: int = 64  # newest records kept per device stream between ticks
+    max_verify_per_tick: int = 32  # tags checked per stream per tick at most (a forged flood's cost bound)
     haptics: bool = True
     verdict_rate_hz: float = 50.0
     event_interval_s: float = 0.2  # at most one rejection / bad-record event per interval
@@ -163,9 +166,10 @@ class LiveConfig:
         positive("robot_stale_s", 1.0)
         positive("divergence_rad", 1.0)
         positive("valid_for_s", 0.05)
-        positive("max_input_rate_hz", 100_000.0)
-        if not (isinstance(self.input_burst, int) and 1 <= self.input_burst <= 1000):
-            raise LiveConfigError(f"input_burst must be an integer in [1, 1000], got {self.input_burst!r}")
+        for name in ("input_mailbox", "max_verify_per_tick"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and 1 <= v <= 4096):
+                raise LiveConfigError(f"{name} must be an integer in [1, 4096], got {v!r}")
         positive("verdict_rate_hz", self.rate_hz)
         positive("event_interval_s", 60.0)
         positive("status_rate_hz", 50.0)
@@ -238,10 +242,10 @@ class TwinLoop:
         self.telemetry_encoder = Encoder(config.sender + "/telemetry", key)
         self.falcon_in = InputStream(FalconState, key, StreamGuard(
             "Falcon state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.falcon_sender)}),
-            rebind_after_s=config.falcon_stale_s), config.max_input_rate_hz, config.input_burst, config.falcon_stale_s)
+            rebind_after_s=config.falcon_stale_s), rate_hz=2000.0, burst=16, max_age_s=config.falcon_stale_s)
         self.robot_in = InputStream(RobotState, key, StreamGuard(
             "robot state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.robot_sender)}),
-            rebind_after_s=config.robot_stale_s), config.max_input_rate_hz, config.input_burst, config.robot_stale_s)
+            rebind_after_s=config.robot_stale_s), rate_hz=2000.0, burst=16, max_age_s=config.robot_stale_s)
         self.operator_decoder = Decoder(OperatorCommand, key)
         self.operator_guard = StreamGuard("operator command", binding=Binding.ANY,
                                           senders=frozenset(sender_id_for(n) for n in config.operators), max_age_s=1.0)
@@ -279,39 +283,32 @@ class TwinLoop:
         self.compute_s: deque = deque(maxlen=config.timing_samples)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        bus.subscribe(keys.falcon_state, self._on_falcon)
-        bus.subscribe(keys.robot_state, self._on_robot)
+        # the two device streams go to mailboxes that keep the newest records without running Python
+        # per sample (a flood costs the loop nothing until a tick scans the newest few); each tick
+        # takes the newest acceptable record of each
+        self._falcon_box = bus.mailbox(keys.falcon_state, config.input_mailbox)
+        self._robot_box = bus.mailbox(keys.robot_state, config.input_mailbox)
         bus.subscribe(keys.robot_operator, self._on_operator)
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
-    def _accept(self, inp: InputStream, payload: bytes):
-        """Prefilter, verify, decode and guard one record (no loop lock held); the record if it may be acted on."""
-        rec, rebound = inp.offer(payload, self.clock_ns())
+    def _take_inputs(self, now_ns: int) -> None:
+        """Take the newest acceptable record of each device stream (the tick thread only)."""
+        rec, rebound = self.falcon_in.take(self._falcon_box.drain(), now_ns, self.config.max_verify_per_tick)
         if rebound:
-            self._session_events.append((inp.guard.what, f"{inp.guard.what}: a new session (a restarted node) is followed"))
-        return rec
-
-    def _on_falcon(self, payload: bytes) -> None:
-        rec = self._accept(self.falcon_in, payload)
-        if rec is None:
-            return
-        with self._lock:
-            if self._falcon is not None and rec.stream == self._falcon.stream and rec.seq <= self._falcon.seq:
-                return  # two callback threads raced: an older one of the same session lost
+            self._session_events.append(("Falcon state", "Falcon state: a new session (a restarted node) is followed"))
+            self._falcon_buttons = None  # a new session: its first record sets the baseline, it is no press
+        if rec is not None:
             buttons = rec.message.buttons
             if self._falcon_buttons is not None:
                 self._pressed |= buttons & ~self._falcon_buttons & self.config.button_mask
             self._falcon_buttons = buttons
             self._falcon = rec
-
-    def _on_robot(self, payload: bytes) -> None:
-        rec = self._accept(self.robot_in, payload)
-        if rec is None:
-            return
-        with self._lock:
-            if self._robot is None or rec.stream != self._robot.stream or rec.seq > self._robot.seq:
-                self._robot = rec
+        rec, rebound = self.robot_in.take(self._robot_box.drain(), now_ns, self.config.max_verify_per_tick)
+        if rebound:
+            self._session_events.append(("robot state", "robot state: a new session (a restarted driver) is followed"))
+        if rec is not None:
+            self._robot = rec
 
     def _on_operator(self, payload: bytes) -> None:
         rec = self.operator_decoder.decode(payload)
@@ -477,11 +474,10 @@ class TwinLoop:
         now_ns = self.clock_ns() if now_ns is None else int(now_ns)
         now_s = now_ns * 1e-9
         self.ticks += 1
+        self._take_inputs(now_ns)
+        falcon, robot, pressed = self._falcon, self._robot, self._pressed
+        self._pressed = 0
         with self._lock:
-            falcon, robot, pressed = self._falcon, self._robot, self._pressed
-            self._pressed = 0
-            self.falcon_in.mark_read()
-            self.robot_in.mark_read()
             reset, self._reset_requested = self._reset_requested, False
         self._input_events(now_s)
         if reset and self._latched is not None:

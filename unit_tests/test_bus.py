@@ -47,3 +47,45 @@ def test_zenoh_config_is_peer_mode_with_scouting_off_and_only_the_given_endpoint
     assert doc["scouting"]["gossip"]["enabled"] is False
     assert doc["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
     assert doc["connect"]["endpoints"] == ["tcp/127.0.0.1:7448"]
+
+
+def _zenoh_pair():
+    from drivers.bus import ZenohBus
+    from twin.rig import free_tcp_port
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    return ZenohBus(listen=[ep]), ZenohBus(connect=[ep])
+
+
+@pytest.mark.parametrize("backend", ["local", "zenoh"])
+def test_a_mailbox_keeps_the_newest_payloads_oldest_first_and_empties_when_drained(backend):
+    import time
+
+    from drivers.bus import LocalBus
+
+    if backend == "local":
+        rx = tx = LocalBus()
+    else:
+        rx, tx = _zenoh_pair()
+    try:
+        box = rx.mailbox("mb/test", 8)
+        probe = rx.mailbox("mb/probe", 1)
+        deadline = time.monotonic() + 10.0
+        while not probe.drain():  # the route is up once a probe gets through (zenoh declares asynchronously)
+            assert time.monotonic() < deadline, "no route to the subscriber"
+            tx.publish("mb/probe", b"p")
+            time.sleep(0.01)
+        for i in range(100):
+            tx.publish("mb/test", i.to_bytes(2, "little"))
+        got: list[int] = []
+        while len(got) < 8 and time.monotonic() < deadline:
+            got += [int.from_bytes(b, "little") for b in box.drain()]
+            if got and got[-1] == 99:
+                break
+            time.sleep(0.005)
+        assert got[-1] == 99 and got == sorted(got) and len(got) <= 8 * 2
+        assert box.drain() == []
+    finally:
+        rx.close()
+        if tx is not rx:
+            tx.close()

@@ -169,8 +169,8 @@ def test_bad_records_are_counted_and_never_acted_on(rig, default_scene):
     raw = bytearray(rig.falcon_enc.encode(good))
     raw[40] ^= 0xFF  # corrupt the payload: the tag no longer verifies
     rig.bus.publish(rig.keys.falcon_state, bytes(raw))
-    rig.bus.publish(rig.keys.robot_state, b"\x00" * 10)
     rig.arm(default_scene.home_q)
+    rig.bus.publish(rig.keys.robot_state, b"\x00" * 10)  # newer than the good one: it is looked at first
     r = rig.loop.tick()
     assert r.blocked == "NO_FALCON_STATE" and rig.approved == []
     assert rig.loop.rejected_records == 2
@@ -215,8 +215,7 @@ def test_the_button_edge_engages_the_rcm_at_the_port(default_scene, safety_gate,
     rig.falcon(port, pressed=1)  # another button: no effect
     rig.loop.tick()
     assert rig.loop.teleop.phase is Phase.FREE
-    rig.falcon(port, pressed=CENTER)
-    rig.falcon(port, pressed=0)  # the edge arrived between ticks: it is not lost
+    rig.falcon(port, pressed=CENTER)  # down: the press is the change between two accepted records
     rig.arm(rig.approved[-1].q)
     rig.loop.tick()
     assert rig.loop.teleop.phase is Phase.RCM
@@ -227,6 +226,8 @@ def test_the_button_edge_engages_the_rcm_at_the_port(default_scene, safety_gate,
 def test_a_press_away_from_the_port_is_refused(rig, default_scene):
     rig.arm(default_scene.home_q)  # tip 30 mm above the port
     rig.falcon(tip_above_home(default_scene))
+    rig.loop.tick()
+    rig.arm(default_scene.home_q)
     rig.falcon(tip_above_home(default_scene), pressed=CENTER)
     rig.loop.tick()
     assert rig.loop.teleop.phase is Phase.FREE
@@ -331,7 +332,7 @@ def test_the_loop_thread_approves_at_its_rate_and_stops(default_scene, safety_ga
 
 
 @pytest.mark.parametrize("bad", [dict(rate_hz=0.0), dict(falcon_stale_s=float("nan")), dict(robot_stale_s=-1.0), dict(valid_for_s=0.2),
-                                 dict(button_mask=3), dict(max_input_rate_hz=0.0), dict(input_burst=0)])
+                                 dict(button_mask=3), dict(input_mailbox=0), dict(max_verify_per_tick=10**6)])
 def test_bad_settings_are_refused_by_name(bad):
     with pytest.raises(LiveConfigError, match=next(iter(bad))):
         LiveConfig(**bad)
@@ -430,7 +431,9 @@ def test_a_replayed_falcon_record_is_refused(rig, default_scene):
     rig.arm(default_scene.home_q)
     raw = rig.falcon_enc.encode(FalconState((0.0, 0.0, 0.125), tuple(tip_above_home(default_scene)), (0.0,) * 3, 0, 0, 0, 7))
     rig.bus.publish(rig.keys.falcon_state, raw)
+    rig.loop.tick()
     rig.bus.publish(rig.keys.falcon_state, raw)
+    rig.loop.tick()
     assert rig.loop.falcon_in.guard.rejected == {"replayed": 1}
 
 
@@ -440,16 +443,16 @@ def test_a_second_falcon_session_is_refused_while_the_first_is_live_and_followed
     far = tip_above_home(default_scene) + np.array([0.0, 0.0, 0.05])
     msg = FalconState(tuple(DEFAULT_MAPPING.to_device(far)), tuple(far), (0.0,) * 3, 0, 0, 0, 7)
     now = time.monotonic_ns()
-    rig.loop.clock_ns = lambda: now
     rig.bus.publish(rig.keys.falcon_state, second.encode(msg, now))
-    assert _refused(rig.loop.falcon_in) == 1
+    rig.arm(rig.approved[-1].q, t_ns=now)
+    rig.loop.tick(now)
+    assert rig.loop.falcon_in.foreign_dropped == 1  # dropped on its header, before its tag was checked
     assert rig.loop._falcon.session_id == rig.falcon_enc.session_id
     later = now + int(2 * rig.loop.config.falcon_stale_s * 1e9)  # the first session has gone quiet
-    rig.loop.clock_ns = lambda: later
     rig.bus.publish(rig.keys.falcon_state, second.encode(msg, later))
-    assert rig.loop._falcon.session_id == second.session_id
     rig.arm(rig.approved[-1].q, t_ns=later)
-    rig.loop.tick()
+    rig.loop.tick(later)
+    assert rig.loop._falcon.session_id == second.session_id
     assert "SESSION_CHANGED" in rig.kinds()
 
 
@@ -487,21 +490,39 @@ def test_stopping_the_loop_sends_a_stop(rig, default_scene):
     assert len(rig.stops) == 1
 
 
-def test_a_flood_of_valid_records_is_cut_before_verification_and_the_newest_wins(rig, default_scene):
+def test_a_flood_of_valid_records_costs_one_verification_and_the_newest_wins(rig, default_scene):
     _ready(rig, default_scene)
     target = tip_above_home(default_scene)
     inp = rig.loop.falcon_in
     accepted0 = inp.decoder.accepted
-    t0 = time.monotonic()
-    for i in range(5000):
+    for i in range(5000):  # 10x the device rate for a second, all before the next tick
         rig.falcon(target + np.array([0.0, 0.0, 1e-6 * i]))
-    elapsed_s = time.monotonic() - t0
-    verified = inp.decoder.accepted - accepted0
-    budget = rig.loop.config.input_burst + rig.loop.config.max_input_rate_hz * elapsed_s + 1
-    assert verified <= budget and inp.flood_dropped == 5000 - verified
-    assert inp.superseded == verified - 1  # no tick ran: every accepted record but the first replaced an unread one
-    assert rig.loop.stats()["falcon_flood_dropped"] == inp.flood_dropped
-    assert rig.loop._falcon.message.position_workspace_m[2] > target[2]  # the slot holds a record of the flood, not an old one
+    rig.arm(rig.approved[-1].q)
+    rig.loop.tick()
+    assert inp.decoder.accepted - accepted0 == 1  # only the newest was even verified
+    assert inp.superseded == rig.loop.config.input_mailbox - 1  # the mailbox kept the newest 64; the rest were overwritten
+    assert rig.loop._falcon.message.position_workspace_m[2] == pytest.approx(target[2] + 1e-6 * 4999, abs=1e-12)
+
+
+def test_a_flood_of_forged_records_in_the_live_session_costs_bounded_work_and_the_genuine_record_still_wins(rig, default_scene):
+    _ready(rig, default_scene)
+    inp = rig.loop.falcon_in
+    forger = Encoder("falcon-driver", AuthKey.generate())
+    forger.session_id = rig.falcon_enc.session_id  # the live session's header, a tag it cannot make
+    far = tip_above_home(default_scene) + np.array([0.0, 0.05, 0.0])
+    forged = FalconState(tuple(DEFAULT_MAPPING.to_device(far)), tuple(far), (0.0,) * 3, 0, 0, 0, 7)
+    rig.falcon(tip_above_home(default_scene))  # the genuine record, then a burst of forgeries after it
+    for _ in range(20):
+        rig.bus.publish(rig.keys.falcon_state, forger.encode(forged))
+    rig.arm(rig.approved[-1].q)
+    rig.loop.tick()
+    assert inp.decoder.rejected == {"bad_tag": 20} and rig.loop._falcon.session_id == rig.falcon_enc.session_id
+    assert np.linalg.norm(np.asarray(rig.loop._falcon.message.position_workspace_m) - far) > 0.04
+    for _ in range(1000):
+        rig.bus.publish(rig.keys.falcon_state, forger.encode(forged))
+    rig.loop.tick()
+    assert inp.decoder.rejected["bad_tag"] == 20 + rig.loop.config.max_verify_per_tick  # bounded: the rest dropped unverified
+    assert inp.flood_dropped == rig.loop.config.input_mailbox - rig.loop.config.max_verify_per_tick
 
 
 def test_a_flood_of_bad_operator_records_gives_one_event_per_interval(rig, default_scene):
