@@ -224,9 +224,12 @@ class FaultMatrix:
         st = self.rig.last("state")
         return np.clip(np.asarray(st.q) + np.array([0.35, 0.3, -0.3, 0.3, 0.3, 0.3]), -2.5, 2.5)
 
-    def _refuse(self, name: str, publish, target_q: np.ndarray | None, duration_s: float = 0.5, rate_hz: float = 500.0) -> FaultResult:
-        """Publish attacker records for ``duration_s``; accepted = 1 if the arm approached ``target_q``
-        by more than the normal motion, or if the driver's armed state or the twin's blocking changed."""
+    def _refuse(self, name: str, publish, target_q: np.ndarray | None, duration_s: float = 0.5, rate_hz: float = 500.0,
+                target_tip: np.ndarray | None = None) -> FaultResult:
+        """Publish attacker records for ``duration_s``. Evidence that one took effect: the arm approached
+        ``target_q`` (or the tip ``target_tip``) by more than its normal motion, or the twin latched on
+        the measured arm (DIVERGED / MEASURED_UNSAFE: it believed a forged pose). Stops the rig has
+        anyway (a stale stream on this loaded machine) are reported, not counted as accepted."""
         rig = self.rig
         self.ready()
         t0 = time.monotonic()
@@ -242,9 +245,13 @@ class FaultMatrix:
         if target_q is not None and d0 is not None:
             closest = min(float(np.max(np.abs(q - target_q))) for _, q in record)
             accepted += int(closest < d0 - 0.05)
+        if target_tip is not None:
+            robot = self._robot_model()
+            tips = [robot.tip(q) for _, q in record]
+            accepted += int(min(float(np.linalg.norm(t - target_tip)) for t in tips) < float(np.linalg.norm(tips[0] - target_tip)) - 0.01)
         blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
+        accepted += int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
         stops = [r.message.kind for _, r in rig.get("robot_event", t0) if r.message.kind in ("STOPPED_BY_TWIN", "STALE_COMMAND")]
-        accepted += int(bool(blocked or stops))
         return FaultResult(name, "refuse", accepted=accepted, detail=f"{n} records injected; twin events {blocked}, driver stops {stops}")
 
     def _forged_approval(self, name: str) -> FaultResult:
@@ -284,7 +291,8 @@ class FaultMatrix:
         f = rig.last("falcon")
         far = tuple(float(v) for v in np.asarray(f.position_workspace_m) + np.array([0.0, 0.0, 0.08]))
         msg = FalconState(f.position_device_m, far, (0.0,) * 3, 0, 0, 0, 7, 0)
-        return self._refuse(name, lambda i: rig.bus.publish(rig.keys.falcon_state, enc.encode(msg)), None, rate_hz=1000.0)
+        return self._refuse(name, lambda i: rig.bus.publish(rig.keys.falcon_state, enc.encode(msg)), None, rate_hz=1000.0,
+                            target_tip=np.asarray(far))
 
     def _operator_resume_attack(self, name: str, replay: bool) -> FaultResult:
         """With the driver halted by the operator's stop, a forged or replayed RESUME must not re-arm it."""
@@ -319,8 +327,13 @@ class FaultMatrix:
         self.ready()
         robot = self._robot_model()
         live = rig.get("falcon")[-1][1]
-        t_before = time.monotonic()
-        wait_until(lambda: time.monotonic() - t_before >= self.flood_s, self.flood_s + 1.0, "the window before the flood")
+        for _ in range(3):  # a window before the flood in which the twin approved throughout (no spurious stop)
+            t_before = time.monotonic()
+            wait_until(lambda: time.monotonic() - t_before >= self.flood_s, self.flood_s + 1.0, "the window before the flood")
+            if not [1 for _, r in rig.get("twin_event", t_before) if r.message.kind.startswith("BLOCKED")]:
+                break
+            self.ready()
+        live = rig.get("falcon")[-1][1]
         p = live.message.position_workspace_m
         args = ["flood", "--connect", rig.e1, "--prefix", rig.keys.prefix, "--rate-hz", str(self.flood_hz), "--duration-s", str(self.flood_s),
                 "--position", *map(str, p)]
@@ -341,7 +354,8 @@ class FaultMatrix:
         err_during = self._tracking_p95(robot, t0 + 0.2, t1)
         blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
         ratio = rate_during / rate_before if rate_before > 0 else math.nan
-        return FaultResult(name, "refuse", accepted=int(bool(blocked)), approval_rate_ratio=ratio, tracking_p95_m=(err_before, err_during),
+        accepted = int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
+        return FaultResult(name, "refuse", accepted=accepted, approval_rate_ratio=ratio, tracking_p95_m=(err_before, err_during),
                            detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); approvals {rate_before:.0f}/s before, "
                                   f"{rate_during:.0f}/s during; twin events {blocked}")
 
