@@ -1,7 +1,8 @@
-"""Shared fixtures for hardware-in-the-loop tests: free loopback ports and node processes.
+"""Shared fixtures for hardware-in-the-loop tests: free loopback ports, node processes, deployment keys.
 
 Every node runs in its own process (``python -m ...`` or ``pcnl-twin ...``), on
-127.0.0.1 only, and is terminated (then killed) at teardown.
+127.0.0.1 only, and is terminated (then killed) at teardown. Nodes refuse to run
+without the deployment key: give each one ``key_file.args`` (``--key-file PATH``).
 """
 
 from __future__ import annotations
@@ -11,9 +12,12 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+from drivers.auth import AuthKey, write_key_file
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -64,11 +68,18 @@ class NodeProcess:
         self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, env=full_env)
 
     def log(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors="replace")
 
     def alive(self) -> bool:
         return self.proc.poll() is None
+
+    def kill(self, timeout_s: float = 5.0) -> int:
+        """SIGKILL: the node dies at once, without any clean-up of its own (a crash)."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        return self.proc.wait(timeout=timeout_s)
 
     def stop(self, timeout_s: float = 5.0) -> int | None:
         if self.proc.poll() is None:
@@ -78,8 +89,34 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=timeout_s)
-        self._log.close()
+        if not self._log.closed:
+            self._log.close()
         return self.proc.returncode
+
+
+@dataclass(frozen=True)
+class KeyFile:
+    """A deployment key file (mode 0600) and the key it holds."""
+
+    path: Path
+    key: AuthKey
+
+    @property
+    def args(self) -> list[str]:
+        """The command-line arguments that give a node this key."""
+        return ["--key-file", str(self.path)]
+
+
+def make_key_file(directory) -> KeyFile:
+    """Write a fresh deployment key to ``directory``/deploy.key (as ``pcnl-twin keygen`` does)."""
+    path = Path(directory) / "deploy.key"
+    return KeyFile(path, write_key_file(path))
+
+
+@pytest.fixture
+def key_file(tmp_path) -> KeyFile:
+    """A fresh deployment key for one test's nodes (pass ``key_file.args`` to every node)."""
+    return make_key_file(tmp_path)
 
 
 @pytest.fixture
