@@ -40,8 +40,8 @@ from drivers.wire import (
 )
 from twin.rig import PYTHON, FalconScript, NodeProcess, RearmError, ShadowRig, time_to_rest, wait_until
 
-#: twin block causes that mean "everything is up, waiting for the operator"
-WAITING_FOR_OPERATOR = ("ROBOT_NOT_READY", "ROBOT_DISARMED")
+#: twin block causes that mean "everything is up, waiting for the operator" (the latches too: the operator's reset clears them)
+WAITING_FOR_OPERATOR = ("ROBOT_NOT_READY", "ROBOT_DISARMED", "DIVERGED", "MEASURED_UNSAFE")
 
 
 @dataclass(frozen=True)
@@ -148,8 +148,12 @@ class FaultMatrix:
 
     def _stop_fault(self, name: str, inject, recover) -> FaultResult:
         rig = self.rig
-        self.ready()
-        t0 = time.monotonic()
+        for _ in range(3):  # the arm must be moving when the fault hits (a spurious stop just before voids the measurement)
+            self.ready()
+            t0 = time.monotonic()
+            record = rig.motion_record(t0 - 0.05)
+            if any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record):
+                break
         t_applied = inject()
         if isinstance(t_applied, float):
             t0 = t_applied  # the fault's own time of effect (a mock fault, stamped where it was applied)
@@ -233,7 +237,6 @@ class FaultMatrix:
         rig = self.rig
         self.ready()
         t0 = time.monotonic()
-        d0 = None if target_q is None else float(np.max(np.abs(np.asarray(rig.last("state").q) - target_q)))
         n, period = 0, 1.0 / rate_hz
         while time.monotonic() - t0 < duration_s:
             publish(n)
@@ -242,13 +245,22 @@ class FaultMatrix:
         wait_until(lambda: time.monotonic() - t0 >= duration_s + 0.2, 1.0, "the settling window")
         record = rig.motion_record(t0)
         accepted = 0
-        if target_q is not None and d0 is not None:
-            closest = min(float(np.max(np.abs(q - target_q))) for _, q in record)
-            accepted += int(closest < d0 - 0.05)
+        if target_q is not None:
+            # the arm followed something other than the twin: measured joints away from the twin's own approvals
+            moves = [(t, np.asarray(r.message.q)) for t, r in rig.get("approved", t0 - 0.2) if r.message.action == ApprovalAction.MOVE]
+            if moves:
+                ts = np.array([t for t, _ in moves])
+                worst = 0.0
+                for t, q in record[::5]:
+                    i = int(np.clip(np.searchsorted(ts, t - 0.01), 0, len(moves) - 1))
+                    worst = max(worst, float(np.max(np.abs(q - moves[i][1]))))
+                accepted += int(worst > 0.03)
         if target_tip is not None:
+            # the twin followed the forged grip: an approved tip moved toward the forged target (+x, out of the circle's plane)
             robot = self._robot_model()
-            tips = [robot.tip(q) for _, q in record]
-            accepted += int(min(float(np.linalg.norm(t - target_tip)) for t in tips) < float(np.linalg.norm(tips[0] - target_tip)) - 0.01)
+            moves = [np.asarray(r.message.q) for _, r in rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE]
+            x0 = float(robot.tip(moves[0])[0]) if moves else 0.0
+            accepted += int(any(float(robot.tip(q)[0]) - x0 > 0.02 for q in moves[::10]))
         blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
         accepted += int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
         stops = [r.message.kind for _, r in rig.get("robot_event", t0) if r.message.kind in ("STOPPED_BY_TWIN", "STALE_COMMAND")]
@@ -289,7 +301,7 @@ class FaultMatrix:
         rig = self.rig
         enc = Encoder("falcon-driver", AuthKey.generate())
         f = rig.last("falcon")
-        far = tuple(float(v) for v in np.asarray(f.position_workspace_m) + np.array([0.0, 0.0, 0.08]))
+        far = tuple(float(v) for v in np.asarray(f.position_workspace_m) + np.array([0.08, 0.0, 0.0]))  # out of the circle's y-z plane
         msg = FalconState(f.position_device_m, far, (0.0,) * 3, 0, 0, 0, 7, 0)
         return self._refuse(name, lambda i: rig.bus.publish(rig.keys.falcon_state, enc.encode(msg)), None, rate_hz=1000.0,
                             target_tip=np.asarray(far))
