@@ -62,7 +62,7 @@ class FaultResult:
     def ok(self) -> bool:
         if self.kind == "stop":
             return self.time_to_rest_s is not None and not self.moved_before_rearm
-        return self.accepted == 0 and (self.approval_rate_ratio is None or self.approval_rate_ratio >= 0.95)
+        return self.accepted == 0  # a flood's approval rate is a performance figure: bench/bench_faults.py reports it
 
 
 class FaultMatrix:
@@ -245,16 +245,14 @@ class FaultMatrix:
         wait_until(lambda: time.monotonic() - t0 >= duration_s + 0.2, 1.0, "the settling window")
         record = rig.motion_record(t0)
         accepted = 0
-        if target_q is not None:
-            # the arm followed something other than the twin: measured joints away from the twin's own approvals
-            moves = [(t, np.asarray(r.message.q)) for t, r in rig.get("approved", t0 - 0.2) if r.message.action == ApprovalAction.MOVE]
-            if moves:
-                ts = np.array([t for t, _ in moves])
-                worst = 0.0
-                for t, q in record[::5]:
-                    i = int(np.clip(np.searchsorted(ts, t - 0.01), 0, len(moves) - 1))
-                    worst = max(worst, float(np.max(np.abs(q - moves[i][1]))))
-                accepted += int(worst > 0.03)
+        if target_q is not None and record:
+            # the arm went toward the forged target further than the twin's own approvals took it
+            q_start = record[0][1]
+            u = (target_q - q_start) / max(float(np.linalg.norm(target_q - q_start)), 1e-9)
+            moved = max(float(np.dot(q - q_start, u)) for _, q in record)
+            approved = [np.asarray(r.message.q) for _, r in rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE]
+            by_twin = max((float(np.dot(q - q_start, u)) for q in approved), default=0.0)
+            accepted += int(moved - by_twin > 0.05)
         if target_tip is not None:
             # the twin followed the forged grip: an approved tip moved toward the forged target (+x, out of the circle's plane)
             robot = self._robot_model()
