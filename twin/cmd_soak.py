@@ -15,7 +15,7 @@ from pathlib import Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, default=10.0, help="how long to run (default %(default)s)")
     p.add_argument("--seed", type=int, default=1, help="seed of the fault schedule (default %(default)s)")
-    p.add_argument("--warmup-s", type=float, default=30.0, help="teleoperation before the memory baseline (default %(default)s)")
+    p.add_argument("--warmup-s", type=float, default=90.0, help="teleoperation before the memory baseline (default %(default)s)")
     p.add_argument("--out", type=Path, default=None, help="keep the nodes' logs and a summary.json here")
 
 

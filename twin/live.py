@@ -153,7 +153,7 @@ class LiveConfig:
     falcon_sender: str = FALCON_SENDER
     robot_sender: str = ROBOT_SENDER
     operators: tuple[str, ...] = ("operator",)
-    timing_samples: int = 200_000  # per-tick compute times kept for the statistics
+    timing_samples: int = 20_000  # per-tick compute times kept for the statistics (the last 40 s at 500 Hz)
 
     def __post_init__(self) -> None:
         def positive(name: str, hi: float = math.inf) -> None:

@@ -100,11 +100,11 @@ class NodeProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def kill(self) -> None:
-        """SIGKILL, and reap it."""
+    def kill(self, timeout_s: float = 10.0) -> int:
+        """SIGKILL: the node dies at once, without any clean-up of its own (a crash); reaped."""
         if self.proc.poll() is None:
             self.proc.kill()
-        self.proc.wait(timeout=10.0)
+        return self.proc.wait(timeout=timeout_s)
 
     def pause(self) -> None:
         self.proc.send_signal(signal.SIGSTOP)
@@ -131,7 +131,8 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=timeout_s)
-        self._log.close()
+        if not self._log.closed:
+            self._log.close()
         return self.proc.returncode
 
 

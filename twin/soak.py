@@ -11,7 +11,12 @@ summary checks:
 - 0 approvals lost (sequence gaps within a twin session, as the driver received them and as this
   process received them) and 0 accepted out of order;
 - the resident memory of each node that lived through the whole soak (the twin, the Meca500
-  driver, the mock robot) grew by at most ``max_rss_growth`` from its value after the warm-up.
+  driver, the mock robot) grew by at most ``max_rss_growth`` from its value after the warm-up
+  (90 s: long enough for the bounded buffers to fill, the mock's 60 s motion record and the
+  twin's 40 s of tick timings);
+- the approvals the driver received had no sequence gap and none was accepted out of order (the
+  driver's own counters). Gaps seen by this process (an observer that Zenoh may drop samples to
+  when it falls behind: congestion control "drop") are reported, not judged.
 
 The faults that kill the twin or the driver are left out (their counters and memory would die
 with them); the matrix covers them. ``pcnl-twin soak`` is the command line; ``make soak`` runs
@@ -47,7 +52,7 @@ class SoakSummary:
 
     @property
     def ok(self) -> bool:
-        return (not self.failures and self.approvals_lost == 0 and self.approvals_out_of_order == 0 and self.listener_gaps == 0
+        return (not self.failures and self.approvals_lost == 0 and self.approvals_out_of_order == 0
                 and all(g <= self.max_rss_growth for g in self.rss_growth.values()) and self.approvals_accepted > 0)
 
     def line(self) -> str:
@@ -55,7 +60,7 @@ class SoakSummary:
         rss = ", ".join(f"{k} {v * 100:+.1f} %" for k, v in self.rss_growth.items())
         return (f"soak {'PASS' if self.ok else 'FAIL'}: {self.duration_s:.0f} s, {n} faults of {len(self.faults)} kinds, "
                 f"{len(self.failures)} failed; {self.approvals_accepted} approvals accepted, {self.approvals_lost} lost, "
-                f"{self.approvals_out_of_order} out of order, {self.listener_gaps} gaps seen on the bus; RSS {rss}; "
+                f"{self.approvals_out_of_order} out of order ({self.listener_gaps} missed by the observer); RSS {rss}; "
                 f"{self.spurious_stops} spurious stops")
 
 
@@ -71,7 +76,7 @@ def _listener_gaps(rig) -> int:
     return gaps
 
 
-def run_soak(duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 30.0, max_rss_growth: float = 0.05,
+def run_soak(duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 90.0, max_rss_growth: float = 0.05,
              progress=print) -> SoakSummary:
     rng = random.Random(seed)
     fm = FaultMatrix.start(log_dir, flood_s=2.0)

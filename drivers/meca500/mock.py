@@ -32,6 +32,7 @@ line per request on a loopback TCP port.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import socket
@@ -267,8 +268,10 @@ class MockMeca500:
 
     def motion_record(self, since_s: float = 0.0) -> list[tuple[float, tuple, tuple]]:
         """(t_mono_s, q rad, qd rad/s) per engine tick, oldest first."""
-        with self._lock:
-            return [r for r in self.record if r[0] >= since_s]
+        with self._lock:  # from the newest back: a query of the recent past costs its length, not the record's
+            out = list(itertools.takewhile(lambda r: r[0] >= since_s, reversed(self.record)))
+        out.reverse()
+        return out
 
     def drop_connection(self) -> None:
         """Sudden disconnect: the socket is shut down without any message."""
