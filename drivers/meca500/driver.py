@@ -428,6 +428,8 @@ class Meca500Driver:
     def _carry_out(self, step: Step) -> None:
         """Send what the supervisor decided (call with self._lock held or from the loop)."""
         if step.kind == "move" and self._connected:
+            if time.monotonic_ns() > self.supervisor.expires_ns:
+                return  # the approval ran out while this step was made (e.g. the process was frozen): send nothing
             self.robot.MoveJointsVel(*[v * _DEG for v in step.qd])
             self.commands_sent += 1
         elif step.kind == "stop" and self._connected:
