@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
                 except Exception as exc:  # noqa: BLE001 - a row that could not run is reported as such
                     print(f"  {name}: could not run: {type(exc).__name__}: {str(exc)[:200]}")
     finally:
-        spurious = fm.spurious_stops
+        spurious, restarts = fm.spurious_stops, fm.rig_restarts
         fm.close()
     rows, out = [], {}
     for name in FaultMatrix.FAULTS:
@@ -62,9 +62,9 @@ def main(argv: list[str] | None = None) -> None:
             rows.append([name, len(rs), "-", "-", f"{acc} accepted {extra}", "ok" if acc == 0 and all(x >= 0.95 for x in ratios) else "MISS"])
             out[name] = {"n": len(rs), "accepted": acc, "approval_rate_ratio_min": min(ratios) if ratios else None,
                          "tracking_p95_m": trk}
-    print_table(f"fault matrix ({rounds} rounds, load {os.getloadavg()[0]:.1f}; spurious stops {spurious})",
+    print_table(f"fault matrix ({rounds} rounds, load {os.getloadavg()[0]:.1f}; spurious stops {spurious}; rig restarts {restarts})",
                 ["fault", "n", "rest median ms", "rest max ms", "check", "goal"], rows)
-    path = write_result("faults", {"rounds": rounds, "goal_rest_s": GOAL_S, "spurious_stops": spurious, "faults": out})
+    path = write_result("faults", {"rounds": rounds, "goal_rest_s": GOAL_S, "spurious_stops": spurious, "rig_restarts": restarts, "faults": out})
     print(f"  written {path}")
 
 

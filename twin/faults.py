@@ -87,16 +87,26 @@ class FaultMatrix:
         self.flood_hz = flood_hz
         self.robot = None
         self.spurious_stops = 0  # re-arms needed that no injected fault explains (reported, never hidden)
+        self.rig_restarts = 0  # whole-rig restarts when it could not be brought back (reported, never hidden)
         self._armed_once = False
+        self._log_dir = None
 
     @classmethod
     def start(cls, log_dir=None, **kw) -> "FaultMatrix":
         """A rig with a circling Falcon, started, armed and moving."""
-        rig = ShadowRig(log_dir, falcon=FalconScript(hand_path="circle", homing_start_s=1.5))
-        rig.start()
+        rig = cls._new_rig(log_dir)
         fm = cls(rig, **kw)
+        fm._log_dir = log_dir
         fm.ready()
         return fm
+
+    @staticmethod
+    def _new_rig(log_dir) -> ShadowRig:
+        import tempfile
+        from pathlib import Path
+
+        d = Path(tempfile.mkdtemp(prefix="rig-", dir=log_dir)) if log_dir is not None else None
+        return ShadowRig(d, falcon=FalconScript(hand_path="circle", homing_start_s=1.5)).start()
 
     # ------------------------------------------------------------------ state
 
@@ -118,7 +128,18 @@ class FaultMatrix:
         return st is not None and st.blocked in WAITING_FOR_OPERATOR and fresh_robot and robot is not None and not robot.flags & RobotFlags.ARMED
 
     def ready(self) -> None:
-        """Every node up, the driver armed, teleoperation running and the arm moving."""
+        """Every node up, the driver armed, teleoperation running and the arm moving. If the rig cannot be
+        brought back (after an earlier fault), it is replaced by a fresh one once, and counted."""
+        try:
+            self._ready()
+        except TimeoutError:
+            self.rig.close()
+            self.rig_restarts += 1
+            self.rig = self._new_rig(self._log_dir)
+            self._armed_once = False
+            self._ready()
+
+    def _ready(self) -> None:
         rig = self.rig
         for name, start in (("twin-node", rig.start_twin), ("meca500-driver", rig.start_driver), ("falcon-driver", rig.start_falcon)):
             n = rig.nodes.get(name)

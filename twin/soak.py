@@ -108,6 +108,9 @@ def run_soak(duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 9
             progress(f"  {time.monotonic() - t_start:6.0f} s  {name}: {'ok' if r.ok else 'FAILED'}"
                      + (f", at rest after {r.time_to_rest_s * 1e3:.0f} ms" if r.time_to_rest_s is not None else "")
                      + ("" if r.ok else f" ({r.detail})"))
+        if fm.rig is not rig:  # the rig had to be replaced: its counters and memory are not the soak's
+            failures.append(FaultResult("rig restart", "stop", detail=f"{fm.rig_restarts} whole-rig restarts"))
+            rig = fm.rig
         rss1 = {n: rig.nodes[n].rss_bytes() for n in LONG_LIVED}
         gaps = _listener_gaps(rig)
         rig.nodes["meca500-driver"].stop()
