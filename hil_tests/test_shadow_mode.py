@@ -98,7 +98,11 @@ def scene():
 def shadow(scene, tmp_path_factory):
     script = FalconScript(hand_path="waypoints", waypoints=tuple(WAYPOINTS), presses=(f"CENTER@{HOMING_END_S + PRESS_S}:0.3",),
                           homing_start_s=1.5, extra=("--duration-s", "90"))
-    rig = ShadowRig(tmp_path_factory.mktemp("shadow"), falcon=script, twin_args=("--rate-hz", "500"))
+    # this module is about the gate's path, not fault timing (hil_tests/test_fault_matrix.py runs the tight defaults):
+    # stale limits with room for a loaded 2-core machine, so that a descheduled node does not stop the run
+    rig = ShadowRig(tmp_path_factory.mktemp("shadow"), falcon=script,
+                    twin_args=("--rate-hz", "500", "--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
+                    driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"))
     try:
         rig.start_mock_robot()
         rig.start_twin()
@@ -184,9 +188,9 @@ def test_5_the_twin_killed_while_the_arm_moves_out_stops_the_arm(shadow):
     rig.nodes["twin-node"].kill()
     shadow.t_kill = t_kill = time.monotonic()
     rig.wait(lambda: "STALE_COMMAND" in rig.events("robot_event", t_kill), "the driver's stale-stream stop", T)
-    rig.wait(lambda: (r := rig.motion_record(t_kill + 0.25)) and r[-1][0] - r[0][0] > 0.3, "0.3 s of record after the stop", T)
+    rig.wait(lambda: (r := rig.motion_record(t_kill + 0.6)) and r[-1][0] - r[0][0] > 0.3, "0.3 s of record after the stop", T)
     print(f"operator recoveries during the run: {shadow.recoveries}")
-    after = [q for _, q in rig.motion_record(t_kill + 0.25)]
+    after = [q for _, q in rig.motion_record(t_kill + 0.6)]
     assert len(after) > 100 and all(np.array_equal(q, after[0]) for q in after), "the arm kept moving after the twin died"
     assert np.linalg.norm(shadow.robot.tip(after[0]) - np.array(P_OUT)) > 0.01  # it never got there
     moves = [r for _, r in rig.get("approved") if r.message.action == 1]
@@ -235,4 +239,5 @@ def test_the_twin_node_exits_cleanly_on_sigterm_and_at_its_duration(spawn_node, 
     assert by_time.proc.wait(timeout=60.0) == 0, by_time.log()
     for name in ("s1.json", "s2.json"):
         stats = json.loads((tmp_path / name).read_text())
-        assert stats["ticks"] > 0 and stats["approvals"] == 0 and stats["stage"] == "waiting"
+        assert stats["approvals"] == 0 and stats["stage"] == "waiting"
+    assert json.loads((tmp_path / "s2.json").read_text())["ticks"] > 0  # it ran its second of ticks

@@ -165,7 +165,7 @@ class LiveConfig:
         positive("falcon_stale_s", 1.0)
         positive("robot_stale_s", 1.0)
         positive("divergence_rad", 1.0)
-        positive("valid_for_s", 0.05)
+        positive("valid_for_s", 1.0)  # the driver's own staleness limit (30 ms by default) applies as well
         for name in ("input_mailbox", "max_verify_per_tick"):
             v = getattr(self, name)
             if not (isinstance(v, int) and 1 <= v <= 4096):

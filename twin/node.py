@@ -36,6 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate-hz", type=float, default=500.0, help="loop rate (default %(default)s)")
     p.add_argument("--falcon-stale-ms", type=float, default=30.0, help="a Falcon stream older than this stops the arm (default %(default)s)")
     p.add_argument("--robot-stale-ms", type=float, default=40.0, help="a robot-state stream older than this stops the arm (default %(default)s)")
+    p.add_argument("--valid-for-ms", type=float, default=30.0, help="validity of each approval (default %(default)s; the driver's own limit applies too)")
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument("--operator", action="append", default=None, metavar="NAME",
                    help="identity whose operator commands (reset) the twin obeys, repeatable (default: operator)")
@@ -66,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
             rate_hz=args.rate_hz,
             falcon_stale_s=args.falcon_stale_ms * 1e-3,
             robot_stale_s=args.robot_stale_ms * 1e-3,
+            valid_for_s=args.valid_for_ms * 1e-3,
             operators=tuple(args.operator or ("operator",)),
             divergence_rad=args.divergence_rad,
             button_mask=_BUTTONS[args.button],

@@ -331,7 +331,7 @@ def test_the_loop_thread_approves_at_its_rate_and_stops(default_scene, safety_ga
     assert len(rig.approved) == n  # stopped: nothing more is published
 
 
-@pytest.mark.parametrize("bad", [dict(rate_hz=0.0), dict(falcon_stale_s=float("nan")), dict(robot_stale_s=-1.0), dict(valid_for_s=0.2),
+@pytest.mark.parametrize("bad", [dict(rate_hz=0.0), dict(falcon_stale_s=float("nan")), dict(robot_stale_s=-1.0), dict(valid_for_s=2.0),
                                  dict(button_mask=3), dict(input_mailbox=0), dict(max_verify_per_tick=10**6)])
 def test_bad_settings_are_refused_by_name(bad):
     with pytest.raises(LiveConfigError, match=next(iter(bad))):

@@ -35,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="identity whose operator commands are obeyed, repeatable (default: operator)")
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument("--stats-json", default=None, help="write the driver's counters here at exit")
+    p.add_argument("--monitor-stale-s", type=float, default=0.03, help="no new robot sample for this long stops the arm (default %(default)s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
             monitoring_interval_s=args.monitoring_interval_s,
             staleness_s=args.staleness_s,
             vel_timeout_s=args.vel_timeout_s,
+            monitor_stale_s=args.monitor_stale_s,
             approver=args.approver,
             operators=tuple(args.operator or ("operator",)),
             key=key,
