@@ -21,7 +21,8 @@ import numpy as np
 
 from bench.common import gc_paused, print_table, stats_us, write_result
 from drivers import wire
-from drivers.falcon import codec, firmware as fw, kinematics as kin, mock as fm
+from drivers.auth import AuthKey
+from drivers.falcon import codec, firmware as fw, grips, kinematics as kin, mock as fm
 from drivers.falcon.device import DeviceConfig, FalconDevice
 
 LOOP_S = 10.0
@@ -32,7 +33,7 @@ def _hand_mock() -> fm.MockFalcon:
     def wander(t):
         return (0.02 * math.sin(1.3 * t), 0.015 * math.cos(0.9 * t), 0.125 + 0.01 * math.sin(0.7 * t))
 
-    m = fm.MockFalcon(grip=fm.HandModel(target=fm.homing_motion(then=wander, start_s=0.05, duration_s=0.4)))
+    m = fm.MockFalcon(grip=grips.HandModel(target=grips.homing_motion(then=wander, start_s=0.05, duration_s=0.4)))
     fw.load_firmware(m, fw.synthetic_image())
     return m
 
@@ -90,7 +91,7 @@ def run_costs(n: int = 5000) -> dict:
     fk.solve_encoders(enc[0])
     force = (0.5, -1.0, 2.0)
     state = wire.FalconState((0.0, 0.0, 0.12), (0.18, 0.0, 0.16), (0.0, 0.0, 0.0), 0, 0, 0, 7, 1)
-    encoder = wire.Encoder("bench")
+    encoder = wire.Encoder("bench", AuthKey.generate())
     m = _hand_mock()
     dev = FalconDevice(m)
     for _ in range(50):

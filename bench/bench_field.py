@@ -1,6 +1,6 @@
 """Haptic field benchmark: bake cost, lookup time per query, baked-vs-exact error.
 
-Case A (the issue's sizing): 5 synthetic demonstrations of 300 mm each (a descending
+Case A (the sizing case): 5 synthetic demonstrations of 300 mm each (a descending
 spiral from the top of the box into a port, then a curve to one of 5 stones), re-sampled
 every 0.5 mm (3005 points), baked over a 120 x 120 x 150 mm box at 1 mm (121 x 121 x 151 =
 2.2 M nodes) with the default profile, sigma 1.5 mm, truncation ratio 1e-9, one thread.
@@ -11,7 +11,7 @@ default scene, which share their approach above the port), over its default box.
 Per query, in the same run and on the same random points of the box: the baked scalar
 lookup ``BakedField.force_xyz`` (the 1 kHz path) beside the exact evaluation
 ``PotentialField.force`` (numpy over all N points). Each call is timed on its own with
-``time.perf_counter_ns`` and the GC paused. Goals (issue 5): bake <= 20 s, lookup median
+``time.perf_counter_ns`` and the GC paused. Goals: bake <= 20 s, lookup median
 <= 10 us.
 
     python -m bench field        # or: python bench/bench_field.py
@@ -32,7 +32,8 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import gc_paused, print_table, stats_us, write_result  # noqa: E402
-from haptics.bake import GridSpec, bake_field, truncated_terms  # noqa: E402
+from haptics.bake import bake_field, truncated_terms  # noqa: E402
+from haptics.baked import GridSpec  # noqa: E402
 from haptics.field import PotentialField  # noqa: E402
 from haptics.profile import FieldGeometry  # noqa: E402
 

@@ -9,7 +9,7 @@ The peer, in the same run: the python-fcl calls the gate made for each command (
 in a separate pass, then replayed on the same objects with the same transforms, each call
 timed alone). ``gate - fcl`` is the cost of the gate's own Python (kinematics, broad phase,
 transforms, the exact crossing tests, verdict building). Two interleaved rounds each.
-Goal (issue 4): median <= 150 us and p99 <= 1 ms per check on this 2-core machine.
+Goal: median <= 150 us and p99 <= 1 ms per check on this 2-core machine.
 
 ``python -m bench gate`` or ``python -m bench.bench_gate [--stone NAME] [--speed-m-s V]``.
 """
@@ -49,7 +49,7 @@ def make_stream(scene, stone: str, speed_m_s: float, period_s: float = 1e-3) -> 
 
 
 class _Recorder:
-    """Stands in for the fcl module inside twin.gate / twin.gate_geometry and records calls."""
+    """Stands in for the fcl module inside twin.gate.core / twin.gate.geometry and records calls."""
 
     def __init__(self, fcl):
         self._fcl = fcl
@@ -73,19 +73,19 @@ class _Recorder:
 def record_fcl_calls(gate, stream, rcm) -> list[list]:
     import fcl
 
-    import twin.gate as tg
-    import twin.gate_geometry as tgg
+    import twin.gate.core as gate_core
+    import twin.gate.geometry as gate_geometry
 
     rec = _Recorder(fcl)
     per_cmd = []
-    tg.fcl, tgg.fcl = rec, rec
+    gate_core.fcl, gate_geometry.fcl = rec, rec
     try:
         for k in range(1, len(stream)):
             rec.calls = []
             gate.check(stream[k - 1], stream[k], rcm)
             per_cmd.append(rec.calls)
     finally:
-        tg.fcl, tgg.fcl = fcl, fcl
+        gate_core.fcl, gate_geometry.fcl = fcl, fcl
     return per_cmd
 
 
@@ -167,14 +167,16 @@ def main(argv=None) -> dict:
     res_gate = stats_us(gate_outer)
     res_inner = stats_us(gate_inner)
     res_fcl = stats_us(fcl_all)
+    columns = ("median_us", "p90_us", "p99_us", "max_us")
     rows = [
-        ["gate.check (caller's clock)", res_gate["median_us"], res_gate["p90_us"], res_gate["p99_us"], res_gate["max_us"]],
-        ["gate.check (verdict.check_time_s)", res_inner["median_us"], res_inner["p90_us"], res_inner["p99_us"], res_inner["max_us"]],
-        ["its raw fcl calls, replayed", res_fcl["median_us"], res_fcl["p90_us"], res_fcl["p99_us"], res_fcl["max_us"]],
+        ["gate.check (caller's clock)", *(res_gate[c] for c in columns)],
+        ["gate.check (verdict.check_time_s)", *(res_inner[c] for c in columns)],
+        ["its raw fcl calls, replayed", *(res_fcl[c] for c in columns)],
     ]
     print(
         f"stream: {len(stream)} commands, port -> {args.stone} at {args.speed_m_s * 1e3:g} mm/s, 1 kHz; "
-        f"{args.rounds} rounds; accepted {accepted}/{n_checks}; fcl calls per check: median {np.median(n_calls):g}, max {n_calls.max()}; "
+        f"{args.rounds} rounds; accepted {accepted}/{n_checks}; "
+        f"fcl calls per check: median {np.median(n_calls):g}, max {n_calls.max()}; "
         f"gate build {build_s:.2f} s"
     )
     print_table("safety gate per check (us)", ["what", "median", "p90", "p99", "max"], rows)

@@ -112,7 +112,7 @@ def main(argv=None) -> dict:
     rng = np.random.default_rng(2024)
     robot = Meca500()
     ours = {OURS_PY: RcmSolver(robot, DEFAULT_LIMITS, backend="python")}
-    if ik.rcm._ckernel is not None:
+    if ik.rcm.ckernel() is not None:
         ours = {OURS_C: RcmSolver(robot, DEFAULT_LIMITS, backend="c"), **ours}
     else:
         print("ik._ckernel is not built (no C compiler at install time): only the pure-Python loop is measured")

@@ -58,6 +58,12 @@ class WireError(ValueError):
         self.reason = reason
 
 
+def clip_utf8(text: str, max_bytes: int) -> str:
+    """The longest prefix of ``text`` whose UTF-8 encoding takes at most ``max_bytes`` bytes (no
+    character is split): how a sentence or a code is cut to fit a fixed-size text field."""
+    return text.encode("utf-8")[:max_bytes].decode("utf-8", "ignore")
+
+
 # --------------------------------------------------------------------------- keys
 
 

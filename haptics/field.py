@@ -190,7 +190,9 @@ class PotentialField:
         if not (isinstance(max_force_n, (int, float)) and math.isfinite(max_force_n) and max_force_n > 0):
             raise FieldInputError(f"max_force_n must be a finite number > 0, got {max_force_n!r}")
         self.max_force_n = float(max_force_n)
-        self._inv_sigma2 = 1.0 / (self.sigma * self.sigma)
+        #: 1 / sigma_n^2 per point (read-only), the factor of the log-weights of eq. 21.
+        self.inv_sigma2 = 1.0 / (self.sigma * self.sigma)
+        self.inv_sigma2.setflags(write=False)
         #: Where the field came from (demonstration names and checksums, build parameters);
         #: filled by :meth:`from_demonstrations`, recorded in baked field files.
         self.provenance: dict = {}
@@ -270,7 +272,7 @@ class PotentialField:
         for lo in range(0, m, step):
             hi = min(m, lo + step)
             phi[lo:hi], grad[lo:hi], dbar[lo:hi] = kernel_terms(
-                xs[lo:hi], self.points, self.stiffness, self._inv_sigma2, self.phi0, self.damping)
+                xs[lo:hi], self.points, self.stiffness, self.inv_sigma2, self.phi0, self.damping)
         return xs, single, phi, grad, dbar
 
     def potential(self, x):

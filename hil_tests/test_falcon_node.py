@@ -15,6 +15,7 @@ import pytest
 from drivers import wire
 from drivers.auth import AuthKey
 from drivers.bus import ZenohBus
+from drivers.falcon.codec import Buttons
 from drivers.falcon.mapping import DEFAULT_MAPPING
 
 from .conftest import PYTHON, KeyFile, wait_for_port, wait_until
@@ -89,7 +90,7 @@ class Listener:
         while time.monotonic() < end:
             self.bus.publish(self.keys.falcon_force, enc.encode(wire.FalconForce(tuple(f_ws)), time.monotonic_ns() + stamp_offset_ns))
             n += 1
-            time.sleep(1.0 / rate_hz)
+            time.sleep(1.0 / rate_hz)  # the stream's pace
         return n
 
     def close(self) -> None:
@@ -132,8 +133,8 @@ def test_mock_driver_homes_reports_a_button_press_and_stops_with_zero_torque(spa
     try:
         lis.wait(lambda l: any(s.homing == 7 for s in l.states), 20, "all three arms homed")
         lis.wait(lambda l: any(e.kind == "HOMED" for e in l.events), 5, "the HOMED event")
-        lis.wait(lambda l: any(s.pressed & 4 for s in l.states) or any(e.kind == "BUTTON_PRESSED" for e in l.events), 10, "the CENTER press")
-        lis.wait(lambda l: any(e.kind == "BUTTON_RELEASED" and e.code == 4 for e in l.events), 10, "the CENTER release")
+        lis.wait(lambda l: any(s.pressed & Buttons.CENTER for s in l.states) or any(e.kind == "BUTTON_PRESSED" for e in l.events), 10, "the CENTER press")
+        lis.wait(lambda l: any(e.kind == "BUTTON_RELEASED" and e.code == Buttons.CENTER for e in l.events), 10, "the CENTER release")
         last = lis.states[-1]
         np.testing.assert_allclose(last.position_workspace_m, DEFAULT_MAPPING.to_workspace(last.position_device_m), atol=1e-12)
         cycles = [s.cycle for s in lis.states]

@@ -64,16 +64,13 @@ import zenoh
 from drivers.auth import AuthKey, read_key_file
 from drivers.bus import loopback_config
 from drivers.wire import ApprovedCommand, Encoder, Keys
+from twin.rig import wait_until
 
 cfg = json.loads(sys.argv[1])
 key = read_key_file(cfg["key_file"]) if cfg["key_file"] else AuthKey.generate()
 session = zenoh.open(loopback_config(connect=[cfg["connect"]]))
 pub = session.declare_publisher(Keys(cfg["prefix"]).approved_command)
-deadline = time.monotonic() + 10.0
-while not pub.matching_status.matching:
-    if time.monotonic() > deadline:
-        sys.exit("rogue: the driver's subscriber never matched")
-    time.sleep(0.01)
+wait_until(lambda: pub.matching_status.matching, 10.0, "rogue: the driver's subscriber matching", poll_s=0.01)
 encoders = [Encoder(name, key) for name in cfg["senders"]]
 q, period, n = tuple(cfg["q"]), 1.0 / cfg["rate_hz"], cfg["count"]
 t0 = time.monotonic()
@@ -81,7 +78,7 @@ for i in range(n):
     pub.put(encoders[i % len(encoders)].encode(ApprovedCommand(q, i + 1, cfg["valid_for_s"])))
     delay = t0 + (i + 1) * period - time.monotonic()
     if delay > 0:
-        time.sleep(delay)
+        time.sleep(delay)  # the stream's pace: absolute deadlines at rate_hz
 print(f"rogue: sent {n} approvals in {time.monotonic() - t0:.3f} s (key {key.key_id})", flush=True)
 pub.undeclare()
 session.close()
@@ -314,7 +311,7 @@ class Rig:
             k += 1
             delay = t0 + k * period - time.monotonic()
             if delay > 0:
-                time.sleep(delay)
+                time.sleep(delay)  # the stream's pace: absolute deadlines at RATE_HZ
         return Streamed(stamp, q, fired, sent, met)
 
     def assert_follows(self, target, encoder: Encoder | None = None) -> None:
@@ -537,7 +534,7 @@ def test_nothing_but_a_fresh_approved_command_moves_the_arm(rig):
         bad = list(far)
         bad[1] = 3.0  # J2 beyond its limit
         rig.approve(bad)
-        time.sleep(0.002)
+        time.sleep(0.002)  # the flood's pace: a burst every 2 ms for 0.4 s
     assert not moving_times(rig.record(t0))
     assert rig.wait_event("REJECTED_COMMAND", since)
     assert not rig.state().flags & RobotFlags.MOTION_ENABLED
@@ -878,7 +875,7 @@ def test_operator_command_rejections_are_rate_limited(rig):
     for i in range(n):
         rig.publish_operator(console.encode(stop))
         if i % 8 == 7:
-            time.sleep(0.002)
+            time.sleep(0.002)  # the flood's pace: 8 records every 2 ms, leaving the driver CPU to work through them
     rig.wait_event("REJECTED_OPERATOR", since)
     assert rig.operator(OperatorOp.HOME).kind == "OPERATOR_HOME"  # the operator's own commands still come through
     timed = rig.timed_events_since(since, "REJECTED_OPERATOR")

@@ -30,6 +30,21 @@ def wait_until(predicate, timeout_s: float = T, what: str = "condition"):
     return _wait_until(predicate, timeout_s, what)
 
 
+def steady(read, window_s: float = 0.03):
+    """A predicate for :func:`wait_until`: the value ``read()`` returns once it has stayed the same for
+    ``window_s`` (frames already in flight have arrived and nothing newer follows), else None."""
+    since: dict = {}
+
+    def settled():
+        value, now = read(), time.monotonic()
+        if since.get("value") != value:
+            since.update(value=value, t=now)
+            return None
+        return value if now - since["t"] >= window_s else None
+
+    return settled
+
+
 @pytest.fixture
 def mock():
     m = MockMeca500(monitoring_interval_s=0.005).start()
@@ -113,7 +128,7 @@ def test_velocity_mode_moves_while_refreshed_and_stops_by_its_timeout(ready, moc
     ready.SetVelTimeout(0.05)
     for _ in range(30):
         ready.MoveJointsVel(20.0, 0, 0, 0, 0, 0)
-        time.sleep(0.01)
+        time.sleep(0.01)  # the command stream's pace: refreshed at 100 Hz for 0.3 s
     ready.WaitIdle(timeout=T)  # eob only comes once the timeout stopped the joints
     assert mock.joints_deg()[0] > 3.0  # about 20 deg/s for 0.3 s
     t_last_cmd = max(t for t, line in mock.received if line.startswith("MoveJointsVel"))
@@ -143,13 +158,13 @@ def test_joint_limit_violation_raises_in_the_client_and_reset_error_clears_it(re
 
 def test_an_injected_motion_error_puts_the_client_in_error(ready, mock):
     ready.MoveJoints(60.0, 0, 0, 0, 0, 0)
-    time.sleep(0.05)
+    wait_until(lambda: mock.joints_deg()[0] > 0.5, what="the move under way")
     mock.inject_motion_error(3005)
     with pytest.raises(mdr.InterruptException):
         ready.WaitIdle(timeout=T)
     assert ready.GetStatusRobot(synchronous_update=True, timeout=T).error_status
     q = mock.joints_deg()[0]
-    time.sleep(0.05)
+    time.sleep(0.05)  # a time window: a joint still moving would move within it
     assert mock.joints_deg()[0] == q  # hard stop: nothing moves in error
 
 
@@ -239,9 +254,8 @@ def test_frozen_monitoring_stops_the_client_timestamps_and_on_resumes_them(ready
 
     wait_until(lambda: ts() > 0, what="first cyclic data")
     mock.faults.monitoring = "freeze"
-    time.sleep(0.03)
-    frozen = ts()
-    time.sleep(0.05)
+    frozen = wait_until(steady(ts), what="the client timestamp settled")
+    time.sleep(0.05)  # a time window of ten monitoring intervals: an advancing stream would advance within it
     assert ts() == frozen
     mock.faults.monitoring = "on"
     wait_until(lambda: ts() > frozen, what="timestamps advancing again")
@@ -253,9 +267,8 @@ def test_dropped_monitoring_stops_cyclic_data(ready, mock):
 
     wait_until(lambda: ts() > 0, what="first cyclic data")
     mock.faults.monitoring = "drop"
-    time.sleep(0.03)
-    last = ts()
-    time.sleep(0.05)
+    last = wait_until(steady(ts), what="the client timestamp settled")
+    time.sleep(0.05)  # a time window of ten monitoring intervals: a live stream would advance within it
     assert ts() == last
 
 

@@ -37,16 +37,25 @@ import pytest
 from drivers.wire import RobotFlags
 from twin.meshtools import inside, segment_crossings
 from twin.rig import PYTHON, FalconScript, ShadowRig, free_tcp_port, wait_for_port, wait_until
+from twin.scene import load_scene
 
 pytestmark = pytest.mark.hil
 
 T = 20.0  # seconds: the timeout of every wait in this module
 P_FOLLOW = (0.17, 0.0, 0.18)  # above the phantom, 38 mm from the tip at home
 P_NOGO = (0.235, 0.0, 0.075)  # inside the colon (and under the skin, away from the port)
-P_ABOVE_PORT = (0.191, -0.03, 0.165)
-P_PORT = (0.191, -0.03, 0.140)  # the scene's port centre (the entry point on the skin)
-P_DEEP = (0.191, -0.03, 0.050)  # straight down through the port, 90 mm in: past what the gate allows
-P_OUT = (0.191, -0.03, 0.200)  # back out along the shaft
+PORT = load_scene().port  # the one source of the port (base frame): the grip's path goes through it
+
+
+def _along_port_axis(depth_m: float) -> tuple[float, float, float]:
+    """The point ``depth_m`` into the body along the port's axis from its centre (< 0: outside)."""
+    return tuple(float(v) for v in PORT.center_m + depth_m * PORT.axis)
+
+
+P_ABOVE_PORT = _along_port_axis(-0.025)
+P_PORT = _along_port_axis(0.0)  # the scene's port centre (the entry point on the skin)
+P_DEEP = _along_port_axis(0.090)  # straight down through the port, 90 mm in: past what the gate allows
+P_OUT = _along_port_axis(-0.060)  # back out along the shaft
 SKIN_TOLERANCE_M = 2e-4  # the gate lets the tip touch the skin (touching is not crossing)
 HOMING_END_S = 1.5 + 0.6  # --homing-start-s + the gesture's duration: waypoint times count from here
 PRESS_S = 19.0  # waypoint time of the CENTER press, with the grip held at the port

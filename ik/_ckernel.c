@@ -2,8 +2,8 @@
  * ik._ckernel: the iteration loop of ik.rcm.RcmSolver._run in C (paper eqs. 1-18).
  *
  * This is a line-by-line transcription of the Python reference loop
- * (ik/rcm.py RcmSolver._run_python, ik/kinematics.py _chain, _tool_point,
- * _task_jacobian_rows, ik/_unrolled.py dls_step): every floating-point
+ * (ik/rcm.py RcmSolver._run_python, ik/kinematics.py joint_axes, tool_point,
+ * task_jacobian_rows, ik/dls.py dls_step): every floating-point
  * expression is evaluated in the same order with the same libm calls, so on
  * IEEE-754 doubles without floating-point contraction (setup.py passes
  * -ffp-contract=off; clang also honours the pragma below) the results agree
@@ -111,7 +111,7 @@ Kernel_init(KernelObject *self, PyObject *args, PyObject *kwds)
 
 /* ------------------------------------------------------------------ the maths */
 
-/* ik.kinematics._chain: origins and z axes of frames 1..6 and R6 (eq. 1). */
+/* ik.kinematics.joint_axes: origins and z axes of frames 1..6 and R6 (eq. 1). */
 static void
 chain(const KernelObject *K, const double q[NJ], double org[NJ][3], double zax[NJ][3], double R6[9])
 {
@@ -151,7 +151,7 @@ chain(const KernelObject *K, const double q[NJ], double org[NJ][3], double zax[N
     R6[6] = r20; R6[7] = r21; R6[8] = r22;
 }
 
-/* ik.kinematics._tool_point (eqs. 4-5). */
+/* ik.kinematics.tool_point (eqs. 4-5). */
 static void
 tool_point(const KernelObject *K, const double o6[3], const double R[9], double dist, double out[3])
 {
@@ -162,7 +162,7 @@ tool_point(const KernelObject *K, const double o6[3], const double R[9], double 
     out[2] = o6[2] + R[6] * lx + R[7] * ly + R[8] * lz;
 }
 
-/* ik.kinematics._task_jacobian_rows (eq. 9): dp/dq_i = z_i x (p - o_i). */
+/* ik.kinematics.task_jacobian_rows (eq. 9): dp/dq_i = z_i x (p - o_i). */
 static void
 task_jacobian(const double tip[3], const double cpt[3], double org[NJ][3], double zax[NJ][3], double J[6][NJ])
 {
@@ -180,7 +180,7 @@ task_jacobian(const double tip[3], const double cpt[3], double org[NJ][3], doubl
     }
 }
 
-/* ik._unrolled.dls_step: du = k Jc^T (Jc Jc^T + mu I)^-1 e, Jc = J diag(dd)
+/* ik.dls.dls_step: du = k Jc^T (Jc Jc^T + mu I)^-1 e, Jc = J diag(dd)
  * (eqs. 12-18), with the sums in the generated code's order. */
 static void
 dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, double k, double du[NJ])

@@ -27,12 +27,10 @@ _SA = tuple(math.sin(r.alpha_rad) for r in MDH)
 _A = tuple(r.a_m for r in MDH)
 _DD = tuple(r.d_m for r in MDH)
 _OFF = tuple(r.theta_offset_rad for r in MDH)
-# Direction of the tool in frame 6 (unit), from the tool row: d = -dist gives
-# p = dist * (0, sin(alpha_6), -cos(alpha_6)) + (a_6, 0, 0).
-_TOOL_DIR6 = (0.0, math.sin(TOOL_ALPHA_RAD), -math.cos(TOOL_ALPHA_RAD))
-_TOOL_DIR6 = tuple(0.0 if abs(c) < 1e-15 else c for c in _TOOL_DIR6)
-#: Unit direction of the tool in frame 6 (public name for the gate and the C kernel).
-TOOL_DIR6 = _TOOL_DIR6
+#: Unit direction of the tool in frame 6, from the tool row: d = -dist gives
+#: p = dist * (0, sin(alpha_6), -cos(alpha_6)) + (a_6, 0, 0) (eqs. 4-5); components below
+#: 1e-15 are exactly 0. The IK, the C kernel and the safety gate all use it.
+TOOL_DIR6 = tuple(0.0 if abs(c) < 1e-15 else c for c in (0.0, math.sin(TOOL_ALPHA_RAD), -math.cos(TOOL_ALPHA_RAD)))
 
 
 def mdh_matrix(alpha: float, a: float, theta: float, d: float) -> np.ndarray:
@@ -52,9 +50,10 @@ def frame_poses(q) -> list[tuple[tuple[float, ...], tuple[float, float, float]]]
     """Scalar FK (eq. 1): poses of frames 0..6 as (R row-major 9-tuple, origin 3-tuple).
 
     ``q`` is 6 floats (rad). This is the one implementation of the chain in
-    Python; the IK's inner loop, the safety gate and :meth:`Meca500.flange`
-    all read it (the C kernel in ``_ckernel.c`` does the same arithmetic in the
-    same order, and its tests prove the results are bit-identical).
+    Python: the IK's inner loop, the safety gate and every FK method of
+    :class:`Meca500` (``frames`` included) read it (the C kernel in
+    ``_ckernel.c`` does the same arithmetic in the same order, and its tests
+    prove the results are bit-identical).
     """
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
     px = py = pz = 0.0
@@ -92,15 +91,16 @@ def frame_poses(q) -> list[tuple[tuple[float, ...], tuple[float, float, float]]]
     return out
 
 
-def _chain(q):
+def joint_axes(q):
     """Joint origins and z axes of frames 1..6 (index 0 = frame 1), and frame 6's rotation (9-tuple)."""
     poses = frame_poses(q)
     return [p for _, p in poses[1:]], [(R[2], R[5], R[8]) for R, _ in poses[1:]], poses[6][0]
 
 
-def _tool_point(o6, R6, dist):
-    """Point at distance ``dist`` along the tool from the frame-6 origin (eqs. 4-5)."""
-    ux, uy, uz = _TOOL_DIR6
+def tool_point(o6, R6, dist):
+    """Point at distance ``dist`` along the tool from the frame-6 origin ``o6`` with frame 6's
+    rotation ``R6`` (row-major 9-tuple) (eqs. 4-5)."""
+    ux, uy, uz = TOOL_DIR6
     lx, ly, lz = TOOL_A_M + dist * ux, dist * uy, dist * uz
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R6
     return (
@@ -112,13 +112,14 @@ def _tool_point(o6, R6, dist):
 
 def _task(q, tool_length, dc):
     """(tip, constrained point, origins, zaxes) for scalar q."""
-    origins, zaxes, R6 = _chain(q)
+    origins, zaxes, R6 = joint_axes(q)
     o6 = origins[5]
-    return _tool_point(o6, R6, tool_length), _tool_point(o6, R6, dc), origins, zaxes
+    return tool_point(o6, R6, tool_length), tool_point(o6, R6, dc), origins, zaxes
 
 
-def _task_jacobian_rows(tip, cpt, origins, zaxes):
-    """6x6 Jacobian as a list of 6 rows (eq. 9): dp/dq_i = z_i x (p - o_i)."""
+def task_jacobian_rows(tip, cpt, origins, zaxes):
+    """6x6 Jacobian d[tip, cpt]/dq as a list of 6 rows (eq. 9): dp/dq_i = z_i x (p - o_i),
+    from the joint origins and axes of :func:`joint_axes`."""
     rows = [[0.0] * 6 for _ in range(6)]
     for i in range(6):
         zx, zy, zz = zaxes[i]
@@ -155,6 +156,7 @@ class Meca500:
         if not math.isfinite(tool_length) or tool_length <= 0.0:
             raise ValueError(f"tool_length must be a positive finite length in metres, got {tool_length}")
         self.tool_length = tool_length
+        self._tool_transform = mdh_matrix(TOOL_ALPHA_RAD, TOOL_A_M, 0.0, -tool_length)
 
     def __repr__(self) -> str:
         return f"Meca500(tool_length={self.tool_length!r})"
@@ -162,19 +164,21 @@ class Meca500:
     # ------------------------------------------------------------------ FK
 
     def frames(self, q) -> list[np.ndarray]:
-        """4x4 transforms of the base (identity), frames 1..6 and the tool-tip frame."""
-        qs = _as_q(q)
-        out = [np.eye(4)]
-        T = np.eye(4)
-        for i, row in enumerate(MDH):
-            T = T @ mdh_matrix(row.alpha_rad, row.a_m, qs[i] + row.theta_offset_rad, row.d_m)
+        """4x4 transforms of the base (identity), frames 1..6 (:func:`frame_poses`) and the
+        tool-tip frame (frame 6 times the tool row of the MDH table)."""
+        out = []
+        for R, o in frame_poses(_as_q(q)):
+            T = np.empty((4, 4))
+            T[:3, :3] = np.array(R).reshape(3, 3)
+            T[:3, 3] = o
+            T[3] = (0.0, 0.0, 0.0, 1.0)
             out.append(T)
-        out.append(T @ mdh_matrix(TOOL_ALPHA_RAD, TOOL_A_M, 0.0, -self.tool_length))
+        out.append(out[-1] @ self._tool_transform)
         return out
 
     def flange(self, q) -> np.ndarray:
         """4x4 transform of frame 6 (the flange) in the base frame."""
-        origins, _, R6 = _chain(_as_q(q))
+        origins, _, R6 = joint_axes(_as_q(q))
         T = np.eye(4)
         T[:3, :3] = np.array(R6).reshape(3, 3)
         T[:3, 3] = origins[5]
@@ -182,8 +186,8 @@ class Meca500:
 
     def point_on_tool(self, q, d: float) -> np.ndarray:
         """The point at distance ``d`` (m) along the tool from the frame-6 origin (eqs. 4-5)."""
-        origins, _, R6 = _chain(_as_q(q))
-        return np.array(_tool_point(origins[5], R6, float(d)))
+        origins, _, R6 = joint_axes(_as_q(q))
+        return np.array(tool_point(origins[5], R6, float(d)))
 
     def tip(self, q) -> np.ndarray:
         """The tool tip (d = tool length)."""
@@ -191,8 +195,8 @@ class Meca500:
 
     def tool_axis(self, q) -> np.ndarray:
         """Unit vector along the tool, from the frame-6 origin toward the tip."""
-        _, _, R6 = _chain(_as_q(q))
-        return np.array(R6).reshape(3, 3) @ np.array(_TOOL_DIR6)
+        _, _, R6 = joint_axes(_as_q(q))
+        return np.array(R6).reshape(3, 3) @ np.array(TOOL_DIR6)
 
     def task(self, q, dc: float) -> np.ndarray:
         """x = [tip, point_on_tool(dc)] (6,) (eqs. 2-3)."""
@@ -202,4 +206,4 @@ class Meca500:
     def task_jacobian(self, q, dc: float) -> np.ndarray:
         """Analytic 6x6 Jacobian d[tip, point_on_tool(dc)]/dq (eq. 9)."""
         tip, cpt, origins, zaxes = _task(_as_q(q), self.tool_length, float(dc))
-        return np.array(_task_jacobian_rows(tip, cpt, origins, zaxes))
+        return np.array(task_jacobian_rows(tip, cpt, origins, zaxes))

@@ -24,8 +24,9 @@ Two implementations of the same loop: the compiled kernel ``ik._ckernel``
 built by setup.py when a C compiler exists) and the scalar-Python reference
 ``RcmSolver._run_python`` (no numpy: for 6x6 problems numpy's per-call
 overhead dominates). ``RcmSolver(backend="auto")`` uses the kernel when it is
-built, unless the environment variable ``PCNL_IK_PURE_PYTHON=1`` forces the
-Python loop; ``backend="c"`` / ``"python"`` choose explicitly.
+built (:func:`ckernel` returns it, else None), unless the environment variable
+``PCNL_IK_PURE_PYTHON=1`` (:data:`PURE_PYTHON_ENV`) forces the Python loop;
+``backend="c"`` / ``"python"`` choose explicitly, whatever the environment.
 """
 
 from __future__ import annotations
@@ -36,20 +37,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import _TOOL_DIR6, Meca500, _chain, _task_jacobian_rows, _tool_point
+from .dls import dls_step
+from .kinematics import TOOL_DIR6, Meca500, joint_axes, task_jacobian_rows, tool_point
 from .params import DEFAULT_LIMITS, MDH, N_JOINTS, TOOL_A_M, JointLimits
-from ._unrolled import dls_step
 from .reparam import UPS_MAX, clamp_inside, joint_to_ups
 
 try:
-    from . import _ckernel
+    from . import _ckernel as _compiled_kernel
 except ImportError:  # not built (no C compiler at install time): the Python loop is used
-    _ckernel = None
+    _compiled_kernel = None
 
 #: Setting this environment variable to 1 makes ``backend="auto"`` use the pure-Python loop.
 PURE_PYTHON_ENV = "PCNL_IK_PURE_PYTHON"
 BACKENDS = ("auto", "c", "python")
 _frombuffer = np.frombuffer
+
+
+def ckernel():
+    """The compiled kernel module ``ik._ckernel``, or None when it is not built.
+
+    :class:`RcmSolver` asks this when it picks its backend, so replacing it (e.g. with
+    ``lambda: None`` in a test) plays a machine without the kernel."""
+    return _compiled_kernel
 
 
 @dataclass(frozen=True)
@@ -117,11 +126,15 @@ def _vec6(value, name: str) -> list[float]:
 
 
 def point_to_segment_distance(p, a, b) -> float:
-    """Distance from point p to segment ab (3-tuples), metres."""
+    """Distance from point p to segment ab (3-sequences of floats), metres.
+
+    Scalar ``math`` on purpose: the safety gate calls it many times per check, where numpy's
+    per-call overhead would cost more than the arithmetic."""
     abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     apx, apy, apz = p[0] - a[0], p[1] - a[1], p[2] - a[2]
     den = abx * abx + aby * aby + abz * abz
-    t = 0.0 if den <= 0.0 else max(0.0, min(1.0, (apx * abx + apy * aby + apz * abz) / den))
+    t = 0.0 if den == 0.0 else (apx * abx + apy * aby + apz * abz) / den
+    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
     dx, dy, dz = apx - t * abx, apy - t * aby, apz - t * abz
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
@@ -176,19 +189,20 @@ class RcmSolver:
         self._warm: tuple[np.ndarray, list[float], list[float] | tuple[float, ...]] | None = None
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        kernel_module = ckernel()
         if backend == "auto":
-            backend = "python" if _ckernel is None or os.environ.get(PURE_PYTHON_ENV, "") == "1" else "c"
-        if backend == "c" and _ckernel is None:
+            backend = "python" if kernel_module is None or os.environ.get(PURE_PYTHON_ENV, "") == "1" else "c"
+        if backend == "c" and kernel_module is None:
             raise ImportError("backend='c' needs the compiled ik._ckernel, which is not built (pip install -e . with a C compiler)")
         self.backend = backend
         self._kernel = None
         if backend == "c":
-            self._kernel = _ckernel.Kernel(
+            self._kernel = kernel_module.Kernel(
                 alpha=[r.alpha_rad for r in MDH],
                 a=[r.a_m for r in MDH],
                 d=[r.d_m for r in MDH],
                 offset=[r.theta_offset_rad for r in MDH],
-                tool_dir=_TOOL_DIR6,
+                tool_dir=TOOL_DIR6,
                 tool_a=TOOL_A_M,
                 half_range=self._half_range,
                 mid=self._mid,
@@ -263,9 +277,9 @@ class RcmSolver:
         converged = False
         it = 0
         while True:
-            origins, zaxes, R6 = _chain(q)
-            tip = _tool_point(origins[5], R6, L)
-            cpt = _tool_point(origins[5], R6, dc)
+            origins, zaxes, R6 = joint_axes(q)
+            tip = tool_point(origins[5], R6, L)
+            cpt = tool_point(origins[5], R6, dc)
             e = [tip_d[0] - tip[0], tip_d[1] - tip[1], tip_d[2] - tip[2], c_d[0] - cpt[0], c_d[1] - cpt[1], c_d[2] - cpt[2]]
             et2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
             ec2 = e[3] * e[3] + e[4] * e[4] + e[5] * e[5]
@@ -282,7 +296,7 @@ class RcmSolver:
             if en > emax:
                 s = emax / en
                 e = [v * s for v in e]
-            J = _task_jacobian_rows(tip, cpt, origins, zaxes)
+            J = task_jacobian_rows(tip, cpt, origins, zaxes)
             dd = [hr[i] / (1.0 + ups[i] * ups[i]) for i in range(6)]  # eq. 14
             du = dls_step(J, dd, e, mu, k)  # eqs. 12-18
             new_ups = []

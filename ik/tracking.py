@@ -1,6 +1,6 @@
 """Tracking a tip path through a fixed entry point, and the Fig. 5 joint-limit experiment.
 
-Pure functions on numpy arrays (no I/O): ``twin.cmd_ik_limits`` writes the
+Pure functions on numpy arrays (no I/O): ``twin.cli.ik_limits`` writes the
 CSV and the figure.
 
 Fig. 5 of the paper: the same reference tip path is tracked through the same

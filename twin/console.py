@@ -4,7 +4,7 @@
 sends :class:`drivers.wire.OperatorCommand` records as the operator identity, waits (with a
 timeout) for the robot driver's acknowledgement event, and gathers what the nodes publish
 (robot state, twin status, events) for :meth:`status`. It never publishes on any key but the
-operator key. ``pcnl-twin operator`` (:mod:`twin.cmd_operator`) is its command line; the HIL
+operator key. ``pcnl-twin operator`` (:mod:`twin.cli.operator`) is its command line; the HIL
 tests and the fault suite use it as the operator.
 """
 

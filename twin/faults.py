@@ -88,6 +88,7 @@ class FaultMatrix:
         self.robot = None
         self.spurious_stops = 0  # re-arms needed that no injected fault explains (reported, never hidden)
         self.rig_restarts = 0  # whole-rig restarts when it could not be brought back (reported, never hidden)
+        self.rig_restart_causes: list[str] = []  # the first line of what timed out, per restart
         self._armed_once = False
         self._log_dir = None
 
@@ -127,19 +128,21 @@ class FaultMatrix:
         fresh_robot = bool(self.rig.get("state", time.monotonic() - 0.2))
         return st is not None and st.blocked in WAITING_FOR_OPERATOR and fresh_robot and robot is not None and not robot.flags & RobotFlags.ARMED
 
-    def ready(self) -> None:
+    def ready(self, operator_stopped: bool = False) -> None:
         """Every node up, the driver armed, teleoperation running and the arm moving. If the rig cannot be
-        brought back (after an earlier fault), it is replaced by a fresh one once, and counted."""
+        brought back (after an earlier fault), it is replaced by a fresh one once, and counted.
+        ``operator_stopped``: the driver is halted on purpose (not a spurious stop)."""
         try:
-            self._ready()
-        except TimeoutError:
+            self._ready(operator_stopped)
+        except TimeoutError as e:
+            self.rig_restart_causes.append(str(e).splitlines()[0])
             self.rig.close()
             self.rig_restarts += 1
             self.rig = self._new_rig(self._log_dir)
             self._armed_once = False
             self._ready()
 
-    def _ready(self) -> None:
+    def _ready(self, operator_stopped: bool = False) -> None:
         rig = self.rig
         for name, start in (("twin-node", rig.start_twin), ("meca500-driver", rig.start_driver), ("falcon-driver", rig.start_falcon)):
             n = rig.nodes.get(name)
@@ -150,13 +153,14 @@ class FaultMatrix:
             st = rig.last("state")
             if st is None or not st.flags & RobotFlags.ARMED:
                 rig.wait(self.waiting_for_operator, "every node up, waiting for the operator", max(1.0, deadline - time.monotonic()))
-                if self._armed_once:
+                if self._armed_once and not operator_stopped:
                     self.spurious_stops += 1  # a stop nobody injected: a node descheduled past a staleness limit
                 try:
                     rig.arm()
                 except RearmError:
                     continue  # refused (the twin stopped it again at once): try again until the deadline
                 self._armed_once = True
+                operator_stopped = False
             ok = wait_until(lambda: (not (s := rig.last("state")) or not s.flags & RobotFlags.ARMED) or
                             ((s2 := self._status_fresh()) is not None and s2.stage == "teleop" and not s2.blocked and rig.arm_moving()),
                             max(1.0, deadline - time.monotonic()), "the arm moving in teleoperation", context=rig.logs)
@@ -347,9 +351,9 @@ class FaultMatrix:
         armed = any(r.message.flags & RobotFlags.ARMED for _, r in rig.get("state", t0))
         record = rig.motion_record(t0 + 0.1)
         moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
-        rig.arm()
-        rig.wait(rig.arm_moving, "the arm moving again", self.timeout_s)
-        return FaultResult(name, "refuse", moved_before_rearm=moved, accepted=int(armed or moved), detail=f"{n} records injected")
+        result = FaultResult(name, "refuse", moved_before_rearm=moved, accepted=int(armed or moved), detail=f"{n} records injected")
+        self.ready(operator_stopped=True)  # the operator's re-arm (a rig that cannot be brought back is replaced, and counted)
+        return result
 
     def _flood(self, name: str, forged: bool) -> FaultResult:
         """A separate process floods the twin's Falcon key at ``flood_hz`` (connected to the twin only,

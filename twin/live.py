@@ -2,7 +2,7 @@
 
 The loop's logic, written against :class:`drivers.bus.Bus` so that it runs on a
 :class:`~drivers.bus.LocalBus` in the unit tests and on a :class:`~drivers.bus.ZenohBus`
-in :mod:`twin.node`. Same pieces as the pure-sim rehearsal (:mod:`twin.rehearsal`):
+in :mod:`twin.cli.twin_node`. Same pieces as the pure-sim rehearsal (:mod:`twin.rehearsal`):
 :class:`twin.teleop.Teleop`, :class:`twin.gate.SafetyGate`, the baked haptic field and the
 pybullet :class:`twin.world.TwinWorld`; here the arm is the live one.
 
@@ -17,7 +17,7 @@ the loop bounded work, the newest genuine record wins, and what was skipped is c
 
 - ``Keys.falcon_state`` (:class:`~drivers.wire.FalconState`): ``position_workspace_m`` is the
   trainee's tip target, valid only when ``homing == 7``; presses of one button
-  (``LiveConfig.button_mask``, default CENTER = 4) toggle the entry / RCM
+  (``LiveConfig.button_mask``, default ``Buttons.CENTER``) toggle the entry / RCM
   (``Teleop.step(button_pressed=True)``). A press is an up-to-down change of ``buttons``
   between two records accepted in order (so a dropped or refused record cannot fake one);
   presses are accumulated between ticks and discarded while the loop is blocked or homing.
@@ -50,14 +50,15 @@ Every tick (``LiveConfig.rate_hz``, absolute deadlines in a dedicated thread):
    any other; teleoperation starts once the measured arm is within ``home_tolerance_rad``.
 3. **Teleoperation stage**: ``Teleop.step(target, q_base, pressed)``, then
    ``gate.limit(q_base, request, rcm_point, period_s)`` (its ``verdict`` is exactly
-   ``gate.check`` of the full step). An ok verdict is approved. A rejected step: the farthest
-   safe point of the step is approved only if ``safe_verdict.ok`` (fraction > 0); otherwise the
-   arm is *held*: ``q_base`` is re-approved only if ``gate.check_pose(q_base, rcm)`` passes now;
-   if even that fails nothing is approved (``HOLD_UNSAFE``) and the driver's stale-stream stop
-   halts the arm. Holding rather than going silent on every rejection is the documented choice:
-   the held pose is re-checked by the gate on the tick it is re-approved, so no approval is
-   ever published that the gate did not pass on that tick, and the operator can back off
-   without a latched stop. A step the IK cannot solve is held the same way.
+   ``gate.check`` of the full step); :func:`twin.step_policy.decide_step`, the policy the
+   rehearsal shares, decides what is approved. An ok verdict is approved. A rejected step: the
+   farthest safe point of the step is approved only if ``safe_verdict.ok`` (fraction > 0);
+   otherwise the arm is *held*: ``q_base`` is re-approved only if ``gate.check_pose(q_base, rcm)``
+   passes now; if even that fails nothing is approved (``HOLD_UNSAFE``) and the twin sends a
+   STOP. Holding rather than going silent on every rejection is the documented choice: the held
+   pose is re-checked by the gate on the tick it is re-approved, so no approval is ever
+   published that the gate did not pass on that tick, and the operator can back off without a
+   latched stop. A step the IK cannot solve is held the same way.
 4. Approvals go out as :class:`~drivers.wire.ApprovedCommand` (``request_seq`` = seq of the
    tick's :class:`~drivers.wire.JointRequest`, also published on ``Keys.joint_request``;
    ``valid_for_s`` <= 0.05 s) on ``Keys.approved_command``. :class:`~drivers.wire.GateVerdict`
@@ -83,6 +84,7 @@ from enum import Enum
 import numpy as np
 
 from drivers.auth import AuthKey
+from drivers.falcon.codec import Buttons
 from drivers.guard import Binding, InputStream, StreamGuard
 from drivers.throttle import Throttle
 from drivers.wire import (
@@ -104,9 +106,11 @@ from drivers.wire import (
     TwinStatus,
     RobotState,
     Severity,
+    clip_utf8,
     sender_id_for,
 )
 from ik import RcmSolver
+from twin.step_policy import StepDecision, StepOutcome, decide_step
 from twin.teleop import Phase, Teleop
 
 log = logging.getLogger("pcnl.twin.live")
@@ -118,7 +122,6 @@ ROBOT_SENDER = "meca500-driver"
 REQUIRED_ROBOT_FLAGS = RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED
 #: any of these robot flags blocks approvals
 BLOCKING_ROBOT_FLAGS = RobotFlags.ERROR | RobotFlags.SAFETY_STOP | RobotFlags.PAUSED
-CENTER_BUTTON = 4
 #: block causes for which no STOP is sent: the driver is not moving the arm in them, and a STOP
 #: racing the operator's resume would undo it
 NO_STOP_CAUSES = frozenset({"ROBOT_NOT_READY", "ROBOT_DISARMED"})
@@ -138,7 +141,7 @@ class LiveConfig:
     falcon_stale_s: float = 0.03  # the Falcon publishes at 1 kHz
     robot_stale_s: float = 0.04  # the driver publishes every robot sample (2 ms monitoring)
     divergence_rad: float = 0.05
-    button_mask: int = CENTER_BUTTON
+    button_mask: int = Buttons.CENTER
     valid_for_s: float = 0.03
     input_mailbox: int = 64  # newest records kept per device stream between ticks
     max_verify_per_tick: int = 32  # tags checked per stream per tick at most (a forged flood's cost bound)
@@ -175,7 +178,7 @@ class LiveConfig:
         positive("status_rate_hz", 50.0)
         positive("home_speed_rad_s", 2.0)
         positive("home_tolerance_rad", 0.1)
-        if not (isinstance(self.button_mask, int) and self.button_mask in (1, 2, 4, 8)):
+        if not (isinstance(self.button_mask, int) and self.button_mask in tuple(Buttons)):  # one of the four buttons (not NONE or ALL)
             raise LiveConfigError(f"button_mask must be one button bit (1, 2, 4 or 8), got {self.button_mask!r}")
         if not (self.sender and self.falcon_sender and self.robot_sender and self.operators and all(self.operators)):
             raise LiveConfigError("sender identities must not be empty")
@@ -202,10 +205,6 @@ class TickResult:
     reasons: tuple[str, ...]
     force_n: tuple[float, float, float]
     compute_s: float
-
-
-def _clip(text: str, n: int) -> str:
-    return text.encode("utf-8")[:n].decode("utf-8", "ignore")
 
 
 class TwinLoop:
@@ -333,7 +332,7 @@ class TwinLoop:
     # ------------------------------------------------------------------ outputs
 
     def event(self, severity: Severity, kind: str, text: str, code: int = 0) -> None:
-        msg = Event(int(severity), int(code), _clip(kind, 32), _clip(text, TEXT_BYTES))
+        msg = Event(int(severity), int(code), clip_utf8(kind, 32), clip_utf8(text, TEXT_BYTES))
         self.bus.publish(self.keys.twin_event, self.telemetry_encoder.encode(msg))
 
     def _publish_force(self, f) -> None:
@@ -345,7 +344,7 @@ class TwinLoop:
         self._last_verdict_pub = now_s
         angle = -1.0 if v.surface_angle_deg is None else float(v.surface_angle_deg)
         clearance = float(v.min_clearance_m) if math.isfinite(v.min_clearance_m) else -1.0
-        msg = GateVerdict(seq & 0xFFFFFFFF, int(bool(v.ok)), clearance, angle, float(v.check_time_s), _clip(",".join(v.codes), TEXT_BYTES))
+        msg = GateVerdict(seq & 0xFFFFFFFF, int(bool(v.ok)), clearance, angle, float(v.check_time_s), clip_utf8(",".join(v.codes), TEXT_BYTES))
         self.bus.publish(self.keys.gate_verdict, self.telemetry_encoder.encode(msg))
 
     def _approve(self, q: np.ndarray, request_seq: int) -> tuple[float, ...]:
@@ -424,7 +423,7 @@ class TwinLoop:
         if now_s - self._last_status_pub < 1.0 / self.config.status_rate_hz:
             return
         self._last_status_pub = now_s
-        msg = TwinStatus(self.stage.value, _clip(self._blocked_code or "", 32), _clip(self._blocked_text, TEXT_BYTES),
+        msg = TwinStatus(self.stage.value, clip_utf8(self._blocked_code or "", 32), clip_utf8(self._blocked_text, TEXT_BYTES),
                          self.teleop.phase.name.lower(), self.approvals, self.rejections, self.stops_sent, self.rejected_records)
         self.bus.publish(self.keys.twin_status, self.telemetry_encoder.encode(msg))
 
@@ -532,7 +531,7 @@ class TwinLoop:
                 self.event(Severity.INFO if kind in ("ENGAGED", "RELEASED") else Severity.WARNING, kind, step.event)
         rcm = step.rcm_point if step.phase is Phase.RCM else None
         if step.q_request is None:
-            return self._hold(t0, rcm, None, (), force, now_s)
+            return self._carry_out(t0, decide_step(self.gate, self.q_base, None, rcm_point=rcm), force, now_s)
         return self._step(t0, step.q_request, rcm, force, now_s)
 
     def _step(self, t0: float, q_request, rcm, force, now_s: float) -> TickResult:
@@ -541,35 +540,39 @@ class TwinLoop:
         req = JointRequest(tuple(float(v) for v in q_request), int(engaged), tuple(float(v) for v in (rcm if engaged else (0.0, 0.0, 0.0))))
         self.bus.publish(self.keys.joint_request, self.request_encoder.encode(req))
         seq = self.request_encoder.last_seq
-        lim = self.gate.limit(self.q_base, q_request, rcm_point=rcm, period_s=self.config.period_s)
-        v = lim.verdict
-        self._publish_verdict(seq, v, now_s)
-        if v.ok:
-            return self._done(t0, None, self._approve(q_request, seq), True, (), force)
-        self.rejections += 1
-        self._rejects_since_event += 1
-        if now_s - self._last_reject_event >= self.config.event_interval_s:
-            self._last_reject_event = now_s
-            text = f"step rejected ({self._rejects_since_event} since the last report): " + "; ".join(r.text for r in v.reasons)
-            self.event(Severity.WARNING, "GATE_REJECTED", text, self._rejects_since_event)
-            self._rejects_since_event = 0
-        if lim.q_safe is not None and lim.fraction > 0.0 and lim.safe_verdict is not None and lim.safe_verdict.ok:
-            return self._done(t0, None, self._approve(lim.q_safe, seq), False, v.codes, force)
-        return self._hold(t0, rcm, False, v.codes, force, now_s, seq)
+        decision = decide_step(self.gate, self.q_base, q_request, rcm_point=rcm, period_s=self.config.period_s)
+        return self._carry_out(t0, decision, force, now_s, seq)
 
-    def _hold(self, t0: float, rcm, verdict_ok, codes, force, now_s: float, seq: int | None = None) -> TickResult:
-        """Re-approve ``q_base`` if the gate passes it as a pose now; else stop the arm."""
-        hold = self.gate.check_pose(self.q_base, rcm_point=rcm)
+    def _carry_out(self, t0: float, decision: StepDecision, force, now_s: float, seq: int | None = None) -> TickResult:
+        """Publish what :func:`twin.step_policy.decide_step` decided: the verdict, the approval
+        (the request, its safe part or the held pose) or, when even the held pose fails, a stop."""
+        v = decision.verdict
+        if v is not None:
+            self._publish_verdict(seq, v, now_s)
+        if decision.outcome is StepOutcome.APPROVED:
+            return self._done(t0, None, self._approve(decision.q_command, seq), True, (), force)
+        codes = () if v is None else tuple(v.codes)
+        if v is not None:
+            self.rejections += 1
+            self._rejects_since_event += 1
+            if now_s - self._last_reject_event >= self.config.event_interval_s:
+                self._last_reject_event = now_s
+                text = f"step rejected ({self._rejects_since_event} since the last report): " + "; ".join(r.text for r in v.reasons)
+                self.event(Severity.WARNING, "GATE_REJECTED", text, self._rejects_since_event)
+                self._rejects_since_event = 0
+        if decision.outcome is StepOutcome.LIMITED:
+            return self._done(t0, None, self._approve(decision.q_command, seq), False, codes, force)
+        verdict_ok = None if v is None else False
         self.holds += 1
         if seq is None:
             seq = self.request_encoder.last_seq
-        if hold.ok:
-            return self._done(t0, None, self._approve(self.q_base, seq), verdict_ok, tuple(codes), force)
+        if decision.outcome is StepOutcome.HELD:
+            return self._done(t0, None, self._approve(decision.q_command, seq), verdict_ok, codes, force)
         self.send_stop("HOLD_UNSAFE")
         if now_s - self._last_reject_event >= self.config.event_interval_s:
             self._last_reject_event = now_s
             self.event(Severity.ERROR, "HOLD_UNSAFE", "the held pose fails the gate: the arm is stopped; the operator must resume")
-        return self._done(t0, None, None, verdict_ok, tuple(codes) + tuple(hold.codes), force)
+        return self._done(t0, None, None, verdict_ok, codes + tuple(decision.hold_verdict.codes), force)
 
     def _done(self, t0, blocked, approved, verdict_ok, codes, force) -> TickResult:
         dt = time.perf_counter() - t0

@@ -3,8 +3,11 @@
 - :func:`inside`: generalised winding number point-in-mesh test for watertight meshes.
 - :func:`segment_crossings`: where a segment crosses a mesh surface, with the
   surface normal there (for the tool-to-kidney-surface angle, paper section 4.2).
+- :func:`segment_triangle_intersections`: the Moller-Trumbore segment-triangle test on many
+  triangles at once (under :func:`segment_crossings` and the safety gate's surface queries).
 - :func:`surface_angle_rad`: angle between a line and a surface (0 = grazing, pi/2 = normal).
-- :func:`mesh_distance`: minimum distance between two meshes (python-fcl), 0 if they touch.
+- :func:`fcl_bvh`: a python-fcl BVH of a mesh; :func:`mesh_distance`: minimum distance between
+  two meshes (python-fcl), 0 if they touch.
 """
 
 from __future__ import annotations
@@ -52,8 +55,31 @@ class Crossing:
     normal: np.ndarray
 
 
+def segment_triangle_intersections(origin, direction, v0, e1, e2):
+    """Moller-Trumbore: the segment ``origin + t direction`` against many triangles at once.
+
+    Each triangle is its first vertex ``v0`` and its edges ``e1 = v1 - v0``, ``e2 = v2 - v0``
+    (arrays (F, 3)). Returns ``(t, u, v, ok)``, arrays (F,): the segment parameter ``t`` (in
+    units of ``direction``), the barycentric ``u``, ``v`` of the line's meeting point with each
+    triangle's plane, and ``ok`` where the line is not parallel to that plane. The segment hits
+    a triangle where ``ok`` and ``u >= 0``, ``v >= 0``, ``u + v <= 1`` and t is within the
+    segment; callers apply their own range of t and their own edge tolerance."""
+    o = np.asarray(origin, dtype=float)
+    d = np.asarray(direction, dtype=float)
+    p = np.cross(d[None, :], e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-18
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = o[None, :] - v0
+    u = np.einsum("ij,ij->i", tv, p) * inv
+    q = np.cross(tv, e1)
+    v = (q @ d) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    return t, u, v, ok
+
+
 def segment_crossings(mesh: trimesh.Trimesh, p0, p1) -> list[Crossing]:
-    """Every crossing of the segment p0 -> p1 with the mesh surface, ordered from p0 (Moller-Trumbore)."""
+    """Every crossing of the segment p0 -> p1 with the mesh surface, ordered from p0."""
     p0 = np.asarray(p0, dtype=float)
     p1 = np.asarray(p1, dtype=float)
     d = p1 - p0
@@ -62,17 +88,7 @@ def segment_crossings(mesh: trimesh.Trimesh, p0, p1) -> list[Crossing]:
         return []
     d = d / length
     tri = mesh.triangles
-    e1 = tri[:, 1] - tri[:, 0]
-    e2 = tri[:, 2] - tri[:, 0]
-    h = np.cross(d, e2)
-    det = np.einsum("ij,ij->i", e1, h)
-    ok = np.abs(det) > 1e-18
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    s = p0 - tri[:, 0]
-    u = inv * np.einsum("ij,ij->i", s, h)
-    qv = np.cross(s, e1)
-    v = inv * (qv @ d)
-    t = inv * np.einsum("ij,ij->i", e2, qv)
+    t, u, v, ok = segment_triangle_intersections(p0, d, tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= length)
     idx = np.nonzero(hit)[0]
     order = idx[np.argsort(t[idx], kind="stable")]
@@ -94,12 +110,21 @@ def surface_angle_rad(direction, normal) -> float:
 
 
 def fcl_bvh(mesh: trimesh.Trimesh):
-    """A python-fcl BVH (OBBRSS) model of the mesh's triangles."""
+    """A python-fcl BVH (OBBRSS) model of the mesh's triangles (vertices in metres, already in
+    the frame the model is used in).
+
+    python-fcl pitfall: one ``fcl.BVHModel`` shared by two ``fcl.CollisionObject`` with
+    different transforms gives wrong *distances* (the second object reports the first one's),
+    so build one model per object."""
     import fcl
 
+    vertices = np.asarray(mesh.vertices, dtype=float)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0 or not np.all(np.isfinite(vertices)):
+        raise ValueError("an fcl BVH needs a mesh with faces and finite vertices")
     m = fcl.BVHModel()
-    m.beginModel(len(mesh.vertices), len(mesh.faces))
-    m.addSubModel(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int32))
+    m.beginModel(len(vertices), len(faces))
+    m.addSubModel(vertices, faces)
     m.endModel()
     return m
 

@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
 CLI = [PYTHON, "-m", "twin.cli"]
 
@@ -76,7 +75,8 @@ class RearmError(RuntimeError):
 
 
 class NodeProcess:
-    """A child process running one node, with its output captured to a log file."""
+    """A child process running one node, with its output captured to a log file; it runs in this
+    process's working directory, with this process's environment plus ``env``."""
 
     def __init__(self, args: list[str], log_path: Path, env: dict | None = None):
         self.args = args
@@ -86,7 +86,7 @@ class NodeProcess:
         full_env["PYTHONUNBUFFERED"] = "1"
         if env:
             full_env.update(env)
-        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO_ROOT, env=full_env)
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=full_env)
 
     @property
     def pid(self) -> int:
@@ -273,7 +273,19 @@ class ShadowRig:
         return self
 
     def logs(self) -> str:
-        return "\n".join(f"--- {name}\n{n.log()[-2500:]}" for name, n in self.nodes.items())
+        """The nodes' logs, then what the twin last said (its status and events: why it blocks)."""
+        text = "\n".join(f"--- {name}\n{n.log()[-2500:]}" for name, n in self.nodes.items())
+        with self._lock:
+            status = self.received["status"][-1:]
+            events = self.received["twin_event"][-8:]
+        now = time.monotonic()
+        for t, r in status:
+            m = r.message
+            text += f"\n--- twin status {now - t:.2f} s ago: stage {m.stage}, blocked {m.blocked or '-'} ({m.detail})"
+        for t, r in events:
+            m = r.message
+            text += f"\n--- twin event {now - t:.2f} s ago: {m.kind}: {m.text}"
+        return text
 
     # ------------------------------------------------------------------ observation
 

@@ -14,6 +14,7 @@ Contract (``docs/TEAM-NOTES.md``, "Scene contract")::
     scene.nogo, scene.stones           # name -> SceneMesh
     scene.stone_centers                # name -> (3,) array
     scene.port                         # Port(center_m, axis, radius_m, length_m)
+    load_port_in_phantom_frame(path)   # the same port in the phantom frame, no mesh loaded
     scene.table_top_z_m, scene.home_q
 
 Meshes are loaded with trimesh and must be watertight with outward normals.
@@ -34,10 +35,10 @@ from typing import Any, Mapping
 import numpy as np
 import trimesh
 
+import assets
 from ik.params import DEFAULT_TOOL_DIAMETER_M, LIMIT_SETS, N_JOINTS, JointLimits
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SCENE_PATH = REPO_ROOT / "assets" / "scene.toml"
+DEFAULT_SCENE_PATH = assets.path("scene.toml")
 
 ROLES = ("tissue", "kidney", "collecting_system", "stone", "nogo", "port", "table")
 #: Roles that must appear exactly once among the phantom meshes.
@@ -214,15 +215,40 @@ def _readonly(d: dict) -> Mapping:
     return MappingProxyType(d)
 
 
-def load_scene(path: str | Path | None = None) -> Scene:
-    """Load and validate a scene file (default ``assets/scene.toml``)."""
-    path = DEFAULT_SCENE_PATH if path is None else Path(path)
+def _parse_port(po: Mapping[str, Any], f: str) -> Port:
+    """The ``[port]`` table as a :class:`Port` in the phantom frame (as the file gives it)."""
+    _only(po, ("center_m", "axis", "radius_m", "length_m"), f"{f}: [port]")
+    return Port(
+        _vector(_get(po, "center_m", f"{f}: [port]"), f"{f}: [port].center_m"),
+        _unit(_get(po, "axis", f"{f}: [port]"), f"{f}: [port].axis"),
+        _number(_get(po, "radius_m", f"{f}: [port]"), f"{f}: [port].radius_m", positive=True),
+        _number(_get(po, "length_m", f"{f}: [port]"), f"{f}: [port].length_m", positive=True),
+    )
+
+
+def _read_toml(path: Path) -> dict:
     if not path.is_file():
         raise SceneError(f"scene file {path} does not exist")
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SceneError(f"scene file {path} is not valid TOML: {exc}") from exc
+
+
+def load_port_in_phantom_frame(path: str | Path | None = None) -> Port:
+    """The scene's port (``[port]``) in the phantom frame, read without loading any mesh.
+
+    For the phantom generator (``twin.assets_build.phantom``), which builds the sheath collar
+    from it before the meshes :func:`load_scene` reads exist; :attr:`Scene.port` is the same
+    port placed in the base frame."""
+    path = DEFAULT_SCENE_PATH if path is None else Path(path)
+    return _parse_port(_get(_read_toml(path), "port", path.name), path.name)
+
+
+def load_scene(path: str | Path | None = None) -> Scene:
+    """Load and validate a scene file (default ``assets/scene.toml``)."""
+    path = DEFAULT_SCENE_PATH if path is None else Path(path)
+    doc = _read_toml(path)
     f = path.name
     _only(doc, ("scene", "tool", "table", "phantom", "port", "home"), f)
 
@@ -297,19 +323,14 @@ def load_scene(path: str | Path | None = None) -> Scene:
         centers[k] = c
 
     # Port, given in the phantom frame.
-    po = _get(doc, "port", f)
-    _only(po, ("center_m", "axis", "radius_m", "length_m"), f"{f}: [port]")
-    p_center = _vector(_get(po, "center_m", f"{f}: [port]"), f"{f}: [port].center_m")
-    p_axis = _unit(_get(po, "axis", f"{f}: [port]"), f"{f}: [port].axis")
-    p_radius = _number(_get(po, "radius_m", f"{f}: [port]"), f"{f}: [port].radius_m", positive=True)
-    p_length = _number(_get(po, "length_m", f"{f}: [port]"), f"{f}: [port].length_m", positive=True)
-    if p_radius <= tool_diameter / 2.0:
-        raise SceneError(f"{f}: [port].radius_m: {p_radius} m is too narrow for the {tool_diameter} m tool")
-    center_b = (pose @ np.append(p_center, 1.0))[:3]
-    axis_b = pose[:3, :3] @ p_axis
+    port_ph = _parse_port(_get(doc, "port", f), f)
+    if port_ph.radius_m <= tool_diameter / 2.0:
+        raise SceneError(f"{f}: [port].radius_m: {port_ph.radius_m} m is too narrow for the {tool_diameter} m tool")
+    center_b = (pose @ np.append(port_ph.center_m, 1.0))[:3]
+    axis_b = pose[:3, :3] @ port_ph.axis
     center_b.setflags(write=False)
     axis_b.setflags(write=False)
-    port = Port(center_b, axis_b, p_radius, p_length)
+    port = Port(center_b, axis_b, port_ph.radius_m, port_ph.length_m)
 
     home = _get(doc, "home", f)
     _only(home, ("q_rad",), f"{f}: [home]")

@@ -5,13 +5,15 @@ vertical (phase 1, ``RcmSolver.solve_free``), then, with the RCM at the port,
 the constrained IK (``RcmSolver.solve``) drives the tip to the stone centre
 (phase 3). The access is feasible when the solve converges and
 
-- the shaft crosses the kidney surface at >= ``min_surface_angle_rad`` (20 deg),
+- the shaft crosses the kidney surface at >= ``min_surface_angle_rad`` (20 deg, the safety
+  gate's default ``GateConfig.surface_angle_min_deg``),
 - the shaft (from the frame-6 origin to the tip, tool diameter) touches no no-go mesh,
 - no robot link nor the tool holder touches the table, the tissue block or the port
   (link 0 stands on the table and is exempt from the table check).
 
 Collisions use python-fcl on the scene's trimesh meshes and the primitives of
-:mod:`twin.robot_geometry`; this module is independent of the safety gate.
+:mod:`twin.robot_geometry`; this module is independent of the safety gate (it shares only
+the gate's surface-angle limit).
 """
 
 from __future__ import annotations
@@ -22,10 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import meshtools
+from .gate import GateConfig
 from .robot_geometry import LINK_SHAPES, tool_shapes
 from .scene import Scene
 
-MIN_SURFACE_ANGLE_RAD = math.radians(20.0)
+MIN_SURFACE_ANGLE_RAD = math.radians(GateConfig().surface_angle_min_deg)
 
 
 @dataclass(frozen=True)

@@ -38,3 +38,13 @@ def safety_gate(default_scene):
     from twin.gate import SafetyGate
 
     return SafetyGate(default_scene)
+
+
+@pytest.fixture(scope="module")
+def world(default_scene):
+    """A twin.world.TwinWorld (pybullet, headless) on the default scene, one per test module (it starts at
+    scene.home_q; tests move it, so a module's tests share its state)."""
+    from twin.world import TwinWorld
+
+    with TwinWorld(default_scene) as w:
+        yield w

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.falcon import firmware as fw
+from drivers.falcon import grips
 from drivers.falcon import mock as fm
 from drivers.falcon.device import DeviceConfig, FalconDevice
 
@@ -44,14 +45,14 @@ def loaded_mock(grip=None, faults=None, clock=None, **kw) -> fm.MockFalcon:
 
 def homing_path(rest=(0.0, 0.0, 0.125)):
     """A scripted homing gesture starting at t = 0 of the mock's clock, then rest."""
-    return fm.homing_motion(then=lambda t: np.array(rest), start_s=0.0, duration_s=0.3)
+    return grips.homing_motion(then=lambda t: np.array(rest), start_s=0.0, duration_s=0.3)
 
 
 def make_rig(grip=None, rest=(0.0, 0.0, 0.125), config=DeviceConfig(), faults=None, **device_kw):
     """A mock (manual clock) with firmware loaded and a device over it, not yet homed."""
     clock = ManualClock()
     if grip is None:
-        grip = fm.ScriptedGrip(homing_path(rest))
+        grip = grips.ScriptedGrip(homing_path(rest))
     mock = loaded_mock(grip=grip, clock=clock, faults=faults)
     dev = FalconDevice(mock, config, clock_ns=clock.ns, **device_kw)
     return clock, mock, dev

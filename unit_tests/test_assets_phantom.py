@@ -8,6 +8,7 @@ import pytest
 
 from twin import meshtools
 from twin.assets_build import outputs, phantom
+from twin.scene import load_port_in_phantom_frame
 
 NOGO = ("renal_artery", "renal_vein", "colon", "pleura")
 STONES = ("stone_upper", "stone_middle", "stone_lower")
@@ -97,7 +98,22 @@ def test_no_go_structures_sit_where_the_anatomy_puts_them(meshes):
 def test_port_sheath_sits_on_the_skin(meshes):
     port = meshes["port"]
     assert port.bounds[0, 2] == pytest.approx(meshes["tissue"].bounds[1, 2])
-    np.testing.assert_allclose(port.bounds.mean(axis=0)[:2], phantom.PORT_CENTER[:2], atol=1e-9)
+    np.testing.assert_allclose(port.bounds.mean(axis=0)[:2], load_port_in_phantom_frame().center_m[:2], atol=1e-9)
+
+
+def test_the_committed_collar_is_the_scenes_port_centre_axis_bore_and_height(default_scene):
+    """The scene's ``[port]`` is the one source of the port: the collar mesh the scene loads
+    is centred on its axis at its entry point, with its bore radius, standing its length out."""
+    port, collar = default_scene.port, default_scene.port_mesh.mesh
+    rel = np.asarray(collar.vertices) - port.center_m
+    along = rel @ port.axis  # > 0 into the body
+    radial = np.linalg.norm(rel - np.outer(along, port.axis), axis=1)
+    assert radial.min() == pytest.approx(port.radius_m, abs=1e-6)  # the bore
+    assert along.max() == pytest.approx(0.0, abs=1e-6)  # on the skin ...
+    assert along.min() == pytest.approx(-port.length_m, abs=1e-6)  # ... standing length_m out of it
+    np.testing.assert_allclose(rel.mean(axis=0) - along.mean() * port.axis, 0.0, atol=1e-6)  # centred on the axis
+    cos = np.abs(collar.face_normals @ port.axis)
+    assert np.all((cos < 1e-5) | (cos > 1.0 - 1e-5))  # caps across the axis, walls along it
 
 
 def test_generator_is_deterministic(meshes):

@@ -1,16 +1,15 @@
 """Baking: KD-tree truncation error, baked vs exact, the scalar lookup, outside the grid,
-the field file, the progress bar, the default-field cache and the CLI."""
+the field file, the progress callback, the default-field cache and the CLI."""
 
 from __future__ import annotations
-
-import io
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from haptics.bake import (FIELD_FORMAT_VERSION, FieldFileError, GridSpec, TextProgress, bake_field, load_field,
-                          save_field, truncated_terms)
+from haptics.bake import bake_field, truncated_terms
+from haptics.baked import GridSpec
+from haptics.field_file import FIELD_FORMAT_VERSION, FieldFileError, load_field, save_field
 from haptics.field import FieldInputError, PotentialField
 
 from .test_field_support import line_field, random_field
@@ -119,7 +118,6 @@ def test_outside_the_grid_the_force_is_that_of_the_nearest_box_point(baked):
 
 
 def test_velocity_term_uses_the_interpolated_damping_when_gains_differ(tmp_path):
-    rng = np.random.default_rng(4)
     pts = np.stack([np.zeros(81), np.zeros(81), np.linspace(-0.02, 0.02, 81)], axis=1)
     damping = np.linspace(1.0, 9.0, 81)
     f = PotentialField(pts, 300.0, 1.5e-3, 0.0, damping)
@@ -181,18 +179,13 @@ def test_field_loader_names_missing_and_unreadable_files(tmp_path):
         load_field(tmp_path / "junk.npz")
 
 
-def test_progress_is_reported_up_to_the_total_and_drawn_as_a_bar():
+def test_progress_is_reported_from_zero_up_to_the_total_in_order():
     f = PotentialField(np.zeros((1, 3)), 100.0, 1e-3)
     grid = GridSpec.covering((-0.01,) * 3, (0.01,) * 3, 1e-3)
     seen = []
     bake_field(f, grid, progress=lambda done, total: seen.append((done, total)))
     assert seen[0] == (0, grid.n_nodes) and seen[-1] == (grid.n_nodes, grid.n_nodes)
     assert all(a[0] <= b[0] for a, b in zip(seen, seen[1:]))
-    out = io.StringIO()
-    bar = TextProgress("baking", stream=out)
-    bar(0, 10)
-    bar(10, 10)
-    assert "100.0%" in out.getvalue() and out.getvalue().endswith("\n")
 
 
 @pytest.mark.parametrize("call, message", [

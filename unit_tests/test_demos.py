@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 from haptics.demos import (DemoFormatError, Demonstration, arc_length, format_demonstration, load_demonstration,
                            parse_demonstration,
                            load_demonstrations, resample_path, save_demonstration, tip_path)
-from haptics.defaults import DEFAULT_DEMOS_DIR, REPO_ROOT
+from haptics.defaults import DEFAULT_DEMOS_DIR
 
 
 def _demo(n=20, seed=0, name="trial"):
@@ -170,7 +170,7 @@ def test_resampling_rejects_bad_input(path, spacing, message):
 
 
 def _make_demos_module():
-    spec = importlib.util.spec_from_file_location("make_demos", REPO_ROOT / "assets" / "demos" / "make_demos.py")
+    spec = importlib.util.spec_from_file_location("make_demos", DEFAULT_DEMOS_DIR / "make_demos.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod

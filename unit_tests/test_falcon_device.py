@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from drivers.falcon import codec
+from drivers.falcon import grips
 from drivers.falcon import kinematics as kin
-from drivers.falcon import mock as fm
 from drivers.falcon.codec import Buttons, CommandFlags
 from drivers.falcon.device import DeviceConfig, FalconDevice, ForceCommandError
 from drivers.falcon.mapping import DEFAULT_MAPPING
@@ -30,7 +30,7 @@ def test_every_packet_carries_the_homing_bit_and_the_led_turns_green_once_homed(
 
 
 def test_no_force_before_all_three_arms_are_homed():
-    clock, mock, dev = make_rig(grip=fm.ScriptedGrip(lambda t: (0.0, 0.0, 0.125)))  # never homes by itself
+    clock, mock, dev = make_rig(grip=grips.ScriptedGrip(lambda t: (0.0, 0.0, 0.125)))  # never homes by itself
     mock.homing = 0b011  # two arms of three
     for _ in range(50):
         dev.set_force_workspace((0.0, 0.0, 3.0))
@@ -130,8 +130,8 @@ def test_button_edges_are_reported_once_per_press_and_release():
 
 def test_velocity_estimate_follows_a_grip_moving_at_constant_speed():
     v = 0.05  # m/s along x
-    grip = fm.ScriptedGrip(lambda t: (0.0, 0.0, 0.125))
-    clock, mock, dev = make_rig(grip=fm.ScriptedGrip(fm.homing_motion(start_s=0.0, duration_s=0.3)))
+    grip = grips.ScriptedGrip(lambda t: (0.0, 0.0, 0.125))
+    clock, mock, dev = make_rig(grip=grips.ScriptedGrip(grips.homing_motion(start_s=0.0, duration_s=0.3)))
     home(clock, dev)
     step(clock, dev, 400)
     t0 = mock.sim_time_s
@@ -199,7 +199,7 @@ def test_split_merged_and_broken_reply_streams_still_give_the_right_position(fau
 
 
 def test_device_that_disappears_stops_the_loop_with_an_error_and_no_crash(caplog):
-    mock = loaded_mock(grip=fm.ScriptedGrip(), clock=time.monotonic)
+    mock = loaded_mock(grip=grips.ScriptedGrip(), clock=time.monotonic)
     faults = []
     dev = FalconDevice(mock, on_fault=lambda kind, text: faults.append(kind))
     with caplog.at_level(logging.ERROR, "pcnl.falcon.device"):
@@ -224,7 +224,7 @@ def test_a_device_that_never_answers_is_declared_lost():
 
 
 def test_threaded_loop_homes_with_a_hand_model_and_closes_cleanly():
-    hand = fm.HandModel(target=fm.homing_motion(start_s=0.05, duration_s=0.3))
+    hand = grips.HandModel(target=grips.homing_motion(start_s=0.05, duration_s=0.3))
     mock = loaded_mock(grip=hand, clock=time.monotonic)
     samples = []
     dev = FalconDevice(mock, on_sample=samples.append)
@@ -243,7 +243,7 @@ def test_threaded_loop_homes_with_a_hand_model_and_closes_cleanly():
 
 
 def test_a_late_reply_is_dropped_so_the_loop_stays_in_strict_lockstep():
-    grip = fm.ScriptedGrip(fm.homing_motion(then=lambda t: (0.02 * np.sin(5 * t), 0.0, 0.125), start_s=0.0, duration_s=0.3))
+    grip = grips.ScriptedGrip(grips.homing_motion(then=lambda t: (0.02 * np.sin(5 * t), 0.0, 0.125), start_s=0.0, duration_s=0.3))
     clock, mock, dev = make_rig(grip=grip)
     home(clock, dev)
     step(clock, dev, 50)

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from drivers.falcon import codec
 from drivers.falcon import firmware as fw
+from drivers.falcon import grips
 from drivers.falcon import kinematics as kin
 from drivers.falcon import mock as fm
 from drivers.falcon.codec import CommandFlags
@@ -129,7 +130,7 @@ def test_a_baud_the_ft232r_cannot_be_set_to_is_a_transport_error(requested_baud)
 def test_encoders_stay_frozen_until_homed_then_follow_the_grip_through_the_ik():
     clock = ManualClock()
     rest = (0.01, -0.005, 0.12)
-    m = loaded_mock(grip=fm.ScriptedGrip(homing_path(rest)), clock=clock)
+    m = loaded_mock(grip=grips.ScriptedGrip(homing_path(rest)), clock=clock)
     clock.advance(0.001)
     m.write(cmd())
     assert replies(m)[0].encoders == (0, 0, 0)
@@ -144,14 +145,14 @@ def test_encoders_stay_frozen_until_homed_then_follow_the_grip_through_the_ik():
 
 def test_homing_needs_pull_out_then_push_in_and_is_lost_without_the_homing_bit():
     clock = ManualClock()
-    grip = fm.ScriptedGrip(lambda t: (0.0, 0.0, 0.125))  # never pulled out
+    grip = grips.ScriptedGrip(lambda t: (0.0, 0.0, 0.125))  # never pulled out
     m = loaded_mock(grip=grip, clock=clock)
     for _ in range(50):
         clock.advance(0.01)
         m.write(cmd())
     assert m.homing == 0
     grip.path = homing_path()
-    m2 = loaded_mock(grip=fm.ScriptedGrip(homing_path()), clock=clock)
+    m2 = loaded_mock(grip=grips.ScriptedGrip(homing_path()), clock=clock)
     home_mock(m2, clock)
     m2.write(cmd(flags=CommandFlags.GREEN))  # homing bit missing
     assert replies(m2)[-1].homing == 0
@@ -159,9 +160,9 @@ def test_homing_needs_pull_out_then_push_in_and_is_lost_without_the_homing_bit()
 
 def test_torque_acts_only_for_the_hold_time_after_each_command():
     clock = ManualClock()
-    m = loaded_mock(grip=fm.ScriptedGrip(), clock=clock, torque_hold_s=0.004)
+    m = loaded_mock(grip=grips.ScriptedGrip(), clock=clock, torque_hold_s=0.004)
     m.write(cmd((-500, -500, -500)))
-    f = kin.force_from_commands(fm.REST_M, (-500, -500, -500))
+    f = kin.force_from_commands(grips.REST_M, (-500, -500, -500))
     clock.advance(0.002)
     m.advance()
     np.testing.assert_allclose(m.force_on_grip(), f)
@@ -174,7 +175,7 @@ def test_torque_acts_only_for_the_hold_time_after_each_command():
 def _run_hand(force_device_n, steps=1500):
     """1.5 s of a hand moving along x, with a constant guidance force streamed at 1 kHz."""
     clock = ManualClock()
-    hand = fm.HandModel(target=lambda t: (0.02 * np.sin(2 * t), 0.0, 0.125))
+    hand = grips.HandModel(target=lambda t: (0.02 * np.sin(2 * t), 0.0, 0.125))
     m = loaded_mock(grip=hand, clock=clock)
     path = []
     for _ in range(steps):
@@ -200,7 +201,7 @@ def test_hand_model_guidance_force_visibly_changes_the_grip_motion():
 
 def test_scripted_grip_ignores_forces_but_records_them():
     clock = ManualClock()
-    grip = fm.ScriptedGrip(lambda t: (0.0, 0.0, 0.12))
+    grip = grips.ScriptedGrip(lambda t: (0.0, 0.0, 0.12))
     m = loaded_mock(grip=grip, clock=clock)
     m.write(cmd((-1000, -1000, -1000)))
     clock.advance(0.001)
@@ -257,7 +258,7 @@ def test_a_slow_start_does_not_make_the_scripted_homing_gesture_happen_unseen():
 
     def rig(restart: bool):
         clock = ManualClock()
-        grip = fm.ScriptedGrip(fm.homing_motion(start_s=0.05, duration_s=0.3))
+        grip = grips.ScriptedGrip(grips.homing_motion(start_s=0.05, duration_s=0.3))
         mock = loaded_mock(grip=grip, clock=clock)
         clock.advance(5.0)  # bus set-up, a loaded machine...
         if restart:

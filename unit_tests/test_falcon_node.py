@@ -39,6 +39,7 @@ def test_node_publishes_state_in_both_frames_every_cycle(rig):
     clock, mock, dev, bus, keys, node, states, events = rig
     home(clock, dev)
     step(clock, dev, 600)
+    bus.flush()
     assert [r.message.cycle for r in states] == list(range(1, len(states) + 1))
     last = states[-1].message
     assert last.homing == 7
@@ -53,6 +54,7 @@ def test_force_record_from_the_bus_reaches_the_motors_mapped_back_to_the_device_
     step(clock, dev, 600)
     f_ws = (0.0, 1.0, -2.0)
     bus.publish(keys.falcon_force, wire.Encoder(TWIN_TELEMETRY, KEY).encode(wire.FalconForce(f_ws), t_mono_ns=clock.ns()))
+    bus.flush()
     step(clock, dev)
     p = kin.ForwardKinematics().solve_encoders(mock.encoders).position_m
     assert mock.last_command.motors == kin.motor_commands(p, DEFAULT_MAPPING.force_to_device(f_ws)).commands
@@ -86,7 +88,9 @@ def test_bad_force_records_are_rejected_with_an_event_and_never_forwarded(rig, p
     home(clock, dev)
     step(clock, dev, 600)
     bus.publish(keys.falcon_force, payload)
+    bus.flush()
     step(clock, dev, 3)
+    bus.flush()
     assert node.rejected_forces == 1 and mock.last_command.motors == (0, 0, 0)
     assert {**node.force_decoder.rejected, **node.force_guard.rejected} == {reason: 1}
     assert [e.kind for e in events if e.kind == "BAD_FORCE_RECORD"] == ["BAD_FORCE_RECORD"]
@@ -99,6 +103,7 @@ def test_a_flood_of_bad_force_records_gives_one_event_and_one_log_line_per_secon
     with caplog.at_level("WARNING", logger="pcnl.falcon.node"):
         for _ in range(2000):
             bus.publish(keys.falcon_force, b"garbage")
+        bus.flush()
     assert node.rejected_forces == 2000
     assert len([e for e in events if e.kind == "BAD_FORCE_RECORD"]) == 1
     assert len([r for r in caplog.records if "force command rejected" in r.getMessage()]) == 1
@@ -111,6 +116,7 @@ def test_button_edges_become_events_and_state_bits(rig):
     step(clock, dev, 3)
     mock.set_buttons(0)
     step(clock, dev, 2)
+    bus.flush()
     pressed = [r.message.pressed for r in states]
     assert pressed.count(Buttons.CENTER) == 1
     kinds = [(e.kind, e.code) for e in events if e.kind.startswith("BUTTON")]

@@ -154,7 +154,8 @@ def test_haptics_imports_no_devices_middleware_or_scene_code():
     import subprocess
     import sys
 
-    code = ("import sys, haptics, haptics.defaults, haptics.bake, haptics.demos, haptics.profile; "
+    code = ("import sys, haptics, haptics.defaults, haptics.bake, haptics.baked, haptics.field_file, haptics.demos, "
+            "haptics.profile; "
             "bad = [m for m in ('pybullet', 'zenoh', 'twin', 'trimesh', 'fcl', 'drivers') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

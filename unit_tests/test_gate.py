@@ -269,7 +269,9 @@ def test_tip_1_5_mm_into_the_port_collar_is_rejected_as_a_pose_and_as_a_step(sce
     assert "of the step" in v.reasons[0].text
 
 
-def test_shaft_tilted_22_deg_cutting_0_3_mm_into_the_collar_wall_is_rejected_as_a_pose_and_as_a_step(scene, ik, safety_gate):
+def test_shaft_tilted_22_deg_cutting_0_3_mm_into_the_collar_wall_is_rejected_as_a_pose_and_as_a_step(
+    scene, ik, safety_gate
+):
     r = safety_gate.tool_radius_m
     bore = collar_geometry(scene)[2]
     tip, u = tilted_line_at_collar_wall(scene, 22.0, 0.0003)
@@ -323,7 +325,9 @@ def test_with_the_rcm_engaged_a_tilt_about_the_port_centre_into_the_collar_edge_
     assert safety_gate.check_pose(q_clear, rcm_point=c).ok
 
 
-def test_a_sideways_sweep_of_the_tip_through_the_collar_wall_is_rejected_though_both_ends_are_clear(scene, ik, safety_gate):
+def test_a_sideways_sweep_of_the_tip_through_the_collar_wall_is_rejected_though_both_ends_are_clear(
+    scene, ik, safety_gate
+):
     # Tool along the axis, tip 1.5 mm below the collar's top: from the bore (4 mm off the axis,
     # its side 0.5 mm clear of the wall) to 2 mm beyond the outer wall; the wall lies between.
     c, n, bore, outer, top, _ = collar_geometry(scene)

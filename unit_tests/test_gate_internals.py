@@ -11,37 +11,39 @@ import trimesh
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from ik import DEFAULT_LIMITS, Meca500
+from ik import DEFAULT_LIMITS, Meca500, point_to_segment_distance
+from ik.kinematics import frame_poses
 from twin.gate import GateConfig, GateConfigError
-from twin.gate_geometry import (
+from twin.gate.geometry import (
     CollarCheck,
     CollarTube,
     GeometryError,
     SurfaceSet,
     estimate_thickness_m,
     is_box,
-    point_segment_distance,
     segment_segment_distance,
 )
-from twin.gate_kin import chain, tool_axis
-from twin.meshtools import segment_crossings
+from twin.gate.parts import RobotPart, inflated_size
+from twin.meshtools import segment_crossings, segment_triangle_intersections
 
 LO, HI = DEFAULT_LIMITS.lower_array, DEFAULT_LIMITS.upper_array
-q_strategy = st.tuples(*[st.floats(float(lo), float(hi)) for lo, hi in zip(LO, HI)])
+q_strategy = st.tuples(*[st.floats(float(lo), float(hi)) for lo, hi in zip(LO, HI, strict=True)])
 unit = st.floats(-1.0, 1.0)
 
 
 @settings(max_examples=40, deadline=None)
 @given(q_strategy)
-def test_gate_kinematics_agree_with_ik_frames(q):
-    robot = Meca500(0.15)
+def test_gate_kinematics_agree_with_ik_frames(safety_gate, default_scene, q):
+    robot = default_scene.robot()
     ref = robot.frames(np.array(q))
-    mine = chain(q)
+    mine = frame_poses(q)
     for i in range(7):
         R, p = mine[i]
         assert np.allclose(np.array(R).reshape(3, 3), ref[i][:3, :3], atol=1e-12)
         assert np.allclose(p, ref[i][:3, 3], atol=1e-12)
-    assert np.allclose(tool_axis(mine[6][0]), robot.tool_axis(np.array(q)), atol=1e-12)
+    root, tip = safety_gate.tool_points(np.array(q))
+    assert np.allclose(root, ref[6][:3, 3], atol=1e-12)
+    assert np.allclose(tip, robot.tip(np.array(q)), atol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +59,15 @@ def blob():
     return [s, box]
 
 
+def _meets_an_edge(mesh, p0, p1, tol=1e-9) -> bool:
+    """Does the segment meet a triangle of the mesh within ``tol`` (barycentric) of its edges?
+    There the strict scan and the gate's edge-inclusive test may round differently."""
+    tri = mesh.triangles
+    t, u, v, ok = segment_triangle_intersections(p0, p1 - p0, tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    w = np.minimum(np.minimum(u, v), 1.0 - u - v)
+    return bool(np.any(ok & (t >= 0.0) & (t <= 1.0) & (np.abs(w) <= tol)))
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.tuples(unit, unit, unit), st.tuples(unit, unit, unit))
 def test_surface_crossings_match_a_brute_force_scan(blob, a, b):
@@ -64,6 +75,7 @@ def test_surface_crossings_match_a_brute_force_scan(blob, a, b):
     p0 = np.array(a) * 0.08
     p1 = np.array(b) * 0.08
     assume(np.linalg.norm(p1 - p0) > 1e-6)
+    assume(not any(_meets_an_edge(mesh, p0, p1) for mesh in blob))
     got = surf.crossings(tuple(p0), tuple(p1))
     d = (p1 - p0) / np.linalg.norm(p1 - p0)
     for k, mesh in enumerate(blob):
@@ -115,12 +127,12 @@ def test_thickness_estimate_finds_a_thin_slab_and_a_tube_diameter():
 
 @settings(max_examples=60, deadline=None)
 @given(st.tuples(unit, unit, unit), st.tuples(unit, unit, unit), st.tuples(unit, unit, unit))
-def test_point_segment_distance_matches_dense_sampling(p, a, b):
+def test_point_to_segment_distance_matches_dense_sampling(p, a, b):
     p, a, b = (np.array(v) for v in (p, a, b))
     ts = np.linspace(0.0, 1.0, 20001)
     dense = np.min(np.linalg.norm(a[None, :] + ts[:, None] * (b - a)[None, :] - p[None, :], axis=1))
-    assert point_segment_distance(p, a, b) == pytest.approx(dense, abs=2e-4)
-    assert point_segment_distance(p, a, b) <= dense + 1e-12
+    assert point_to_segment_distance(p, a, b) == pytest.approx(dense, abs=2e-4)
+    assert point_to_segment_distance(p, a, b) <= dense + 1e-12
 
 
 @settings(max_examples=25, deadline=None)
@@ -133,8 +145,8 @@ def test_no_robot_point_moves_more_than_the_substep_between_sub_samples(safety_g
     # Dense path of the tip, the frame origins and the centres of the shapes.
     pts = []
     for s in np.linspace(0.0, 1.0, 40 * n + 1):
-        fr = chain(tuple(a + s * (b - a)))
-        root, tip = gate.tool_points(a + s * (b - a))
+        fr = frame_poses(tuple(a + s * (b - a)))
+        _, tip = gate.tool_points(a + s * (b - a))
         pts.append([tip] + [np.array(p) for _, p in fr])
     pts = np.array(pts)
     per_sub = pts.reshape(-1, pts.shape[1], 3)
@@ -160,11 +172,23 @@ def test_box_meshes_become_exact_fcl_boxes_and_others_do_not():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("period_s", 0.0), ("rcm_tolerance_m", -1e-3), ("nogo_margin_m", math.nan), ("surface_angle_min_deg", 95.0), ("max_substeps", 0)],
+    [
+        ("period_s", 0.0),
+        ("rcm_tolerance_m", -1e-3),
+        ("nogo_margin_m", math.nan),
+        ("surface_angle_min_deg", 95.0),
+        ("max_substeps", 0),
+    ],
 )
 def test_bad_gate_config_is_refused_with_the_field_named(field, value):
     with pytest.raises(GateConfigError, match=field):
         GateConfig(**{field: value})
+
+
+def test_the_stone_access_check_judges_the_surface_angle_by_the_gates_limit():
+    from twin.scene_check import MIN_SURFACE_ANGLE_RAD
+
+    assert math.degrees(MIN_SURFACE_ANGLE_RAD) == pytest.approx(GateConfig().surface_angle_min_deg, abs=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -203,6 +227,20 @@ def test_segment_segment_distance_matches_dense_sampling(p1, q1, p2, q2):
     d = segment_segment_distance(p1, q1, p2, q2)
     assert d <= dense + 1e-12
     assert d == pytest.approx(dense, abs=6e-3)
+
+
+def test_segment_segment_distance_of_a_tiny_segment_touching_a_long_one_is_zero():
+    """A nearly zero-length segment is not a parallel one: an absolute parallel threshold gave 1.0
+    here although the segments touch (found by hypothesis)."""
+    assert segment_segment_distance((0, 0, 1), (0, 0, 0), (0, 0, 0), (0, 3.6e-10, 0)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_segment_segment_distance_never_exceeds_the_truth_for_nearly_parallel_segments():
+    # two 1 m segments crossing at their middles at 1e-7 rad: the true distance is 0
+    a = 1e-7
+    d = segment_segment_distance((-0.5, 0, 0), (0.5, 0, 0), (-0.5 * math.cos(a), -0.5 * math.sin(a), 0),
+                                 (0.5 * math.cos(a), 0.5 * math.sin(a), 0))
+    assert d == pytest.approx(0.0, abs=1e-12)
 
 
 def test_segment_segment_distance_of_parallel_and_degenerate_segments():
@@ -255,25 +293,24 @@ def test_broad_phase_never_hides_a_table_phantom_or_self_contact(safety_gate, q)
         for p in g._link_parts[j]:
             if hit(pose(p, p.self_obj), pose(shaft, shaft.self_obj)):
                 expected.add(f"{p.name} and tool_shaft would come within 2 mm of each other")
-    reasons, _, _ = g._state(tuple(q), None)
-    got = {r.text for r in reasons if r.code in ("COLLISION_TABLE", "COLLISION_PHANTOM", "COLLISION_SELF")}
+    found = g._check_configuration(tuple(q), None)
+    got = {r.text for r in found.reasons if r.code in ("COLLISION_TABLE", "COLLISION_PHANTOM", "COLLISION_SELF")}
     assert got == expected
 
 
 @pytest.mark.parametrize("margin_m", [0.0, 0.002, 0.01])
 def test_broad_phase_bounds_contain_every_inflated_robot_shape(margin_m):
     from twin import robot_geometry as rg
-    from twin.gate import _Part, _inflated_size
 
     for shape in rg.robot_shapes(0.15, 0.003):
-        part = _Part(shape, margin_m, margin_m, shape.name == "tool_shaft")
-        grown = rg.Shape(shape.name, shape.link, shape.kind, _inflated_size(shape, margin_m), shape.transform)
+        part = RobotPart(shape, margin_m, margin_m)
+        grown = rg.Shape(shape.name, shape.link, shape.kind, inflated_size(shape, margin_m), shape.transform)
         v = np.asarray(grown.mesh(sections=48).vertices)  # link frame
         centre = np.asarray(part.local_p)
         assert np.max(np.linalg.norm(v - centre, axis=1)) <= part.r_env + 1e-12
         if part.seg is not None:
             a, b = part.seg
-            d = max(point_segment_distance(p, a, b) for p in v)
+            d = max(point_to_segment_distance(p, a, b) for p in v)
             assert d <= part.seg_r_env + 1e-12, (shape.name, d, part.seg_r_env)
 
 
@@ -384,7 +421,8 @@ def test_collar_penetration_agrees_with_dense_sampling_of_the_solid_shaft(pose):
     r_in, r_out = _TUBE.inner_radius_m, _TUBE.outer_radius_m
     sampled = rho if rho is not None else np.zeros(0)
     if got is None:
-        assert not np.any((sampled > r_in + 1e-9) & (sampled < r_out - 1e-9)), "a shaft point inside the collar was missed"
+        missed = (sampled > r_in + 1e-9) & (sampled < r_out - 1e-9)
+        assert not np.any(missed), "a shaft point inside the collar was missed"
     else:
         assert np.any((sampled > r_in - tol) & (sampled < r_out + tol)), "a penetration no shaft point shows"
         assert got > r_in
@@ -401,7 +439,8 @@ def test_collar_cut_depth_of_a_tilted_shaft_is_the_ellipse_semi_axis_past_its_ce
         x = _TUBE.inner_radius_m - _SHAFT_R / math.cos(th) + 0.0003  # 0.3 mm into the wall at the top face
         top = c + _TUBE.axial_lo_m * n - x * d
         root = top - 0.01 * u
-        assert check.max_radius(tuple(root), tuple(u)) == pytest.approx(x + _SHAFT_R / math.cos(th), abs=1e-8)  # (the 1 nm shrink)
+        reach = check.max_radius(tuple(root), tuple(u))
+        assert reach == pytest.approx(x + _SHAFT_R / math.cos(th), abs=1e-8)  # (the 1 nm shrink)
         assert check.penetration(tuple(root), tuple(u)) is not None
         x -= 0.0006  # 0.3 mm clear
         root = c + _TUBE.axial_lo_m * n - x * d - 0.01 * u

@@ -91,7 +91,9 @@ def test_random_perturbations_pushing_the_tip_into_a_nogo_structure_are_rejected
     assert math.isfinite(v.check_time_s)
 
 
-def test_every_pose_and_step_of_the_port_to_stone_paths_is_accepted_through_the_collar_bore(default_scene, safety_gate, paths):
+def test_every_pose_and_step_of_the_port_to_stone_paths_is_accepted_through_the_collar_bore(
+    default_scene, safety_gate, paths
+):
     """The normal insertion, shaft through the port centre: never a collar contact, though the
     path to the upper stone (about 50 degrees off the port axis) passes close to the bore's top edge."""
     port = default_scene.port.center_m

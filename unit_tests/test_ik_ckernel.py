@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 
 import ik.rcm as rcm
 from ik import DEFAULT_LIMITS, MODIFIED_LIMITS, Meca500, RcmSolver
+from ik.kinematics import TOOL_DIR6
 from ik.params import MDH, TOOL_A_M
 from ik.reparam import UPS_MAX
 from ik.tracking import FIG5_ENTRY_M, UPRIGHT_GUESS_Q
@@ -37,7 +38,7 @@ def _c_compiler_available() -> bool:
 
 @pytest.fixture(scope="module")
 def needs_kernel():
-    if rcm._ckernel is None:
+    if rcm.ckernel() is None:
         if _c_compiler_available():
             pytest.fail("ik._ckernel is not built although a C compiler exists: run `python -m pip install -e . --no-deps --no-build-isolation`")
         pytest.skip("ik._ckernel is not built and no C compiler exists: only the pure-Python loop is available")
@@ -176,12 +177,12 @@ def test_the_kernel_takes_its_geometry_from_the_arguments(needs_kernel):
     robot = Meca500()
     solver = RcmSolver(robot, backend="c")
     shift = 0.01
-    solver._kernel = rcm._ckernel.Kernel(
+    solver._kernel = rcm.ckernel().Kernel(
         alpha=[r.alpha_rad for r in MDH],
         a=[r.a_m for r in MDH],
         d=[r.d_m + (shift if i == 0 else 0.0) for i, r in enumerate(MDH)],
         offset=[r.theta_offset_rad for r in MDH],
-        tool_dir=rcm._TOOL_DIR6,
+        tool_dir=TOOL_DIR6,
         tool_a=TOOL_A_M,
         half_range=solver._half_range,
         mid=solver._mid,
@@ -204,7 +205,7 @@ def test_kernel_rejects_malformed_arguments(needs_kernel):
     with pytest.raises(TypeError):
         k.run(*good[:2], "deep", *good[3:])
     with pytest.raises(ValueError, match="alpha must have 6 values"):
-        rcm._ckernel.Kernel([0.0] * 5, [0.0] * 6, [0.0] * 6, [0.0] * 6, (0, 0, 1), 0.0, [1.0] * 6, [0.0] * 6, UPS_MAX)
+        rcm.ckernel().Kernel([0.0] * 5, [0.0] * 6, [0.0] * 6, [0.0] * 6, (0, 0, 1), 0.0, [1.0] * 6, [0.0] * 6, UPS_MAX)
 
 
 # ---------------------------------------------------------------- backend selection and the call path
@@ -212,7 +213,7 @@ def test_kernel_rejects_malformed_arguments(needs_kernel):
 
 def test_auto_backend_uses_the_kernel_when_built_unless_forced_to_python(monkeypatch):
     monkeypatch.delenv(rcm.PURE_PYTHON_ENV, raising=False)
-    assert RcmSolver().backend == ("python" if rcm._ckernel is None else "c")
+    assert RcmSolver().backend == ("python" if rcm.ckernel() is None else "c")
     monkeypatch.setenv(rcm.PURE_PYTHON_ENV, "1")
     assert RcmSolver().backend == "python"
     assert RcmSolver(backend="python")._kernel is None
@@ -220,7 +221,7 @@ def test_auto_backend_uses_the_kernel_when_built_unless_forced_to_python(monkeyp
 
 def test_without_the_kernel_auto_falls_back_and_c_is_refused(monkeypatch):
     monkeypatch.delenv(rcm.PURE_PYTHON_ENV, raising=False)
-    monkeypatch.setattr(rcm, "_ckernel", None)
+    monkeypatch.setattr(rcm, "ckernel", lambda: None)
     solver = RcmSolver()
     assert solver.backend == "python"
     assert solver.solve_free(ENTRY, UPRIGHT_GUESS_Q).converged

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ik import DEFAULT_LIMITS, Meca500
+from ik.kinematics import frame_poses
 from ik.params import MDH, TOOL_ALPHA_RAD, ZERO_POSE_FLANGE_M
 
 from .conftest import random_q_in_limits
@@ -69,6 +70,23 @@ def test_fk_matches_an_independent_product_of_mdh_matrices(q):
     assert len(frames) == 8
     np.testing.assert_allclose(frames[6], flange, atol=1e-12)
     np.testing.assert_allclose(frames[7][:3, 3], tip[:3, 3], atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(q=q_strategy)
+def test_frames_are_the_one_scalar_fk_chain_and_every_frame_matches_the_independent_product(q):
+    robot = Meca500(tool_length=0.150)
+    frames = robot.frames(q)
+    for T, (R, o) in zip(frames, frame_poses(q.tolist())):  # bit for bit the chain the IK and the gate use
+        assert T[:3, :3].ravel().tolist() == list(R) and T[:3, 3].tolist() == list(o)
+        assert T[3].tolist() == [0.0, 0.0, 0.0, 1.0]
+    T = np.eye(4)
+    for i, row in enumerate(MDH):
+        T = T @ _rotx(row.alpha_rad) @ _trans(row.a_m, 0, 0) @ _rotz(q[i] + row.theta_offset_rad) @ _trans(0, 0, row.d_m)
+        np.testing.assert_allclose(frames[i + 1], T, atol=1e-12)
+    _, tip = independent_fk(q, 0.150)
+    np.testing.assert_allclose(frames[7], tip, atol=1e-12)
+    np.testing.assert_allclose(frames[7][:3, 3], robot.tip(q), atol=1e-15)
 
 
 @settings(max_examples=200, deadline=None)

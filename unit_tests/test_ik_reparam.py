@@ -61,7 +61,7 @@ def test_joint_on_or_outside_a_limit_is_refused_but_clamp_moves_it_inside():
 def test_the_unrolled_damped_step_equals_the_numpy_formula_of_eqs_16_to_18(J, dd, e, mu):
     import numpy as np
 
-    from ik._unrolled import dls_step, dls_step_reference
+    from ik.dls import dls_step, dls_step_reference
 
     fast = np.array(dls_step(J, dd, e, mu, 0.7))
     ref = np.array(dls_step_reference(J, dd, e, mu, 0.7))

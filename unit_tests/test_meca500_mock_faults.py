@@ -90,7 +90,7 @@ def test_status_first_error_pushes_the_error_status_before_the_error_message(moc
     assert first == "[2007][1,1,0,1,1,1,1]"  # es=1 (and paused): nothing else came before it
     assert second == "[3026][Robot stopped (injected).]"
     assert t_status - t0 < 0.04 <= t_message - t0
-    assert mock.status()[3] == 1 and mock.error_code == 3026
+    assert mock.status()[3] == 1 and mock.arm.error_code == 3026
 
 
 def test_status_first_error_message_is_not_sent_once_the_error_was_reset(mock, homed):

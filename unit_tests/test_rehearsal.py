@@ -9,14 +9,6 @@ from twin.rehearsal import run_rehearsal
 
 
 @pytest.fixture(scope="module")
-def world(default_scene):
-    from twin.world import TwinWorld
-
-    with TwinWorld(default_scene) as w:
-        yield w
-
-
-@pytest.fixture(scope="module")
 def lower_field(default_scene, tmp_path_factory):
     from haptics.defaults import default_field
 

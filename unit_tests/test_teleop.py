@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ik import RcmSolver
-from twin.operator import OperatorParams, SimulatedOperator
 from twin.teleop import Phase, Teleop
+from twin.trainee import SimulatedTrainee, TraineeParams
 
 
 @pytest.fixture
@@ -88,12 +88,12 @@ def test_the_tip_never_moves_faster_than_the_speed_cap(teleop, default_scene):
 
 
 def test_the_simulated_trainee_presses_once_and_is_pushed_by_the_haptic_force():
-    a = SimulatedOperator([0, 0, 0.2], [0, 0, 0.17], [0.01, 0, 0.1], OperatorParams(seed=3))
-    b = SimulatedOperator([0, 0, 0.2], [0, 0, 0.17], [0.01, 0, 0.1], OperatorParams(seed=3))
+    a = SimulatedTrainee([0, 0, 0.2], [0, 0, 0.17], [0.01, 0, 0.1], TraineeParams(seed=3))
+    b = SimulatedTrainee([0, 0, 0.2], [0, 0, 0.17], [0.01, 0, 0.1], TraineeParams(seed=3))
     presses = sum(a.button_pressed(t) for t in np.arange(0, a.end_time_s, 0.01))
     assert presses == 1
     dt = 0.002
     for i in range(1000):
         xa = a.step(i * dt, dt, (0.0, 0.0, 0.0))
         xb = b.step(i * dt, dt, (2.0, 0.0, 0.0))
-    assert xb[0] - xa[0] == pytest.approx(2.0 / OperatorParams().hand_stiffness_n_m, rel=0.1)
+    assert xb[0] - xa[0] == pytest.approx(2.0 / TraineeParams().hand_stiffness_n_m, rel=0.1)

@@ -1,6 +1,7 @@
 """The twin's live loop (twin.live.TwinLoop) on a LocalBus with synthetic Falcon and robot records.
 
-Ticks are driven by the test (``loop.tick()``), so nothing depends on thread timing; the
+Ticks are driven by the test (``Rig.tick()``: flush the bus, tick, flush again so that the
+test's callbacks have seen what the tick published), so nothing depends on thread timing; the
 records carry real CLOCK_MONOTONIC stamps (or stamps set in the past for staleness).
 """
 
@@ -13,6 +14,7 @@ import pytest
 
 from drivers.auth import AuthKey
 from drivers.bus import LocalBus
+from drivers.falcon.codec import Buttons
 from drivers.falcon.mapping import DEFAULT_MAPPING
 from drivers.wire import (
     ApprovalAction,
@@ -36,7 +38,6 @@ from twin.meshtools import inside
 from twin.teleop import Phase
 
 READY = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.ARMED)
-CENTER = 4
 KEY = AuthKey.generate()
 
 
@@ -50,8 +51,11 @@ class StubField:
 class Rig:
     """A TwinLoop on a LocalBus, with the test as the Falcon, the robot and the listener."""
 
+    opened: list["Rig"] = []
+
     def __init__(self, scene, gate, world, **config):
         self.bus = LocalBus()
+        Rig.opened.append(self)
         self.keys = Keys("livetest")
         config.setdefault("go_home", False)
         self.loop = TwinLoop(self.bus, scene, LiveConfig(**config), key=KEY, keys=self.keys, gate=gate, world=world, field=StubField())
@@ -92,17 +96,23 @@ class Rig:
     def operator(self, op: OperatorOp, encoder: Encoder | None = None) -> None:
         self.bus.publish(self.keys.robot_operator, (encoder or self.operator_enc).encode(OperatorCommand(int(op), "pytest")))
 
+    def tick(self, now_ns: int | None = None):
+        """One loop tick on everything published so far; returns the TickResult."""
+        self.bus.flush()
+        result = self.loop.tick(now_ns)
+        self.bus.flush()
+        return result
+
     def kinds(self) -> list[str]:
         return [e.kind for e in self.events]
 
 
-@pytest.fixture(scope="module")
-def world(default_scene):
-    from twin.world import TwinWorld
-
-    w = TwinWorld(default_scene)
-    yield w
-    w.close()
+@pytest.fixture(autouse=True)
+def close_rig_buses():
+    """Close every rig's bus after its test (which also reports a listener callback that raised)."""
+    yield
+    while Rig.opened:
+        Rig.opened.pop().bus.close()
 
 
 @pytest.fixture
@@ -116,17 +126,17 @@ def tip_above_home(scene, dz: float = 0.002) -> np.ndarray:
 
 def test_nothing_is_approved_until_both_streams_are_fresh_and_the_falcon_is_homed(rig, default_scene):
     home, target = default_scene.home_q, tip_above_home(default_scene)
-    assert rig.loop.tick().blocked == "NO_ROBOT_STATE"
+    assert rig.tick().blocked == "NO_ROBOT_STATE"
     rig.arm(home)
-    assert rig.loop.tick().blocked == "NO_FALCON_STATE"
+    assert rig.tick().blocked == "NO_FALCON_STATE"
     rig.falcon(target, homing=0b011)
-    assert rig.loop.tick().blocked == "FALCON_NOT_HOMED"
+    assert rig.tick().blocked == "FALCON_NOT_HOMED"
     rig.arm(home, flags=READY & ~int(RobotFlags.HOMED))
     rig.falcon(target)
-    assert rig.loop.tick().blocked == "ROBOT_NOT_READY"
+    assert rig.tick().blocked == "ROBOT_NOT_READY"
     assert rig.approved == []
     rig.arm(home)
-    r = rig.loop.tick()
+    r = rig.tick()
     assert r.blocked is None and r.approved is not None
     assert len(rig.approved) == 1 and rig.approved[0].valid_for_s <= 0.05
     # the approval moves the tip toward the target, by at most the shaped step
@@ -142,14 +152,14 @@ def test_a_stream_that_stops_stops_the_arm_actively_on_the_first_stale_tick(rig,
     rig.arm(home)
     rig.falcon(target)
     t0 = time.monotonic_ns()
-    assert rig.loop.tick(t0).approved is not None
+    assert rig.tick(t0).approved is not None
     n = len(rig.approved)
     later = t0 + int(0.6 * limit_s * 1e9)  # still fresh
     (rig.arm if stopped == "falcon" else rig.falcon)(rig.approved[-1].q if stopped == "falcon" else target, t_ns=later)
-    assert rig.loop.tick(later).blocked is None and rig.stops == []
+    assert rig.tick(later).blocked is None and rig.stops == []
     later = t0 + int(1.2 * limit_s * 1e9)  # past the stopped stream's limit
     (rig.arm if stopped == "falcon" else rig.falcon)(rig.approved[-1].q if stopped == "falcon" else target, t_ns=t0 + int(1.1 * limit_s * 1e9))
-    r = rig.loop.tick(later)
+    r = rig.tick(later)
     assert r.blocked == ("FALCON_STALE" if stopped == "falcon" else "ROBOT_STALE")
     assert len(rig.approved) == n + 1
     assert len(rig.stops) == 1  # the stop goes out on the tick the fault is seen, not after approvals age out
@@ -160,7 +170,7 @@ def test_a_stream_that_stops_stops_the_arm_actively_on_the_first_stale_tick(rig,
 def test_records_already_stale_on_arrival_approve_nothing(rig, default_scene, late):
     rig.arm(default_scene.home_q, age_s=0.08 if late == "robot" else 0.0)
     rig.falcon(tip_above_home(default_scene), age_s=0.08 if late == "falcon" else 0.0)
-    assert rig.loop.tick().blocked == ("FALCON_STALE" if late == "falcon" else "ROBOT_STALE")
+    assert rig.tick().blocked == ("FALCON_STALE" if late == "falcon" else "ROBOT_STALE")
     assert rig.approved == []
 
 
@@ -171,7 +181,7 @@ def test_bad_records_are_counted_and_never_acted_on(rig, default_scene):
     rig.bus.publish(rig.keys.falcon_state, bytes(raw))
     rig.arm(default_scene.home_q)
     rig.bus.publish(rig.keys.robot_state, b"\x00" * 10)  # newer than the good one: it is looked at first
-    r = rig.loop.tick()
+    r = rig.tick()
     assert r.blocked == "NO_FALCON_STATE" and rig.approved == []
     assert rig.loop.rejected_records == 2
     assert rig.loop.falcon_in.decoder.rejected == {"bad_tag": 1} and rig.loop.robot_in.decoder.rejected == {"short": 1}
@@ -182,42 +192,42 @@ def test_divergence_of_the_measured_arm_stops_the_arm_and_latches_until_the_oper
     home = np.asarray(default_scene.home_q)
     rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED))
     rig.falcon(tip_above_home(default_scene))
-    assert rig.loop.tick().approved is not None
+    assert rig.tick().approved is not None
     pushed = home + np.array([0.08, 0, 0, 0, 0, 0])
     rig.arm(pushed, flags=READY | int(RobotFlags.MOTION_ENABLED))
     rig.falcon(tip_above_home(default_scene))
-    assert rig.loop.tick().blocked == "DIVERGED" and len(rig.stops) == 1
+    assert rig.tick().blocked == "DIVERGED" and len(rig.stops) == 1
     n = len(rig.approved)
     for flags in (READY | int(RobotFlags.MOTION_ENABLED), READY):  # back, or the driver stopped tracking: still latched
         rig.arm(home, flags=flags)
         rig.falcon(tip_above_home(default_scene))
-        assert rig.loop.tick().blocked == "DIVERGED"
+        assert rig.tick().blocked == "DIVERGED"
     rig.operator(OperatorOp.RESET_ERROR, Encoder("falcon-driver", KEY))  # a key holder that is not the operator
     rig.arm(pushed, flags=READY)
     rig.falcon(tip_above_home(default_scene))
-    assert rig.loop.tick().blocked == "DIVERGED" and len(rig.approved) == n
+    assert rig.tick().blocked == "DIVERGED" and len(rig.approved) == n
     rig.operator(OperatorOp.RESET_ERROR)
     rig.arm(pushed, flags=READY)
     rig.falcon(tip_above_home(default_scene))
-    r = rig.loop.tick()
+    r = rig.tick()
     assert r.blocked is None and len(rig.approved) == n + 1
     assert np.max(np.abs(np.array(rig.approved[-1].q) - pushed)) < 0.01  # re-based onto the measured (safe) pose
     assert "OPERATOR_RESET" in rig.kinds()
 
 
 def test_the_button_edge_engages_the_rcm_at_the_port(default_scene, safety_gate, world):
-    rig = Rig(default_scene, safety_gate, world, button_mask=CENTER)
+    rig = Rig(default_scene, safety_gate, world, button_mask=Buttons.CENTER)
     port = np.asarray(default_scene.port.center_m)
     sol = rig.loop.teleop.solver
     r = sol.solve_free(port, default_scene.home_q)
     q_port = np.array(r.q)
     rig.arm(q_port)
-    rig.falcon(port, pressed=1)  # another button: no effect
-    rig.loop.tick()
+    rig.falcon(port, pressed=Buttons.PLUS)  # another button: no effect
+    rig.tick()
     assert rig.loop.teleop.phase is Phase.FREE
-    rig.falcon(port, pressed=CENTER)  # down: the press is the change between two accepted records
+    rig.falcon(port, pressed=Buttons.CENTER)  # down: the press is the change between two accepted records
     rig.arm(rig.approved[-1].q)
-    rig.loop.tick()
+    rig.tick()
     assert rig.loop.teleop.phase is Phase.RCM
     assert np.linalg.norm(rig.loop.teleop.entry - port) < 1e-3
     assert "ENGAGED" in rig.kinds()
@@ -226,10 +236,10 @@ def test_the_button_edge_engages_the_rcm_at_the_port(default_scene, safety_gate,
 def test_a_press_away_from_the_port_is_refused(rig, default_scene):
     rig.arm(default_scene.home_q)  # tip 30 mm above the port
     rig.falcon(tip_above_home(default_scene))
-    rig.loop.tick()
+    rig.tick()
     rig.arm(default_scene.home_q)
-    rig.falcon(tip_above_home(default_scene), pressed=CENTER)
-    rig.loop.tick()
+    rig.falcon(tip_above_home(default_scene), pressed=Buttons.CENTER)
+    rig.tick()
     assert rig.loop.teleop.phase is Phase.FREE
     assert "ENGAGE_REFUSED" in rig.kinds()
 
@@ -256,7 +266,7 @@ def test_a_step_into_a_nogo_structure_is_never_approved(default_scene, safety_ga
     rig.arm(q0)
     for _ in range(150):  # 0.3 s at 500 Hz; the shaped tip moves 0.1 mm per tick at most
         rig.falcon(target)
-        rig.loop.tick()
+        rig.tick()
         rig.arm(rig.approved[-1].q if rig.approved else q0)  # a perfect arm
     assert rig.approved, "nothing at all was approved"
     rejected = [v for v in rig.verdicts if not v.ok]
@@ -277,7 +287,7 @@ def test_homing_moves_the_arm_to_home_under_gate_approval_then_teleop_starts(def
     for _ in range(200):
         rig.falcon(target)
         rig.arm(q)
-        r = rig.loop.tick()
+        r = rig.tick()
         if r.approved is not None:
             assert np.max(np.abs(np.array(r.approved) - q)) <= step_max + 1e-9
             q = np.array(r.approved)
@@ -292,13 +302,13 @@ def test_force_is_the_field_at_the_mirrored_tip_and_zero_without_haptics(default
     rig = Rig(default_scene, safety_gate, world)
     q = np.asarray(default_scene.home_q)
     rig.arm(q)
-    rig.loop.tick()
+    rig.tick()
     tip = default_scene.robot().tip(q)
     assert np.allclose(world.q, q)  # shadow mode: the twin shows the measured arm
     assert rig.forces[-1].force_workspace_n == pytest.approx(tuple(tip), abs=1e-6)
     off = Rig(default_scene, safety_gate, world, haptics=False)
     off.arm(q)
-    off.loop.tick()
+    off.tick()
     assert off.forces[-1].force_workspace_n == (0.0, 0.0, 0.0)
 
 
@@ -306,7 +316,7 @@ def test_verdicts_are_rate_limited_when_ok(rig, default_scene):
     rig.arm(default_scene.home_q)
     for _ in range(50):  # 0.1 s of ticks at 500 Hz, run faster than real time
         rig.falcon(tip_above_home(default_scene))
-        rig.loop.tick()
+        rig.tick()
         rig.arm(rig.approved[-1].q)
     assert len(rig.approved) == 50
     assert 1 <= len(rig.verdicts) < 50
@@ -325,9 +335,11 @@ def test_the_loop_thread_approves_at_its_rate_and_stops(default_scene, safety_ga
             time.sleep(0.005)
     finally:
         rig.loop.stop()
+    rig.bus.flush()
     assert len(rig.approved) >= 5
     n = len(rig.approved)
-    time.sleep(0.05)
+    time.sleep(0.05)  # a time window of ten loop periods: a loop still running would approve within it
+    rig.bus.flush()
     assert len(rig.approved) == n  # stopped: nothing more is published
 
 
@@ -368,7 +380,7 @@ def _ready(rig, scene):
     """Both streams fresh, the arm at home: one tick approves."""
     rig.arm(scene.home_q)
     rig.falcon(tip_above_home(scene))
-    assert rig.loop.tick().approved is not None
+    assert rig.tick().approved is not None
 
 
 def test_inputs_tagged_with_another_key_or_sent_by_another_identity_are_never_acted_on(rig, default_scene):
@@ -380,7 +392,7 @@ def test_inputs_tagged_with_another_key_or_sent_by_another_identity_are_never_ac
         rig.bus.publish(rig.keys.falcon_state, enc.encode(msg))
     rogue_arm = RobotState(0.0, tuple(base + 0.3), (0.0,) * 6, READY)
     rig.bus.publish(rig.keys.robot_state, Encoder("meca500-driver", AuthKey.generate()).encode(rogue_arm))
-    rig.loop.tick()
+    rig.tick()
     assert _refused(rig.loop.falcon_in) == 2 and _refused(rig.loop.robot_in) == 1
     tip = default_scene.robot().tip(np.array(rig.approved[-1].q))
     assert np.linalg.norm(tip - far) > 0.07 and len(rig.approved) == n + 1  # it kept following the genuine grip
@@ -390,7 +402,7 @@ def test_a_robot_state_stamped_in_the_future_is_refused_and_never_rebases_the_mi
     _ready(rig, default_scene)
     forged = np.asarray(default_scene.home_q) + np.array([0.4, 0.2, 0, 0, 0, 0])
     rig.arm(forged, t_ns=time.monotonic_ns() + int(3e9))  # a genuine key holder with a clock 3 s ahead
-    r = rig.loop.tick()
+    r = rig.tick()
     assert rig.loop.robot_in.guard.rejected == {"from_future": 1}
     assert r.blocked is None and np.max(np.abs(rig.loop.q_base - forged)) > 0.3
 
@@ -399,7 +411,7 @@ def test_a_falcon_state_stamped_in_the_future_does_not_move_the_target(rig, defa
     _ready(rig, default_scene)
     far = tip_above_home(default_scene) + np.array([0.0, 0.0, 0.086])
     rig.falcon(far, t_ns=time.monotonic_ns() + int(3e9))
-    rig.loop.tick()
+    rig.tick()
     assert rig.loop.falcon_in.guard.rejected == {"from_future": 1}
     assert np.linalg.norm(np.asarray(rig.loop._falcon.message.position_workspace_m) - far) > 0.08
 
@@ -410,19 +422,19 @@ def test_a_press_from_an_old_record_is_never_processed(default_scene, safety_gat
     q_port = np.array(rig.loop.teleop.solver.solve_free(port, default_scene.home_q).q)
     rig.arm(q_port)
     rig.falcon(port)
-    rig.loop.tick()
-    old = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, CENTER, CENTER, 0, 7),
+    rig.tick()
+    old = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, Buttons.CENTER, Buttons.CENTER, 0, 7),
                                 time.monotonic_ns() - int(10e9))
     rig.bus.publish(rig.keys.falcon_state, old)  # newer seq, but stamped 10 s before the last accepted record
     rig.arm(rig.approved[-1].q)
-    rig.loop.tick()
+    rig.tick()
     assert rig.loop.falcon_in.old_dropped == 1  # too old to act on: dropped before it was even verified
     assert rig.loop.teleop.phase is Phase.FREE
-    recent = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, CENTER, CENTER, 0, 7),
+    recent = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, Buttons.CENTER, Buttons.CENTER, 0, 7),
                                    rig.loop._falcon.t_mono_ns - 1)
     rig.bus.publish(rig.keys.falcon_state, recent)  # fresh, but stamped before the last accepted record
     rig.arm(rig.approved[-1].q)
-    rig.loop.tick()
+    rig.tick()
     assert rig.loop.falcon_in.guard.rejected == {"stamp_backwards": 1}
     assert rig.loop.teleop.phase is Phase.FREE
 
@@ -431,9 +443,9 @@ def test_a_replayed_falcon_record_is_refused(rig, default_scene):
     rig.arm(default_scene.home_q)
     raw = rig.falcon_enc.encode(FalconState((0.0, 0.0, 0.125), tuple(tip_above_home(default_scene)), (0.0,) * 3, 0, 0, 0, 7))
     rig.bus.publish(rig.keys.falcon_state, raw)
-    rig.loop.tick()
+    rig.tick()
     rig.bus.publish(rig.keys.falcon_state, raw)
-    rig.loop.tick()
+    rig.tick()
     assert rig.loop.falcon_in.guard.rejected == {"replayed": 1}
 
 
@@ -445,13 +457,13 @@ def test_a_second_falcon_session_is_refused_while_the_first_is_live_and_followed
     now = time.monotonic_ns()
     rig.bus.publish(rig.keys.falcon_state, second.encode(msg, now))
     rig.arm(rig.approved[-1].q, t_ns=now)
-    rig.loop.tick(now)
+    rig.tick(now)
     assert rig.loop.falcon_in.foreign_dropped == 1  # dropped on its header, before its tag was checked
     assert rig.loop._falcon.session_id == rig.falcon_enc.session_id
     later = now + int(2 * rig.loop.config.falcon_stale_s * 1e9)  # the first session has gone quiet
     rig.bus.publish(rig.keys.falcon_state, second.encode(msg, later))
     rig.arm(rig.approved[-1].q, t_ns=later)
-    rig.loop.tick(later)
+    rig.tick(later)
     assert rig.loop._falcon.session_id == second.session_id
     assert "SESSION_CHANGED" in rig.kinds()
 
@@ -461,32 +473,33 @@ def test_the_twin_never_rebases_onto_an_unsafe_measured_pose_and_only_the_operat
     assert not safety_gate.check_pose(unsafe).ok
     rig.arm(unsafe)
     rig.falcon(tip_above_home(default_scene))
-    r = rig.loop.tick()
+    r = rig.tick()
     assert r.blocked == "MEASURED_UNSAFE" and rig.approved == [] and len(rig.stops) == 1
     assert rig.loop.q_base is None or np.max(np.abs(rig.loop.q_base - unsafe)) > 0.1
     rig.arm(default_scene.home_q)  # back at a safe pose: still latched
     rig.falcon(tip_above_home(default_scene))
-    assert rig.loop.tick().blocked == "MEASURED_UNSAFE"
+    assert rig.tick().blocked == "MEASURED_UNSAFE"
     rig.operator(OperatorOp.RESET_ERROR)
     rig.arm(default_scene.home_q)
     rig.falcon(tip_above_home(default_scene))
-    assert rig.loop.tick().approved is not None
+    assert rig.tick().approved is not None
 
 
 def test_no_stop_is_sent_while_the_driver_waits_for_the_operator_so_a_resume_is_not_undone(rig, default_scene):
     rig.arm(default_scene.home_q, flags=READY & ~int(RobotFlags.ARMED))
     rig.falcon(tip_above_home(default_scene))
     for _ in range(5):
-        assert rig.loop.tick().blocked == "ROBOT_DISARMED"
+        assert rig.tick().blocked == "ROBOT_DISARMED"
     assert rig.stops == [] and rig.approved == []
     rig.arm(default_scene.home_q)  # the operator resumed
     rig.falcon(tip_above_home(default_scene))
-    assert rig.loop.tick().approved is not None
+    assert rig.tick().approved is not None
 
 
 def test_stopping_the_loop_sends_a_stop(rig, default_scene):
     _ready(rig, default_scene)
     rig.loop.stop()
+    rig.bus.flush()
     assert len(rig.stops) == 1
 
 
@@ -498,7 +511,7 @@ def test_a_flood_of_valid_records_costs_one_verification_and_the_newest_wins(rig
     for i in range(5000):  # 10x the device rate for a second, all before the next tick
         rig.falcon(target + np.array([0.0, 0.0, 1e-6 * i]))
     rig.arm(rig.approved[-1].q)
-    rig.loop.tick()
+    rig.tick()
     assert inp.decoder.accepted - accepted0 == 1  # only the newest was even verified
     assert inp.superseded == rig.loop.config.input_mailbox - 1  # the mailbox kept the newest 64; the rest were overwritten
     assert rig.loop._falcon.message.position_workspace_m[2] == pytest.approx(target[2] + 1e-6 * 4999, abs=1e-12)
@@ -515,12 +528,12 @@ def test_a_flood_of_forged_records_in_the_live_session_costs_bounded_work_and_th
     for _ in range(20):
         rig.bus.publish(rig.keys.falcon_state, forger.encode(forged))
     rig.arm(rig.approved[-1].q)
-    rig.loop.tick()
+    rig.tick()
     assert inp.decoder.rejected == {"bad_tag": 20} and rig.loop._falcon.session_id == rig.falcon_enc.session_id
     assert np.linalg.norm(np.asarray(rig.loop._falcon.message.position_workspace_m) - far) > 0.04
     for _ in range(1000):
         rig.bus.publish(rig.keys.falcon_state, forger.encode(forged))
-    rig.loop.tick()
+    rig.tick()
     assert inp.decoder.rejected["bad_tag"] == 20 + rig.loop.config.max_verify_per_tick  # bounded: the rest dropped unverified
     assert inp.flood_dropped == rig.loop.config.input_mailbox - rig.loop.config.max_verify_per_tick
 
@@ -530,8 +543,8 @@ def test_a_flood_of_bad_operator_records_gives_one_event_per_interval(rig, defau
     rogue = Encoder("operator", AuthKey.generate())
     for _ in range(2000):
         rig.operator(OperatorOp.RESET_ERROR, rogue)
-    rig.loop.tick()
-    rig.loop.tick()
+    rig.tick()
+    rig.tick()
     assert rig.kinds().count("REJECTED_OPERATOR") == 1
     assert next(e for e in rig.events if e.kind == "REJECTED_OPERATOR").code == 2000
 
@@ -539,5 +552,5 @@ def test_a_flood_of_bad_operator_records_gives_one_event_per_interval(rig, defau
 def test_the_twin_publishes_its_status_for_the_console(rig, default_scene):
     rig.arm(default_scene.home_q, flags=READY & ~int(RobotFlags.ARMED))
     rig.falcon(tip_above_home(default_scene))
-    rig.loop.tick()
+    rig.tick()
     assert rig.status and rig.status[-1].blocked == "ROBOT_DISARMED" and "operator" in rig.status[-1].detail

@@ -199,3 +199,13 @@ def test_schema_ids_are_unique_and_every_key_lives_under_the_prefix():
 def test_a_bad_prefix_is_refused(prefix):
     with pytest.raises(ValueError, match="prefix"):
         Keys(prefix)
+
+
+@settings(max_examples=500)
+@given(st.text(st.characters(codec="utf-8")), st.integers(0, 3 * wire.TEXT_BYTES))
+def test_a_text_is_clipped_to_its_longest_prefix_that_fits_the_utf8_byte_budget(text_, max_bytes):
+    clipped = wire.clip_utf8(text_, max_bytes)
+    assert len(clipped.encode("utf-8")) <= max_bytes
+    assert text_.startswith(clipped)
+    longer = text_[: len(clipped) + 1]
+    assert clipped == text_ or len(longer.encode("utf-8")) > max_bytes  # one more character would not fit

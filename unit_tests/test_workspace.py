@@ -1,16 +1,15 @@
-"""`pcnl-twin workspace` (Fig. 6) on a coarse 8 mm grid."""
+"""The Fig. 6 workspace evaluation and `pcnl-twin workspace`, on coarse grids."""
 
 from __future__ import annotations
 
-import io
 import json
 
 import numpy as np
 import pytest
 
 from twin.cli import main as cli_main
-from twin.cmd_workspace import FIG6_CODES, Progress, column_inside, grid_axes
 from twin.meshtools import inside
+from twin.workspace import FIG6_CODES, evaluate, grid_axes, grid_inside
 
 
 @pytest.fixture(scope="module")
@@ -68,20 +67,18 @@ def test_every_reachable_point_is_reached_and_passes_the_fig6_checks(run_8mm, de
 def test_grid_classification_matches_the_winding_number(default_scene):
     k = default_scene.kidney.mesh
     xs, ys, zs = grid_axes(k.bounds, 0.008)
-    mask = column_inside(k, xs, ys, zs)
+    mask = grid_inside(k, xs, ys, zs)
     X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")
     ref = inside(k, np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)).reshape(mask.shape)
     assert np.array_equal(mask, ref)
 
 
-def test_progress_bar_reaches_100_percent():
-    buf = io.StringIO()
-    bar = Progress(10, stream=buf)
-    for i in range(1, 11):
-        bar.update(i, force=True)
-    bar.close()
-    text = buf.getvalue()
-    assert "100.0% 10/10 points" in text and text.endswith("\n") and "#" * 30 in text
+def test_evaluation_reports_progress_after_every_point_up_to_the_last(default_scene, safety_gate):
+    calls = []
+    res = evaluate(default_scene, 0.016, gate=safety_gate, on_progress=lambda done, total: calls.append((done, total)))
+    n = len(res.points_m)
+    assert n > 0
+    assert calls == [(k, n) for k in range(1, n + 1)]
 
 
 @pytest.mark.parametrize("step", ["0", "-0.002", "nan", "1.0"])

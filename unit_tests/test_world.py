@@ -18,13 +18,6 @@ from unit_tests.conftest import random_q_in_limits
 SPEED = np.array(JOINT_SPEED_LIMITS_RAD_S)
 
 
-@pytest.fixture(scope="module")
-def world(default_scene):
-    w = TwinWorld(default_scene)
-    yield w
-    w.close()
-
-
 @pytest.fixture
 def fresh(default_scene):
     with TwinWorld(default_scene) as w:

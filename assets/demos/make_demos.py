@@ -21,12 +21,10 @@ otherwise the script fails and writes nothing.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
 SAMPLE_RATE_HZ = 50.0
 APPROACH_HEIGHT_M = 0.060
 APPROACH_DURATION_S = 5.0
@@ -107,12 +105,12 @@ def file_name(demo) -> str:
 
 
 def main(argv=None) -> int:
-    sys.path.insert(0, str(HERE.parents[1]))
+    from haptics.defaults import DEFAULT_DEMOS_DIR
     from haptics.demos import format_demonstration, load_demonstration
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="compare with the committed files instead of writing")
-    ap.add_argument("--out", type=Path, default=HERE, help="output directory (default: this directory)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_DEMOS_DIR, help="output directory (default: the demos folder of the assets)")
     args = ap.parse_args(argv)
     demos = generate()
     if args.check:

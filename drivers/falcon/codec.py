@@ -50,6 +50,7 @@ class Buttons(IntFlag):
     FORWARD = 0x2  # centre forward
     CENTER = 0x4  # centre "circle"
     MINUS = 0x8  # far left
+    ALL = PLUS | FORWARD | CENTER | MINUS  # the whole low nibble
 
 
 @dataclass(frozen=True)
@@ -134,7 +135,7 @@ def encode_reply(encoders, buttons: int = 0, homing: int = 0) -> bytes:
     encoders = tuple(encoders)
     if len(encoders) != 3:
         raise CodecError(f"need 3 encoder values, got {len(encoders)}")
-    if not 0 <= int(buttons) <= 0xF:
+    if not 0 <= int(buttons) <= Buttons.ALL:
         raise CodecError(f"buttons 0x{int(buttons):x} do not fit in the low nibble")
     if not 0 <= int(homing) <= 0x7:
         raise CodecError(f"homing bits 0x{int(homing):x} do not fit in bits 4..6")
@@ -157,7 +158,7 @@ def decode_reply(frame: bytes) -> Reply:
     if not 0 <= info <= 0x7F:
         raise CodecError(f"reply frame byte 13 is 0x{frame[13]:02x}, outside 0x41..0xC0")
     encoders = (_get_int16(frame, 1), _get_int16(frame, 5), _get_int16(frame, 9))
-    return Reply(encoders, info & 0xF, (info >> 4) & 0x7)
+    return Reply(encoders, int(info & Buttons.ALL), (info >> 4) & 0x7)
 
 
 class FrameReader:

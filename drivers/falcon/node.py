@@ -34,17 +34,13 @@ from drivers.guard import Binding, StreamGuard
 from drivers.throttle import Throttle
 
 from . import firmware as fw
+from .codec import Buttons
 from .device import DeviceConfig, FalconDevice, ForceCommandError, GripSample
 from .mapping import DEFAULT_MAPPING, MappingError, WorkspaceMapping, parse_axes
 
 log = logging.getLogger("pcnl.falcon.node")
 
 NODE_NAME = "falcon-driver"
-
-
-def _fit(text: str, n: int) -> str:
-    b = text.encode("utf-8")[:n]
-    return b.decode("utf-8", errors="ignore")
 
 
 class FalconNode:
@@ -69,7 +65,7 @@ class FalconNode:
         bus.subscribe(keys.falcon_force, self._on_force)
 
     def event(self, severity: wire.Severity, kind: str, text: str, code: int = 0) -> None:
-        msg = wire.Event(int(severity), int(code), _fit(kind, 32), _fit(text, wire.TEXT_BYTES))
+        msg = wire.Event(int(severity), int(code), wire.clip_utf8(kind, 32), wire.clip_utf8(text, wire.TEXT_BYTES))
         try:
             self.bus.publish(self.keys.falcon_event, self.encoder.encode(msg))
         except Exception as exc:  # the bus going away must not take the haptic loop with it
@@ -122,7 +118,7 @@ class FalconNode:
 
 # --------------------------------------------------------------------------- CLI
 
-_BUTTONS = {"PLUS": 1, "FORWARD": 2, "CENTER": 4, "MINUS": 8}
+_BUTTONS = {b.name: b for b in Buttons}  # the four buttons (iterating a flag skips NONE and ALL)
 
 
 def _press_spec(spec: str) -> tuple[int, float, float]:
@@ -178,7 +174,7 @@ def build_mapping(args) -> WorkspaceMapping:
 
 
 def build_mock(args):
-    from . import mock
+    from . import grips, mock
 
     if args.hand_path == "circle":
         def after(t: float):
@@ -196,15 +192,15 @@ def build_mock(args):
             return np.array([np.interp(t, times, device_pts[:, i]) for i in range(3)])
     else:
         def after(t: float):
-            return np.array(mock.REST_M)
+            return np.array(grips.REST_M)
 
-    path = mock.homing_motion(then=after, start_s=args.homing_start_s)
+    path = grips.homing_motion(then=after, start_s=args.homing_start_s)
     presses = list(args.mock_press)
 
     def buttons(t: float) -> int:
         return sum({mk for mk, t0, dur in presses if t0 <= t < t0 + dur})
 
-    grip = mock.HandModel(target=path, buttons=buttons) if args.grip == "hand" else mock.ScriptedGrip(path, buttons)
+    grip = grips.HandModel(target=path, buttons=buttons) if args.grip == "hand" else grips.ScriptedGrip(path, buttons)
     return mock.MockFalcon(grip=grip)
 
 

@@ -51,6 +51,7 @@ from drivers.wire import (
     RobotState,
     Severity,
     TEXT_BYTES,
+    clip_utf8,
     sender_id_for,
 )
 from ik.params import DEFAULT_LIMITS, JointLimits
@@ -121,11 +122,6 @@ class DriverConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise DriverConfigError(f"{name} must be positive and finite, got {v}")
-
-
-def _clip_text(text: str, n: int = TEXT_BYTES) -> str:
-    b = text.encode("utf-8")[:n]
-    return b.decode("utf-8", "ignore")
 
 
 class Meca500Driver:
@@ -445,7 +441,7 @@ class Meca500Driver:
             self._publish_event(ev)
 
     def _publish_event(self, ev: EventSpec) -> None:
-        msg = Event(int(ev.severity), int(ev.code), _clip_text(ev.kind, 32), _clip_text(ev.text))
+        msg = Event(int(ev.severity), int(ev.code), clip_utf8(ev.kind, 32), clip_utf8(ev.text, TEXT_BYTES))
         try:
             self.bus.publish(self.keys.robot_event, self.encoder.encode(msg))
         except Exception as exc:  # noqa: BLE001 - the bus is closing

@@ -27,9 +27,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(data)
-            print(f"wrote {path.relative_to(outputs.REPO_ROOT)}")
+            print(f"wrote {path.relative_to(outputs.ASSETS_DIR.parent)}")
     for path in stale:
-        print(f"stale: {path.relative_to(outputs.REPO_ROOT)}", file=sys.stderr)
+        print(f"stale: {path.relative_to(outputs.ASSETS_DIR.parent)}", file=sys.stderr)
     return 1 if stale else 0
 
 

@@ -6,17 +6,19 @@ from pathlib import Path
 
 import numpy as np
 
+import assets
+
 from . import phantom
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-ASSETS = REPO_ROOT / "assets"
-PHANTOM_DIR = ASSETS / "phantom"
-URDF_PATH = ASSETS / "meca500" / "meca500.urdf"
+#: The assets package folder: the source tree's ``assets/`` in an editable install.
+ASSETS_DIR = assets.path()
+PHANTOM_DIR = ASSETS_DIR / "phantom"
+URDF_PATH = ASSETS_DIR / "meca500" / "meca500.urdf"
 
 
-def phantom_files() -> dict[Path, bytes]:
-    """Binary STL bytes of every phantom mesh, by output path."""
-    return {PHANTOM_DIR / f"{name}.stl": mesh.export(file_type="stl") for name, mesh in phantom.build_phantom().items()}
+def phantom_files(scene_path=None) -> dict[Path, bytes]:
+    """Binary STL bytes of every phantom mesh (the collar from the scene's port), by output path."""
+    return {PHANTOM_DIR / f"{name}.stl": mesh.export(file_type="stl") for name, mesh in phantom.build_phantom(scene_path).items()}
 
 
 def urdf_files(scene_path=None) -> dict[Path, bytes]:
@@ -26,7 +28,7 @@ def urdf_files(scene_path=None) -> dict[Path, bytes]:
 
 
 def generate(scene_path=None) -> dict[Path, bytes]:
-    out = phantom_files()
+    out = phantom_files(scene_path)
     out.update(urdf_files(scene_path))
     return out
 

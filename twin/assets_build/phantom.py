@@ -15,7 +15,9 @@ Contents (mm, approximate):
 - ``renal_artery``, ``renal_vein`` (at the hilum), ``colon`` (lateral and
   anterior), ``pleura`` (cranial to the upper pole): no-go structures, all
   disjoint from the kidney.
-- ``port``: the sheath collar on the skin above the lower-pole calyx.
+- ``port``: the sheath collar on the skin above the lower-pole calyx, built from the
+  scene's ``[port]`` (centre, axis, bore radius, height out of the skin; the one source
+  of the port, :func:`twin.scene.load_port_in_phantom_frame`).
 
 Every mesh is watertight with outward normals (positive volume). The
 kidney and the collecting system are radial graphs about a centre (star
@@ -28,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+
+from twin.scene import Port, load_port_in_phantom_frame
 
 # --------------------------------------------------------------- parameters
 
@@ -63,11 +67,8 @@ CALYCES: tuple[Calyx, ...] = (
 )
 INFUNDIBULUM_SPREAD_RAD = 0.20  # angular width of the funnel joining a calyx to the pelvis
 
-#: Entry port (sheath collar) on the skin, phantom frame, above the lower-pole calyx.
-PORT_CENTER = np.array([0.006, -0.030, 0.0])
-PORT_INNER_RADIUS_M = 0.006
+#: Outer radius of the sheath collar; its bore, height and place are the scene's ``[port]``.
 PORT_OUTER_RADIUS_M = 0.010
-PORT_HEIGHT_M = 0.003
 
 KIDNEY_SUBDIVISIONS = 4
 COLLECTING_SUBDIVISIONS = 3
@@ -234,18 +235,25 @@ def nogo_meshes() -> dict[str, trimesh.Trimesh]:
     return {"renal_artery": artery, "renal_vein": vein, "colon": colon, "pleura": pleura}
 
 
-def port_mesh() -> trimesh.Trimesh:
-    ring = trimesh.creation.annulus(r_min=PORT_INNER_RADIUS_M, r_max=PORT_OUTER_RADIUS_M, height=PORT_HEIGHT_M, sections=32)
-    ring.apply_translation(PORT_CENTER + [0.0, 0.0, PORT_HEIGHT_M / 2.0])
+def port_mesh(port: Port) -> trimesh.Trimesh:
+    """The sheath collar of ``port`` (phantom frame): a ring with the port's bore radius around
+    its axis, standing ``port.length_m`` out of the skin from the entry point."""
+    if port.radius_m >= PORT_OUTER_RADIUS_M:
+        raise ValueError(f"the port's bore radius {port.radius_m} m must be below the collar's outer radius {PORT_OUTER_RADIUS_M} m")
+    ring = trimesh.creation.annulus(r_min=port.radius_m, r_max=PORT_OUTER_RADIUS_M, height=port.length_m, sections=32)
+    outward = -np.asarray(port.axis, dtype=float)  # out of the body
+    ring.apply_transform(trimesh.geometry.align_vectors([0.0, 0.0, 1.0], outward))
+    ring.apply_translation(np.asarray(port.center_m, dtype=float) + outward * (port.length_m / 2.0))
     return ring
 
 
-def build_phantom() -> dict[str, trimesh.Trimesh]:
-    """Every phantom mesh by name, in the phantom frame (metres)."""
+def build_phantom(scene_path=None) -> dict[str, trimesh.Trimesh]:
+    """Every phantom mesh by name, in the phantom frame (metres); the collar from the port of
+    the scene file ``scene_path`` (default ``assets/scene.toml``)."""
     meshes = {"tissue": tissue_mesh(), "kidney": kidney_mesh(), "collecting_system": collecting_system_mesh()}
     meshes.update(stone_meshes())
     meshes.update(nogo_meshes())
-    meshes["port"] = port_mesh()
+    meshes["port"] = port_mesh(load_port_in_phantom_frame(scene_path))
     for name, m in meshes.items():
         if not m.is_watertight or m.volume <= 0.0:
             raise RuntimeError(f"generated phantom mesh {name!r} is not watertight with outward normals")

@@ -42,7 +42,7 @@ def _generate_source(n: int = N) -> str:
 
 
 _namespace: dict = {"_sqrt": math.sqrt}
-exec(compile(_generate_source(), "<ik._unrolled.dls_step>", "exec"), _namespace)  # noqa: S102 - generated above
+exec(compile(_generate_source(), "<ik.dls.dls_step>", "exec"), _namespace)  # noqa: S102 - generated above
 dls_step = _namespace["dls_step"]
 dls_step.__doc__ = "k * Jc^T (Jc Jc^T + mu I)^-1 e with Jc = J diag(dd) (eqs. 12-18); J is 6 rows of 6."
 

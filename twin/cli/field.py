@@ -41,10 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _build(args) -> int:
-    from haptics.bake import GridSpec, TextProgress, bake_field, save_field
+    from haptics import GridSpec, bake_field, save_field
     from haptics.defaults import DEFAULT_MARGIN_M, grid_around
     from haptics.demos import load_demonstrations
     from haptics.field import DEFAULT_SIGMA_M, DEFAULT_SPACING_M, PotentialField
+    from twin.cli.progress import ProgressBar
     from twin.scene import load_scene
 
     scene = load_scene(args.scene)
@@ -58,8 +59,8 @@ def _build(args) -> int:
         grid = GridSpec.covering(args.lower, args.upper, spacing)
     else:
         grid = grid_around(field.points, DEFAULT_MARGIN_M if args.margin_m is None else args.margin_m, spacing)
-    progress = None if args.quiet else TextProgress("baking field")
-    baked = bake_field(field, grid, progress=progress)
+    with ProgressBar("baking field", unit="node") as bar:
+        baked = bake_field(field, grid, progress=None if args.quiet else bar)
     save_field(args.out, baked)
     st = baked.stats
     print(f"wrote {args.out}: {len(demos)} demonstrations, {field.n_points} points, grid {grid.shape} "
@@ -73,7 +74,7 @@ def _show(args) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from haptics.bake import load_field
+    from haptics import load_field
 
     baked = load_field(args.field)
     pts = baked.field.points
@@ -96,7 +97,7 @@ def _show(args) -> int:
                       angles="xy", scale_units="xy", scale=1.0 / (0.8 * args.step_m * 1e3), width=0.003)
         near = np.abs(pts[:, fixed] - centre[fixed]) < 0.01
         ax.plot(pts[~near, a] * 1e3, pts[~near, b] * 1e3, ".", color="0.7", ms=1, label="demonstrations")
-        ax.plot(pts[near, a] * 1e3, pts[near, b] * 1e3, ".", color="k", ms=2, label=f"within 10 mm of the slice")
+        ax.plot(pts[near, a] * 1e3, pts[near, b] * 1e3, ".", color="k", ms=2, label="within 10 mm of the slice")
         ax.set_xlabel(f"{'xyz'[a]} (mm)")
         ax.set_ylabel(f"{'xyz'[b]} (mm)")
         ax.set_title(f"force in the plane {label} = {centre[fixed] * 1e3:.1f} mm")
@@ -112,7 +113,7 @@ def _show(args) -> int:
 
 
 def run(args) -> int:
-    from haptics.bake import FieldFileError
+    from haptics import FieldFileError
     from haptics.demos import DemoFormatError
 
     try:

@@ -10,22 +10,11 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 
-from ik.kinematics import TOOL_DIR6 as _TOOL6
-from ik.kinematics import frame_poses as chain  # the one scalar FK chain (eq. 1)
+from ik.kinematics import frame_poses
 from ik.params import MDH
 
 #: Straight-line distance between consecutive frame origins (|a_{i-1}|, d_i), i = 1..6.
 LINK_SPANS_M: tuple[float, ...] = tuple(math.hypot(r.a_m, r.d_m) for r in MDH)
-
-
-def tool_axis(R6) -> tuple[float, float, float]:
-    """Unit vector along the tool (frame-6 origin toward the tip) in the base frame."""
-    ux, uy, uz = _TOOL6
-    return (
-        R6[0] * ux + R6[1] * uy + R6[2] * uz,
-        R6[3] * ux + R6[4] * uy + R6[5] * uz,
-        R6[6] * ux + R6[7] * uy + R6[8] * uz,
-    )
 
 
 def compose(R, p, local_R, local_p):
@@ -33,9 +22,15 @@ def compose(R, p, local_R, local_p):
     a = R
     b = local_R
     Rn = (
-        a[0] * b[0] + a[1] * b[3] + a[2] * b[6], a[0] * b[1] + a[1] * b[4] + a[2] * b[7], a[0] * b[2] + a[1] * b[5] + a[2] * b[8],
-        a[3] * b[0] + a[4] * b[3] + a[5] * b[6], a[3] * b[1] + a[4] * b[4] + a[5] * b[7], a[3] * b[2] + a[4] * b[5] + a[5] * b[8],
-        a[6] * b[0] + a[7] * b[3] + a[8] * b[6], a[6] * b[1] + a[7] * b[4] + a[8] * b[7], a[6] * b[2] + a[7] * b[5] + a[8] * b[8],
+        a[0] * b[0] + a[1] * b[3] + a[2] * b[6],
+        a[0] * b[1] + a[1] * b[4] + a[2] * b[7],
+        a[0] * b[2] + a[1] * b[5] + a[2] * b[8],
+        a[3] * b[0] + a[4] * b[3] + a[5] * b[6],
+        a[3] * b[1] + a[4] * b[4] + a[5] * b[7],
+        a[3] * b[2] + a[4] * b[5] + a[5] * b[8],
+        a[6] * b[0] + a[7] * b[3] + a[8] * b[6],
+        a[6] * b[1] + a[7] * b[4] + a[8] * b[7],
+        a[6] * b[2] + a[7] * b[5] + a[8] * b[8],
     )
     x, y, z = local_p
     pn = (
@@ -47,7 +42,7 @@ def compose(R, p, local_R, local_p):
 
 
 class KinCache:
-    """A tiny LRU of ``chain(q)`` keyed by the exact float tuple of q.
+    """A tiny LRU of ``frame_poses(q)`` keyed by the exact float tuple of q.
 
     In a command stream the next check's q_from is this check's q_to, and ``SafetyGate.limit``
     re-visits the same sub-samples; the cache makes those visits free."""
@@ -61,7 +56,7 @@ class KinCache:
         if hit is not None:
             self._d.move_to_end(q)
             return hit
-        value = chain(q)
+        value = frame_poses(q)
         self._d[q] = value
         if len(self._d) > self._size:
             self._d.popitem(last=False)

@@ -23,9 +23,8 @@ import threading
 import time
 from pathlib import Path
 
+from drivers.falcon.codec import Buttons
 from drivers.wire import DEFAULT_PREFIX, Severity
-
-_BUTTONS = {"PLUS": 1, "FORWARD": 2, "CENTER": 4, "MINUS": 8}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--operator", action="append", default=None, metavar="NAME",
                    help="identity whose operator commands (reset) the twin obeys, repeatable (default: operator)")
     p.add_argument("--divergence-rad", type=float, default=0.05, help="measured-vs-approved bound beyond which approvals stop (default %(default)s)")
-    p.add_argument("--button", choices=sorted(_BUTTONS), default="CENTER", help="Falcon button that toggles the entry/RCM (default %(default)s)")
+    p.add_argument("--button", choices=sorted(b.name for b in Buttons if b), default="CENTER", help="Falcon button that toggles the entry/RCM (default %(default)s)")
     p.add_argument("--no-haptics", action="store_true", help="publish zero force")
     p.add_argument(
         "--stone",
@@ -70,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
             valid_for_s=args.valid_for_ms * 1e-3,
             operators=tuple(args.operator or ("operator",)),
             divergence_rad=args.divergence_rad,
-            button_mask=_BUTTONS[args.button],
+            button_mask=int(Buttons[args.button]),
             haptics=not args.no_haptics,
             go_home=not args.no_home,
             home_speed_rad_s=args.home_speed_rad_s,
@@ -121,13 +120,3 @@ def run(args: argparse.Namespace) -> int:
         bus.close()
         world.close()
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="twin-node", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run(p.parse_args(argv))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

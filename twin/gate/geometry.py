@@ -1,13 +1,10 @@
-"""Geometry helpers of the safety gate: fcl objects from trimesh meshes, shaft-vs-surface
-crossings, the exact shaft-vs-port-collar test, point-segment distances, structure thickness.
+"""Geometry of the safety gate: fcl objects from trimesh meshes, shaft-vs-surface crossings,
+the exact shaft-vs-port-collar test, bounding-volume gaps, segment distances, structure thickness.
 
 Everything here is built once when the gate is constructed, except the small scalar
 functions at the bottom, which are the gate's hot path (plain ``math`` on Python floats:
-for 3-vectors numpy's per-call overhead costs more than the arithmetic).
-
-python-fcl pitfall found while writing this module: a ``fcl.BVHModel`` shared by two
-``fcl.CollisionObject`` with different transforms gives wrong *distances* (the second
-object reports the first one's). Every object here owns its geometry.
+for 3-vectors numpy's per-call overhead costs more than the arithmetic). Every fcl object
+here owns its geometry (see the python-fcl pitfall in :func:`twin.meshtools.fcl_bvh`).
 """
 
 from __future__ import annotations
@@ -19,25 +16,16 @@ import fcl
 import numpy as np
 import trimesh
 
+from ik import point_to_segment_distance
+
+from ..meshtools import fcl_bvh, segment_triangle_intersections
+
 
 class GeometryError(ValueError):
     """A mesh or shape handed to the gate cannot be used (not watertight, empty, not finite)."""
 
 
 # --------------------------------------------------------------------------- fcl objects
-
-
-def bvh_from_mesh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
-    """An fcl OBBRSS BVH of ``mesh`` (vertices in metres, already in the frame it is used in)."""
-    vertices = np.asarray(mesh.vertices, dtype=float)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    if len(faces) == 0 or not np.all(np.isfinite(vertices)):
-        raise GeometryError("mesh must have faces and finite vertices for an fcl BVH")
-    bvh = fcl.BVHModel()
-    bvh.beginModel(len(vertices), len(faces))
-    bvh.addSubModel(vertices, faces)
-    bvh.endModel()
-    return bvh
 
 
 def is_box(mesh: trimesh.Trimesh):
@@ -57,7 +45,7 @@ def world_object(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
     ok, ext, T = is_box(mesh)
     if ok:
         return fcl.CollisionObject(fcl.Box(*ext), fcl.Transform(T[:3, :3], T[:3, 3]))
-    return fcl.CollisionObject(bvh_from_mesh(mesh), fcl.Transform())
+    return fcl.CollisionObject(fcl_bvh(mesh), fcl.Transform())
 
 
 def prepared_mesh(mesh: trimesh.Trimesh, name: str) -> trimesh.Trimesh:
@@ -79,7 +67,7 @@ def prepared_mesh(mesh: trimesh.Trimesh, name: str) -> trimesh.Trimesh:
 
 
 @dataclass(frozen=True)
-class Crossing:
+class SurfaceCrossing:
     """The shaft's centre line crossing a closed surface.
 
     ``s_m`` is the distance from the segment start (the frame-6 end of the shaft), ``entering``
@@ -122,8 +110,7 @@ class SurfaceSet:
             offset += len(m.vertices)
         V = np.vstack(verts)
         F = np.vstack(faces)
-        self._owner = np.concatenate(owner)
-        self._owner_list = self._owner.tolist()
+        self._owner = np.concatenate(owner).tolist()
         tri = V[F]
         self._v0 = tri[:, 0, :].copy()
         self._e1 = tri[:, 1, :] - tri[:, 0, :]
@@ -134,8 +121,7 @@ class SurfaceSet:
         self._n = n / norm[:, None]
         # One tuple of 12 floats per triangle for the scalar exact test.
         self._rows = np.hstack([self._v0, self._e1, self._e2, self._n]).tolist()
-        self.bounds = [(np.asarray(m.bounds[0], float), np.asarray(m.bounds[1], float)) for m in meshes]
-        self._bvh = fcl.CollisionObject(bvh_from_mesh(trimesh.Trimesh(V, F, process=False)), fcl.Transform())
+        self._bvh = fcl.CollisionObject(fcl_bvh(trimesh.Trimesh(V, F, process=False)), fcl.Transform())
         self.probe_radius_m = float(probe_radius_m)
         self._probe_len = -1.0
         self._probe = None
@@ -147,10 +133,11 @@ class SurfaceSet:
             self._probe_len = length
         return self._probe
 
-    def crossings(self, p0, p1, rotation: np.ndarray | None = None) -> list[Crossing]:
+    def crossings(self, p0, p1, rotation: np.ndarray | None = None) -> list[SurfaceCrossing]:
         """Crossings of the segment p0 -> p1 (3-tuples) with every surface, sorted by distance.
 
-        ``rotation`` is any 3x3 rotation whose z axis is along p1 - p0 (saves building one)."""
+        ``rotation`` is any 3x3 rotation (array or row tuples) whose z axis is along p1 - p0
+        (saves building one)."""
         dx, dy, dz = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
         length = math.sqrt(dx * dx + dy * dy + dz * dz)
         if length <= 0.0:
@@ -158,9 +145,8 @@ class SurfaceSet:
         if rotation is None:
             rotation = rotation_with_z((dx / length, dy / length, dz / length))
         probe = self._probe_for(length)
-        probe.setTransform(
-            fcl.Transform(rotation, np.array(((p0[0] + p1[0]) * 0.5, (p0[1] + p1[1]) * 0.5, (p0[2] + p1[2]) * 0.5)))
-        )
+        middle = ((p0[0] + p1[0]) * 0.5, (p0[1] + p1[1]) * 0.5, (p0[2] + p1[2]) * 0.5)
+        probe.setTransform(fcl.Transform(rotation, middle))
         res = fcl.CollisionResult()
         fcl.collide(self._bvh, probe, self._req, res)
         contacts = res.contacts
@@ -175,10 +161,14 @@ class SurfaceSet:
     def _all_hits(self, p0, p1) -> list[int]:
         o = np.asarray(p0, float)
         d = np.asarray(p1, float) - o
-        t, u, v, ok = _moller_trumbore_many(o, d, self._v0, self._e1, self._e2)
-        return np.nonzero(ok & (t >= 0.0) & (t <= 1.0) & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1.0 + 1e-9))[0].tolist()
+        t, u, v, ok = segment_triangle_intersections(o, d, self._v0, self._e1, self._e2)
+        hit = ok & (t >= 0.0) & (t <= 1.0) & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1.0 + 1e-9)
+        return np.nonzero(hit)[0].tolist()
 
-    def _exact(self, p0, d, length, candidates) -> list[Crossing]:
+    def _exact(self, p0, d, length, candidates) -> list[SurfaceCrossing]:
+        """The candidates' exact test, one triangle at a time (the arithmetic of
+        :func:`twin.meshtools.segment_triangle_intersections` on plain floats, which beat numpy
+        for a few triangles), edges inclusive by 1e-9; then the merging of the class docstring."""
         ox, oy, oz = p0
         dx, dy, dz = d
         hits = []
@@ -201,9 +191,9 @@ class SurfaceSet:
             if t < 0.0 or t > 1.0:
                 continue
             dn = (dx * nx + dy * ny + dz * nz) / length
-            hits.append((self._owner_list[k], t * length, dn, k, (ox + t * dx, oy + t * dy, oz + t * dz)))
+            hits.append((self._owner[k], t * length, dn, k, (ox + t * dx, oy + t * dy, oz + t * dz)))
         hits.sort(key=lambda h: (h[0], h[1]))
-        out: list[Crossing] = []
+        out: list[SurfaceCrossing] = []
         i = 0
         while i < len(hits):
             j = i
@@ -216,44 +206,14 @@ class SurfaceSet:
             if n_in and n_out:
                 # The line touches the surface tangentially at an edge or vertex: in and out at once.
                 h = group[0]
-                out.append(Crossing(h[0], h[1], True, sin_a, h[3], h[4]))
-                out.append(Crossing(h[0], h[1], False, sin_a, h[3], h[4]))
+                out.append(SurfaceCrossing(h[0], h[1], True, sin_a, h[3], h[4]))
+                out.append(SurfaceCrossing(h[0], h[1], False, sin_a, h[3], h[4]))
             elif n_in or n_out:
                 h = min(group, key=lambda g: abs(g[2]))
-                out.append(Crossing(h[0], h[1], n_in > 0, sin_a, h[3], h[4]))
+                out.append(SurfaceCrossing(h[0], h[1], n_in > 0, sin_a, h[3], h[4]))
             i = j + 1
         out.sort(key=lambda c: (c.s_m, not c.entering))
         return out
-
-    def contains(self, surface: int, point) -> bool:
-        """Exact parity test: is ``point`` inside closed surface ``surface`` (ray along +x plus a
-        tilted ray; the two must agree, otherwise the point is on the surface and counts as outside)."""
-        p = np.asarray(point, float)
-        lo, hi = self.bounds[surface]
-        if np.any(p < lo) or np.any(p > hi):
-            return False
-        mask = self._owner == surface
-        results = []
-        for d in ((1.0, 0.0, 0.0), (0.5773, 0.5774, 0.5773)):
-            dv = np.asarray(d) * (float(np.max(hi - lo)) * 4.0 + 1.0)
-            t, u, v, ok = _moller_trumbore_many(p, dv, self._v0[mask], self._e1[mask], self._e2[mask])
-            hit = ok & (t > 0.0) & (t <= 1.0) & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0)
-            results.append(int(np.count_nonzero(hit)) % 2 == 1)
-        return results[0] and results[1]
-
-
-def _moller_trumbore_many(o, d, v0, e1, e2):
-    """Vectorised segment o + t d (t in [0, 1]) against many triangles: (t, u, v, ok)."""
-    p = np.cross(d[None, :], e2)
-    det = np.einsum("ij,ij->i", e1, p)
-    ok = np.abs(det) > 1e-18
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    tv = o[None, :] - v0
-    u = np.einsum("ij,ij->i", tv, p) * inv
-    q = np.cross(tv, e1)
-    v = (q @ d) * inv
-    t = np.einsum("ij,ij->i", e2, q) * inv
-    return t, u, v, ok
 
 
 def estimate_thickness_m(mesh: trimesh.Trimesh, max_faces: int = 600, seed: int = 0) -> float:
@@ -281,7 +241,7 @@ def estimate_thickness_m(mesh: trimesh.Trimesh, max_faces: int = 600, seed: int 
     for i in idx:
         o = centres[i] - normals[i] * 1e-9
         d = -normals[i] * extent
-        t, u, v, ok = _moller_trumbore_many(o, d, v0, e1, e2)
+        t, u, v, ok = segment_triangle_intersections(o, d, v0, e1, e2)
         hit = ok & (t > 1e-12) & (t <= 1.0) & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0)
         hit[i] = False
         if np.any(hit):
@@ -314,7 +274,9 @@ class CollarTube:
     axial_hi_m: float
 
     @classmethod
-    def from_mesh(cls, mesh: trimesh.Trimesh, center_m, axis, bore_radius_m: float, tol_m: float = 1e-6) -> "CollarTube":
+    def from_mesh(
+        cls, mesh: trimesh.Trimesh, center_m, axis, bore_radius_m: float, tol_m: float = 1e-6
+    ) -> CollarTube:
         """The tube of a collar mesh (base frame) around the port axis. GeometryError if the mesh
         reaches into the nominal bore (closer than ``bore_radius_m - tol_m`` to the axis)."""
         c = np.asarray(center_m, float)
@@ -397,8 +359,8 @@ class CollarCheck:
         self._rout = tube.outer_radius_m - eps
         # A unit vector across the axis, for a shaft parallel to it.
         helper = (1.0, 0.0, 0.0) if abs(n[0]) < 0.9 else (0.0, 1.0, 0.0)
-        h = sum(x * y for x, y in zip(helper, n))
-        d0 = tuple(x - h * y for x, y in zip(helper, n))
+        h = sum(x * y for x, y in zip(helper, n, strict=True))
+        d0 = tuple(x - h * y for x, y in zip(helper, n, strict=True))
         nd = math.sqrt(sum(x * x for x in d0))
         self._d0 = tuple(x / nd for x in d0)
         self.lo, self.hi = tube.bounds()
@@ -594,41 +556,71 @@ def rotation_with_z(z) -> np.ndarray:
     return np.array(((ax, bx, zx), (ay, by, zy), (az, bz, zz)))
 
 
-def point_segment_distance(p, a, b) -> float:
-    """Distance from point ``p`` to the segment a-b (3-tuples)."""
-    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-    apx, apy, apz = p[0] - a[0], p[1] - a[1], p[2] - a[2]
-    L2 = abx * abx + aby * aby + abz * abz
-    t = 0.0 if L2 == 0.0 else (apx * abx + apy * aby + apz * abz) / L2
-    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-    dx, dy, dz = apx - t * abx, apy - t * aby, apz - t * abz
-    return math.sqrt(dx * dx + dy * dy + dz * dz)
-
-
 def sphere_aabb_gap(c, r, lo, hi) -> float:
-    """Lower bound of the distance between a sphere (centre c, radius r) and an AABB (<= 0 if they may overlap)."""
+    """Lower bound of the distance between a sphere (centre c, radius r) and an AABB (<= 0 if they may overlap).
+
+    Unrolled over the three axes (the broad phase calls it about ten times per configuration)."""
     s = 0.0
-    for k in range(3):
-        v = c[k]
-        if v < lo[k]:
-            s += (lo[k] - v) ** 2
-        elif v > hi[k]:
-            s += (v - hi[k]) ** 2
+    x, y, z = c
+    if x < lo[0]:
+        s += (lo[0] - x) ** 2
+    elif x > hi[0]:
+        s += (x - hi[0]) ** 2
+    if y < lo[1]:
+        s += (lo[1] - y) ** 2
+    elif y > hi[1]:
+        s += (y - hi[1]) ** 2
+    if z < lo[2]:
+        s += (lo[2] - z) ** 2
+    elif z > hi[2]:
+        s += (z - hi[2]) ** 2
     return math.sqrt(s) - r
 
 
 def segment_aabb_gap(a, b, r, lo, hi) -> float:
     """Lower bound of the distance from a capsule (segment a-b, radius r) to an AABB, from the
-    segment's own AABB (<= 0 if they may overlap)."""
+    segment's own AABB (<= 0 if they may overlap). Unrolled over the three axes, like
+    :func:`sphere_aabb_gap`."""
     s = 0.0
-    for k in range(3):
-        smin = a[k] if a[k] < b[k] else b[k]
-        smax = b[k] if a[k] < b[k] else a[k]
-        if smax < lo[k]:
-            s += (lo[k] - smax) ** 2
-        elif smin > hi[k]:
-            s += (smin - hi[k]) ** 2
+    u, v = a[0], b[0]
+    if (v if u < v else u) < lo[0]:
+        s += (lo[0] - (v if u < v else u)) ** 2
+    elif (u if u < v else v) > hi[0]:
+        s += ((u if u < v else v) - hi[0]) ** 2
+    u, v = a[1], b[1]
+    if (v if u < v else u) < lo[1]:
+        s += (lo[1] - (v if u < v else u)) ** 2
+    elif (u if u < v else v) > hi[1]:
+        s += ((u if u < v else v) - hi[1]) ** 2
+    u, v = a[2], b[2]
+    if (v if u < v else u) < lo[2]:
+        s += (lo[2] - (v if u < v else u)) ** 2
+    elif (u if u < v else v) > hi[2]:
+        s += ((u if u < v else v) - hi[2]) ** 2
     return math.sqrt(s) - r
+
+
+#: below this sin^2 of their angle two segments are treated as parallel (relative, so that a very
+#: short segment is not mistaken for a parallel one)
+_PARALLEL_SIN2 = 1e-12
+
+
+def _near_parallel_distance(p1, q1, p2, q2, a: float, e: float, den: float) -> float:
+    """Distance of two (nearly) parallel segments, never more than the true distance.
+
+    The smallest endpoint-to-segment distance is exact for parallel segments; for segments at a
+    small angle it can exceed the true distance by at most the shorter length times the sine of
+    the angle, which is subtracted, so a caller that skips work when the distance is large never
+    skips it wrongly.
+    """
+    d = min(
+        point_to_segment_distance(p1, p2, q2),
+        point_to_segment_distance(q1, p2, q2),
+        point_to_segment_distance(p2, p1, q1),
+        point_to_segment_distance(q2, p1, q1),
+    )
+    sin_angle = math.sqrt(max(den, 0.0) / (a * e))
+    return max(0.0, d - math.sqrt(min(a, e)) * sin_angle)
 
 
 def segment_segment_distance(p1, q1, p2, q2) -> float:
@@ -640,7 +632,6 @@ def segment_segment_distance(p1, q1, p2, q2) -> float:
     a = d1x * d1x + d1y * d1y + d1z * d1z
     e = d2x * d2x + d2y * d2y + d2z * d2z
     f = d2x * rx + d2y * ry + d2z * rz
-    eps = 1e-18
     # Only a zero-length segment is a point (an absolute threshold on a or e would treat a
     # nanometre-long segment as its start point, off by up to its length).
     if a == 0.0 and e == 0.0:
@@ -655,8 +646,10 @@ def segment_segment_distance(p1, q1, p2, q2) -> float:
             s = min(1.0, max(0.0, -c / a))
         else:
             b = d1x * d2x + d1y * d2y + d1z * d2z
-            den = a * e - b * b
-            s = min(1.0, max(0.0, (b * f - c * e) / den)) if den > eps else 0.0
+            den = a * e - b * b  # = a e sin^2(angle between the segments)
+            if den <= _PARALLEL_SIN2 * a * e:
+                return _near_parallel_distance(p1, q1, p2, q2, a, e, den)
+            s = min(1.0, max(0.0, (b * f - c * e) / den))
             t = (b * s + f) / e
             if t < 0.0:
                 t = 0.0

@@ -1,6 +1,6 @@
 """A simulated trainee for pure-sim rehearsal: intent, hand dynamics, imperfections.
 
-Pure numpy, deterministic for a given seed. The operator plans a route
+Pure numpy, deterministic for a given seed. The trainee plans a route
 (above the port -> the port -> a stone), moves along it with minimum-jerk
 segments, presses the entry button when the tip rests at the port, and has
 the imperfections a trainee has: a slow wandering error of a few millimetres
@@ -18,7 +18,7 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class OperatorParams:
+class TraineeParams:
     speed_m_s: float = 0.008  # cruising speed of the intent (the paper's users: ~5 mm/s)
     dwell_s: float = 0.6  # pause at the port before pressing the button
     hand_mass_kg: float = 0.25
@@ -43,10 +43,10 @@ class Segment:
     duration: float
 
 
-class SimulatedOperator:
+class SimulatedTrainee:
     """Plans the route and integrates the hand at a fixed step ``dt_s``."""
 
-    def __init__(self, start_m, port_m, stone_m, params: OperatorParams = OperatorParams()):
+    def __init__(self, start_m, port_m, stone_m, params: TraineeParams = TraineeParams()):
         self.p = params
         start = np.asarray(start_m, float)
         port = np.asarray(port_m, float)
@@ -76,7 +76,7 @@ class SimulatedOperator:
         self._pressed = False
 
     def intent(self, t: float) -> np.ndarray:
-        """Where the operator means the tip to be at time t (no imperfections)."""
+        """Where the trainee means the tip to be at time t (no imperfections)."""
         seg = self.segments[0]
         for s in self.segments:
             if t >= s.t0:

@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .scene import SceneError, load_scene
+from twin.scene import SceneError, load_scene
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -25,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .world import JointCommandError, TwinWorld
+    from twin.world import JointCommandError, TwinWorld
 
     try:
         scene = load_scene(args.scene)
@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     q = scene.home_q if args.q is None else args.q
     if args.stone is not None:
-        from .scene_check import check_stone_access
+        from twin.scene_check import check_stone_access
 
         if args.stone not in scene.stones:
             print(f"pcnl-twin snapshot: unknown stone {args.stone!r}; the scene has {sorted(scene.stones)}", file=sys.stderr)

@@ -2,7 +2,7 @@
 
     pcnl-twin mock-meca500 --port 10100 [--fault-port 10101]
 
-With ``--fault-port`` the run-time fault switches of :class:`drivers.meca500.mock.FaultServer`
+With ``--fault-port`` the run-time fault switches of :class:`drivers.meca500.mock.faults.FaultServer`
 are reachable from another process (one text line per request).
 """
 

@@ -1,8 +1,10 @@
-"""The ``pcnl-twin`` command. Each subcommand lives in its own module.
+"""The ``pcnl-twin`` command. Each subcommand lives in its own module of this package.
 
 A module listed in :data:`SUBCOMMANDS` provides ``add_arguments(parser)`` and
 ``run(args) -> int``; it is imported only when its subcommand runs, so one
-broken optional piece cannot stop the others.
+broken optional piece cannot stop the others. A subcommand module parses its
+arguments, calls the domain code and writes files or prints; the one shared
+helper is :mod:`twin.cli.progress` (the terminal progress bar).
 """
 
 from __future__ import annotations
@@ -13,18 +15,19 @@ import sys
 
 #: name -> (module, one-line help). Add a line here for a new subcommand.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "ik-limits": ("twin.cmd_ik_limits", "reproduce Fig. 5: constrained IK with default and modified joint-1 limits"),
-    "rehearse": ("twin.cmd_rehearse", "pure-sim rehearsal (no hardware)"),
-    "workspace": ("twin.cmd_workspace", "reproduce Fig. 6: the rcm-constrained tip workspace inside the kidney, judged by the gate"),
-    "field": ("twin.cmd_field", "haptic potential field: build from demonstrations (bake to .npz) or show slices"),
-    "snapshot": ("twin.cmd_snapshot", "render the scene headless to a PNG (pybullet TinyRenderer)"),
-    "mock-meca500": ("drivers.meca500.mock_node", "mock Meca500 robot (TCP text protocol) on 127.0.0.1 for CI and rehearsal"),
+    "ik-limits": ("twin.cli.ik_limits", "reproduce Fig. 5: constrained IK with default and modified joint-1 limits"),
+    "rehearse": ("twin.cli.rehearse", "pure-sim rehearsal (no hardware)"),
+    "export": ("twin.cli.export", "export a rehearsal's session recording (.mcap) as one CSV log per trial"),
+    "workspace": ("twin.cli.workspace", "reproduce Fig. 6: the rcm-constrained tip workspace inside the kidney, judged by the gate"),
+    "field": ("twin.cli.field", "haptic potential field: build from demonstrations (bake to .npz) or show slices"),
+    "snapshot": ("twin.cli.snapshot", "render the scene headless to a PNG (pybullet TinyRenderer)"),
+    "mock-meca500": ("drivers.meca500.mock.node", "mock Meca500 robot (TCP text protocol) on 127.0.0.1 for CI and rehearsal"),
     "meca500-driver": ("drivers.meca500.node", "Meca500 driver node: mecademicpy <-> Zenoh, motion only from approved commands"),
     "falcon-driver": ("drivers.falcon.node", "Novint Falcon driver node: 1 kHz device loop <-> Zenoh (real device, or --mock)"),
-    "twin-node": ("twin.node", "the twin's shadow-mode live loop: Falcon -> teleop -> safety gate -> approved commands, haptic force"),
-    "operator": ("twin.cmd_operator", "operator console: status, reset, resume, stop, home (authenticated operator commands)"),
-    "keygen": ("twin.cmd_keygen", "make the deployment key that the twin, the drivers and the console share"),
-    "soak": ("twin.cmd_soak", "soak test: shadow-mode teleoperation on a loopback rig with faults injected at random"),
+    "twin-node": ("twin.cli.twin_node", "the twin's shadow-mode live loop: Falcon -> teleop -> safety gate -> approved commands, haptic force"),
+    "operator": ("twin.cli.operator", "operator console: status, reset, resume, stop, home (authenticated operator commands)"),
+    "keygen": ("twin.cli.keygen", "make the deployment key that the twin, the drivers and the console share"),
+    "soak": ("twin.cli.soak", "soak test: shadow-mode teleoperation on a loopback rig with faults injected at random"),
 }
 
 
@@ -51,7 +54,3 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(p)
     args = p.parse_args(argv[1:])
     return int(module.run(args) or 0)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

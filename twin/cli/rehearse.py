@@ -2,15 +2,19 @@
 
 For each stone it runs one trial without and one with haptic guidance, every
 command checked by the safety gate, and prints the six criteria of the
-paper's section 4.5 for both. Writes per-trial CSV logs, ``summary.json`` and
-``rehearsal.png`` (the tip paths over the phantom) to ``--out``.
+paper's section 4.5 for both. Writes ``summary.json`` and ``rehearsal.png``
+(the tip paths over the phantom) to ``--out``, and records the session into
+``--sessions-dir`` (``sessions/<UTC date-time>-rehearsal/``; ``--no-record`` not to):
+the recording is the one log, its per-trial CSVs are an export of it
+(``pcnl-twin export FILE.mcap --csv DIR``).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
+import contextlib
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -24,15 +28,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate-hz", type=float, default=500.0, help="loop rate on simulated time")
     p.add_argument("--seed", type=int, default=1, help="the first simulated trainee's seed")
     p.add_argument("--trainees", type=int, default=1, help="simulated trainees (seeds seed, seed+1, ...); each does every trial")
-    p.add_argument("--out", type=Path, default=Path("out/rehearsal"), help="output directory")
-
-
-def _write_log(path: Path, r) -> None:
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["t_s", "tip_x_m", "tip_y_m", "tip_z_m", "grip_x_m", "grip_y_m", "grip_z_m", "force_x_n", "force_y_n", "force_z_n", "rcm_engaged"])
-        for i in range(len(r.t_s)):
-            w.writerow([f"{r.t_s[i]:.4f}", *(f"{v:.6f}" for v in r.tip_m[i]), *(f"{v:.6f}" for v in r.grip_m[i]), *(f"{v:.4f}" for v in r.force_n[i]), int(r.phase_rcm[i])])
+    p.add_argument("--out", type=Path, default=Path("out/rehearsal"), help="output directory (summary and figure)")
+    p.add_argument(
+        "--sessions-dir",
+        type=Path,
+        default=Path("sessions"),
+        help="record the session into DIR/<UTC date-time>-rehearsal/ (default sessions)",
+    )
+    p.add_argument("--no-record", action="store_true", help="do not record the session (then there is nothing to export)")
 
 
 def _plot(path: Path, scene, results) -> None:
@@ -94,12 +97,12 @@ def print_table3(results) -> None:
 
 
 def run(args) -> int:
-    from haptics.bake import TextProgress
     from haptics.defaults import default_field
+    from twin.cli.progress import ProgressBar
     from twin.gate import SafetyGate
-    from twin.operator import OperatorParams
     from twin.rehearsal import run_rehearsal
     from twin.scene import SceneError, load_scene
+    from twin.trainee import TraineeParams
     from twin.world import TwinWorld
 
     try:
@@ -124,9 +127,12 @@ def run(args) -> int:
     results = []
     with TwinWorld(scene) as world:
         for stone in stones:
-            baked = default_field(scene, target=stone, progress=TextProgress("baking the haptic field for " + stone)) if True in modes else None
+            baked = None
+            if True in modes:
+                with ProgressBar("baking the haptic field for " + stone, unit="node") as bar:
+                    baked = default_field(scene, target=stone, progress=bar)
             for seed, haptics in ((sd, h) for sd in range(args.seed, args.seed + args.trainees) for h in modes):
-                r = run_rehearsal(scene, gate, world, baked, stone, haptics=haptics, rate_hz=args.rate_hz, operator_params=OperatorParams(seed=seed))
+                r = run_rehearsal(scene, gate, world, baked, stone, haptics=haptics, rate_hz=args.rate_hz, trainee_params=TraineeParams(seed=seed))
                 results.append(r)
                 tag = f"{stone}-{'haptics' if haptics else 'nohaptics'}" + (f"-trainee{seed}" if args.trainees > 1 else "")
                 _write_log(out / f"{tag}.csv", r)

@@ -1,0 +1,12 @@
+"""Session recordings: every live session (and rehearsal) kept as one MCAP file.
+
+- :mod:`twin.recording.writer`: :class:`~twin.recording.writer.SessionRecorder` (thread-safe, never
+  blocks its caller: a bounded queue and a writer thread; small chunks flushed about every second).
+- :mod:`twin.recording.reader`: :func:`~twin.recording.reader.open_recording` (validates the file,
+  recovers one whose summary was never written).
+- :mod:`twin.recording.bus`: :class:`~twin.recording.bus.RecordingBus`, the bus seam the twin node records at.
+- :mod:`twin.recording.replay`: the deterministic replay through a fresh twin loop and its comparison.
+- :mod:`twin.recording.plots`: one PNG per trial.
+
+The channels and the replay contract are listed in ``docs/TEAM-NOTES.md`` ("Session recordings").
+"""
