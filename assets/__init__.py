@@ -31,8 +31,10 @@ def path(*parts: str) -> Path:
     """The path of a shipped file or folder, ``parts`` relative to this package (no parts: the package folder)."""
     root = files(__name__)
     if not isinstance(root, Path):
-        raise AssetsNotOnDiskError(f"the pcnl-twin assets are not files on disk ({root!r}); "
-                                   "install pcnl-twin with pip so that they are unpacked")
+        raise AssetsNotOnDiskError(
+            f"the pcnl-twin assets are not files on disk ({root!r}); "
+            "install pcnl-twin with pip so that they are unpacked"
+        )
     return root.joinpath(*parts)
 
 

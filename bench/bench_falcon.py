@@ -22,7 +22,10 @@ import numpy as np
 from bench.common import gc_paused, print_table, stats_us, write_result
 from drivers import wire
 from drivers.auth import AuthKey
-from drivers.falcon import codec, firmware as fw, grips, kinematics as kin, mock as fm
+from drivers.falcon import codec, grips
+from drivers.falcon import firmware as fw
+from drivers.falcon import kinematics as kin
+from drivers.falcon import mock as fm
 from drivers.falcon.device import DeviceConfig, FalconDevice
 
 LOOP_S = 10.0
@@ -83,7 +86,10 @@ def _time(fn, n: int) -> dict:
 
 
 def run_costs(n: int = 5000) -> dict:
-    path = [np.array([0.02 * math.sin(i / 300), 0.015 * math.cos(i / 200), 0.125 + 0.01 * math.sin(i / 150)]) for i in range(n)]
+    path = [
+        np.array([0.02 * math.sin(i / 300), 0.015 * math.cos(i / 200), 0.125 + 0.01 * math.sin(i / 150)])
+        for i in range(n)
+    ]
     enc = [tuple(int(round(float(c))) for c in kin.position_to_encoders(p)) for p in path]
     replies = [codec.encode_reply(e, 0, 7) for e in enc]
     reader = codec.FrameReader()
@@ -101,7 +107,9 @@ def run_costs(n: int = 5000) -> dict:
         "decode_reply (frame reader)": _time(lambda i: reader.feed(replies[i]), n),
         "fk warm (tracking)": _time(lambda i: fk.solve_encoders(enc[i]), n),
         "force -> motor commands": _time(lambda i: kin.motor_commands(path[i], force), n),
-        "mock: ik + force from commands": _time(lambda i: (kin.position_to_encoders(path[i]), kin.force_from_commands(path[i], (100, -200, 300))), n),
+        "mock: ik + force from commands": _time(
+            lambda i: (kin.position_to_encoders(path[i]), kin.force_from_commands(path[i], (100, -200, 300))), n
+        ),
         "device step vs mock (unpaced)": _time(lambda i: dev.step(), n),
         "peer: wire.encode FalconState": _time(lambda i: encoder.encode(state), n),
     }
@@ -114,14 +122,39 @@ def main(argv=None) -> dict:
     costs = run_costs()
     loop = run_loop(LOOP_S, DeviceConfig().spin_s)
     peer = run_loop(PEER_S, 0.0)
-    driver_sum = sum(costs[k]["median_us"] for k in ("encode_command", "decode_reply (frame reader)", "fk warm (tracking)", "force -> motor commands"))
+    driver_sum = sum(
+        costs[k]["median_us"]
+        for k in ("encode_command", "decode_reply (frame reader)", "fk warm (tracking)", "force -> motor commands")
+    )
     print_table(
         "Falcon device loop against the mock (target 1 kHz = 1000 us)",
-        ["pacing", "seconds", "rate Hz", "median us", "p1 us", "p99 us", "max us", "std us", "median err %", "within 10 %", ">2 ms"],
         [
-            [f"sleep+spin {r['spin_s'] * 1e3:.1f} ms", f"{r['duration_s']:.2f}", f"{r['rate_hz']:.1f}", f"{r['period']['median_us']:.1f}",
-             f"{r['period_p1_us']:.0f}", f"{r['period']['p99_us']:.0f}", f"{r['period']['max_us']:.0f}", f"{r['jitter_std_us']:.0f}",
-             f"{r['median_error_pct']:+.3f}", f"{r['within_10pct']:.3f}", r["over_2ms"]]
+            "pacing",
+            "seconds",
+            "rate Hz",
+            "median us",
+            "p1 us",
+            "p99 us",
+            "max us",
+            "std us",
+            "median err %",
+            "within 10 %",
+            ">2 ms",
+        ],
+        [
+            [
+                f"sleep+spin {r['spin_s'] * 1e3:.1f} ms",
+                f"{r['duration_s']:.2f}",
+                f"{r['rate_hz']:.1f}",
+                f"{r['period']['median_us']:.1f}",
+                f"{r['period_p1_us']:.0f}",
+                f"{r['period']['p99_us']:.0f}",
+                f"{r['period']['max_us']:.0f}",
+                f"{r['jitter_std_us']:.0f}",
+                f"{r['median_error_pct']:+.3f}",
+                f"{r['within_10pct']:.3f}",
+                r["over_2ms"],
+            ]
             for r in (loop, peer)
         ],
     )
@@ -130,8 +163,10 @@ def main(argv=None) -> dict:
         ["piece", "median", "p90", "p99", "median / 1 ms budget"],
         [[k, v["median_us"], v["p90_us"], v["p99_us"], v["median_us"] / 1000.0] for k, v in costs.items()],
     )
-    print(f"\ndriver compute per cycle (sum of medians: encode + decode + FK + force map): {driver_sum:.1f} us "
-          f"= {driver_sum / 10:.1f} % of the 1 ms cycle; {driver_sum / costs['peer: wire.encode FalconState']['median_us']:.1f} x one wire encode")
+    print(
+        f"\ndriver compute per cycle (sum of medians: encode + decode + FK + force map): {driver_sum:.1f} us "
+        f"= {driver_sum / 10:.1f} % of the 1 ms cycle; {driver_sum / costs['peer: wire.encode FalconState']['median_us']:.1f} x one wire encode"
+    )
     result = {
         "loop": loop,
         "loop_peer_sleep_only": peer,
@@ -142,7 +177,9 @@ def main(argv=None) -> dict:
         "meets_target": abs(loop["median_error_pct"]) <= 2.0,
         "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
     }
-    print(f"1-min load average before/after: {load_before:.2f} / {result['load_average_1min']['after']:.2f} on {os.cpu_count()} CPUs")
+    print(
+        f"1-min load average before/after: {load_before:.2f} / {result['load_average_1min']['after']:.2f} on {os.cpu_count()} CPUs"
+    )
     path = write_result("falcon", result)
     print(f"wrote {path}")
     return result

@@ -49,22 +49,58 @@ def main(argv: list[str] | None = None) -> None:
             moved = sum(r.moved_before_rearm for r in rs)
             med = float(np.median(t)) * 1e3 if t else float("nan")
             mx = float(np.max(t)) * 1e3 if t else float("nan")
-            rows.append([name, len(rs), med, mx, f"{moved} moved before re-arm", "ok" if t and mx <= GOAL_S * 1e3 and not moved else "MISS"])
-            out[name] = {"n": len(rs), "rest_median_ms": med, "rest_max_ms": mx, "moved_before_rearm": moved, "not_at_rest": len(rs) - len(t)}
+            rows.append(
+                [
+                    name,
+                    len(rs),
+                    med,
+                    mx,
+                    f"{moved} moved before re-arm",
+                    "ok" if t and mx <= GOAL_S * 1e3 and not moved else "MISS",
+                ]
+            )
+            out[name] = {
+                "n": len(rs),
+                "rest_median_ms": med,
+                "rest_max_ms": mx,
+                "moved_before_rearm": moved,
+                "not_at_rest": len(rs) - len(t),
+            }
         else:
             acc = sum(r.accepted for r in rs)
             ratios = [r.approval_rate_ratio for r in rs if r.approval_rate_ratio is not None]
             trk = [r.tracking_p95_m for r in rs if r.tracking_p95_m is not None]
             extra = ""
             if ratios:
-                extra = (f"approval rate {min(ratios) * 100:.0f} % (min), tracking p95 {np.median([a for a, _ in trk]) * 1e3:.1f} -> "
-                         f"{np.median([b for _, b in trk]) * 1e3:.1f} mm")
-            rows.append([name, len(rs), "-", "-", f"{acc} accepted {extra}", "ok" if acc == 0 and all(x >= 0.95 for x in ratios) else "MISS"])
-            out[name] = {"n": len(rs), "accepted": acc, "approval_rate_ratio_min": min(ratios) if ratios else None,
-                         "tracking_p95_m": trk}
-    print_table(f"fault matrix ({rounds} rounds, load {os.getloadavg()[0]:.1f}; spurious stops {spurious}; rig restarts {restarts})",
-                ["fault", "n", "rest median ms", "rest max ms", "check", "goal"], rows)
-    path = write_result("faults", {"rounds": rounds, "goal_rest_s": GOAL_S, "spurious_stops": spurious, "rig_restarts": restarts, "faults": out})
+                extra = (
+                    f"approval rate {min(ratios) * 100:.0f} % (min), tracking p95 {np.median([a for a, _ in trk]) * 1e3:.1f} -> "
+                    f"{np.median([b for _, b in trk]) * 1e3:.1f} mm"
+                )
+            rows.append(
+                [
+                    name,
+                    len(rs),
+                    "-",
+                    "-",
+                    f"{acc} accepted {extra}",
+                    "ok" if acc == 0 and all(x >= 0.95 for x in ratios) else "MISS",
+                ]
+            )
+            out[name] = {
+                "n": len(rs),
+                "accepted": acc,
+                "approval_rate_ratio_min": min(ratios) if ratios else None,
+                "tracking_p95_m": trk,
+            }
+    print_table(
+        f"fault matrix ({rounds} rounds, load {os.getloadavg()[0]:.1f}; spurious stops {spurious}; rig restarts {restarts})",
+        ["fault", "n", "rest median ms", "rest max ms", "check", "goal"],
+        rows,
+    )
+    path = write_result(
+        "faults",
+        {"rounds": rounds, "goal_rest_s": GOAL_S, "spurious_stops": spurious, "rig_restarts": restarts, "faults": out},
+    )
     print(f"  written {path}")
 
 

@@ -101,8 +101,10 @@ def measure(field: PotentialField, grid: GridSpec, label: str, n_lookup: int, n_
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     lo, hi = np.asarray(grid.origin_m), np.asarray(grid.upper_m)
     rng = random.Random(seed)
-    pts = [tuple(rng.uniform(lo[c], hi[c]) for c in range(3)) + tuple(rng.uniform(-0.05, 0.05) for _ in range(3))
-           for _ in range(n_lookup)]
+    pts = [
+        tuple(rng.uniform(lo[c], hi[c]) for c in range(3)) + tuple(rng.uniform(-0.05, 0.05) for _ in range(3))
+        for _ in range(n_lookup)
+    ]
     # Interleave the peers in rounds so drift of the machine hits both alike.
     fast, exact = [], []
     for r in range(5):
@@ -145,12 +147,19 @@ def measure(field: PotentialField, grid: GridSpec, label: str, n_lookup: int, n_
         "exact_us": exact_all,
         "exact_rounds_median_us": [r["median_us"] for r in exact],
         "exact_over_lookup_median": exact_all["median_us"] / fast_all["median_us"],
-        "error_box_n": {"median": float(np.median(err)), "p90": float(np.percentile(err, 90)),
-                        "p99": float(np.percentile(err, 99)), "max": float(err.max()),
-                        "fraction_over_0.1_n": float(np.mean(err > 0.1)),
-                        "worst_60_nearest_point_mm_median": float(np.median(worst_dist_mm))},
-        "error_near_path_n": {"median": float(np.median(err_near)), "p99": float(np.percentile(err_near, 99)),
-                              "max": float(err_near.max())},
+        "error_box_n": {
+            "median": float(np.median(err)),
+            "p90": float(np.percentile(err, 90)),
+            "p99": float(np.percentile(err, 99)),
+            "max": float(err.max()),
+            "fraction_over_0.1_n": float(np.mean(err > 0.1)),
+            "worst_60_nearest_point_mm_median": float(np.median(worst_dist_mm)),
+        },
+        "error_near_path_n": {
+            "median": float(np.median(err_near)),
+            "p99": float(np.percentile(err_near, 99)),
+            "max": float(err_near.max()),
+        },
         "truncation_error_max_n": trunc_err,
         "truncation_candidates_median": float(np.median(counts)),
         "max_force_n": field.max_force_n,
@@ -181,25 +190,79 @@ def main(argv=None) -> dict:
         if key not in results:
             continue
         r = results[key]
-        rows.append([r["label"], r["n_points"], "x".join(map(str, r["grid_shape"])), r["bake_s"], r["bake_cpu_s"],
-                     r["pairs_per_node"],
-                     r["values_mb"], r["peak_rss_mb_after"], r["lookup_us"]["median_us"], r["lookup_us"]["p99_us"],
-                     r["exact_us"]["median_us"], r["exact_us"]["p99_us"], r["exact_over_lookup_median"]])
-    print_table("field: bake and per-query lookup (baked scalar force_xyz vs exact PotentialField.force)",
-                ["case", "N", "grid", "bake s", "bake cpu s", "pairs/node", "values MB", "peak RSS MB", "lookup med us",
-                 "lookup p99 us", "exact med us", "exact p99 us", "exact/lookup"], rows)
+        rows.append(
+            [
+                r["label"],
+                r["n_points"],
+                "x".join(map(str, r["grid_shape"])),
+                r["bake_s"],
+                r["bake_cpu_s"],
+                r["pairs_per_node"],
+                r["values_mb"],
+                r["peak_rss_mb_after"],
+                r["lookup_us"]["median_us"],
+                r["lookup_us"]["p99_us"],
+                r["exact_us"]["median_us"],
+                r["exact_us"]["p99_us"],
+                r["exact_over_lookup_median"],
+            ]
+        )
+    print_table(
+        "field: bake and per-query lookup (baked scalar force_xyz vs exact PotentialField.force)",
+        [
+            "case",
+            "N",
+            "grid",
+            "bake s",
+            "bake cpu s",
+            "pairs/node",
+            "values MB",
+            "peak RSS MB",
+            "lookup med us",
+            "lookup p99 us",
+            "exact med us",
+            "exact p99 us",
+            "exact/lookup",
+        ],
+        rows,
+    )
     rows = []
     for key in ("case_a", "case_b"):
         if key not in results:
             continue
         r = results[key]
-        rows.append([r["label"], r["error_box_n"]["median"], r["error_box_n"]["p90"], r["error_box_n"]["p99"],
-                     r["error_box_n"]["max"], r["error_box_n"]["fraction_over_0.1_n"],
-                     r["error_box_n"]["worst_60_nearest_point_mm_median"],
-                     r["error_near_path_n"]["median"], r["error_near_path_n"]["p99"], r["error_near_path_n"]["max"],
-                     r["truncation_error_max_n"]])
-    print_table("field: baked vs exact |F| error (N; device max 8 N)",
-                ["case", "box median", "box p90", "box p99", "box max", "box >0.1N", "worst: dist mm", "near median", "near p99", "near max", "trunc max"], rows)
+        rows.append(
+            [
+                r["label"],
+                r["error_box_n"]["median"],
+                r["error_box_n"]["p90"],
+                r["error_box_n"]["p99"],
+                r["error_box_n"]["max"],
+                r["error_box_n"]["fraction_over_0.1_n"],
+                r["error_box_n"]["worst_60_nearest_point_mm_median"],
+                r["error_near_path_n"]["median"],
+                r["error_near_path_n"]["p99"],
+                r["error_near_path_n"]["max"],
+                r["truncation_error_max_n"],
+            ]
+        )
+    print_table(
+        "field: baked vs exact |F| error (N; device max 8 N)",
+        [
+            "case",
+            "box median",
+            "box p90",
+            "box p99",
+            "box max",
+            "box >0.1N",
+            "worst: dist mm",
+            "near median",
+            "near p99",
+            "near max",
+            "trunc max",
+        ],
+        rows,
+    )
     path = write_result("field", results)
     print(f"\nwrote {path}")
     return results

@@ -18,14 +18,13 @@ inside the limits.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from bench.common import gc_paused, print_table, stats_us, write_result
 import ik.rcm
+from bench.common import gc_paused, print_table, stats_us, write_result
 from ik import DEFAULT_LIMITS, Meca500, RcmSolver, point_to_segment_distance
 from ik.tracking import FIG5_ENTRY_M, UPRIGHT_GUESS_Q
 
@@ -77,7 +76,10 @@ def judge(robot: Meca500, q, tip_target, rcm) -> bool:
         return False
     tip = robot.tip(q)
     flange = robot.flange(q)[:3, 3]
-    return np.linalg.norm(tip - tip_target) <= TOL_M and point_to_segment_distance(tuple(rcm), tuple(flange), tuple(tip)) <= TOL_M
+    return (
+        np.linalg.norm(tip - tip_target) <= TOL_M
+        and point_to_segment_distance(tuple(rcm), tuple(flange), tuple(tip)) <= TOL_M
+    )
 
 
 class PybulletIk:
@@ -87,8 +89,15 @@ class PybulletIk:
         self.p = p
         self.cid = p.connect(p.DIRECT)
         self.body = p.loadURDF(str(urdf), useFixedBase=True, physicsClientId=self.cid)
-        self.movable = [j for j in range(p.getNumJoints(self.body, physicsClientId=self.cid)) if p.getJointInfo(self.body, j, physicsClientId=self.cid)[2] == p.JOINT_REVOLUTE]
-        names = [p.getJointInfo(self.body, j, physicsClientId=self.cid)[12].decode() for j in range(p.getNumJoints(self.body, physicsClientId=self.cid))]
+        self.movable = [
+            j
+            for j in range(p.getNumJoints(self.body, physicsClientId=self.cid))
+            if p.getJointInfo(self.body, j, physicsClientId=self.cid)[2] == p.JOINT_REVOLUTE
+        ]
+        names = [
+            p.getJointInfo(self.body, j, physicsClientId=self.cid)[12].decode()
+            for j in range(p.getNumJoints(self.body, physicsClientId=self.cid))
+        ]
         self.tip_link = next(i for i, n in enumerate(names) if "tip" in n)
         self.kw = {"maxNumIterations": 100, "residualThreshold": 1e-7}
         if damping is not None:
@@ -101,7 +110,9 @@ class PybulletIk:
         return tuple(T[:3, 3]), tuple(Rotation.from_matrix(T[:3, :3]).as_quat())
 
     def solve(self, pos, orn, q_start):
-        q = self.p.calculateInverseKinematics(self.body, self.tip_link, pos, orn, currentPositions=list(q_start), physicsClientId=self.cid, **self.kw)
+        q = self.p.calculateInverseKinematics(
+            self.body, self.tip_link, pos, orn, currentPositions=list(q_start), physicsClientId=self.cid, **self.kw
+        )
         return np.array(q[:6])
 
     def close(self):
@@ -190,10 +201,16 @@ def main(argv=None) -> dict:
     for mode in ("warm_tracking_1mm", "cold_from_zero"):
         for n, s in results[mode].items():
             rows.append([mode, n, s["median_us"], s["p99_us"], f"{100 * s['success']:.1f} %"])
-    print_table("IK per solve (success: tip and rcm within 0.01 mm, joints in limits)", ["mode", "solver", "median us", "p99 us", "success"], rows)
+    print_table(
+        "IK per solve (success: tip and rcm within 0.01 mm, joints in limits)",
+        ["mode", "solver", "median us", "p99 us", "success"],
+        rows,
+    )
     print()
     if OURS_C in warm:
-        print(f"warm median ratio C kernel / pybullet(1e-3):   {results['warm_ratio_c_kernel_over_pybullet']:.3f}  (target <= 0.5)")
+        print(
+            f"warm median ratio C kernel / pybullet(1e-3):   {results['warm_ratio_c_kernel_over_pybullet']:.3f}  (target <= 0.5)"
+        )
     print(f"warm median ratio pure Python / pybullet(1e-3): {results['warm_ratio_pure_python_over_pybullet']:.3f}")
     path = write_result("ik", results)
     print(f"wrote {path}")

@@ -77,10 +77,33 @@ def run_bench() -> dict:
     key = write_key_file(tmp / "deploy.key")
     env = dict(os.environ, PYTHONUNBUFFERED="1", PCNL_KEY_FILE=str(tmp / "deploy.key"))
     twin_log, echo_log = open(tmp / "twin.log", "wb"), open(tmp / "echo.log", "wb")
-    twin = subprocess.Popen([sys.executable, "-m", "twin.cli", "twin-node", "--connect", endpoint, "--prefix", keys.prefix,
-                             "--rate-hz", "500", "--stats-json", str(stats_path)], cwd=REPO, env=env, stdout=twin_log, stderr=subprocess.STDOUT)
-    echo = subprocess.Popen([sys.executable, "-m", "bench.bench_twin_node", "--echo", endpoint, "--prefix", keys.prefix],
-                            cwd=REPO, env=env, stdout=echo_log, stderr=subprocess.STDOUT)
+    twin = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "twin.cli",
+            "twin-node",
+            "--connect",
+            endpoint,
+            "--prefix",
+            keys.prefix,
+            "--rate-hz",
+            "500",
+            "--stats-json",
+            str(stats_path),
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=twin_log,
+        stderr=subprocess.STDOUT,
+    )
+    echo = subprocess.Popen(
+        [sys.executable, "-m", "bench.bench_twin_node", "--echo", endpoint, "--prefix", keys.prefix],
+        cwd=REPO,
+        env=env,
+        stdout=echo_log,
+        stderr=subprocess.STDOUT,
+    )
     lock = threading.Lock()
     approvals: list[tuple[int, int, tuple]] = []  # (arrival ns, stamp ns, q)
     pongs: dict[int, int] = {}
@@ -105,14 +128,18 @@ def run_bench() -> dict:
     stop = threading.Event()
     target = {"p": robot.tip(scene.home_q).copy(), "first_stamp": None, "gen": 0, "stamped_gen": -1}
     falcon_enc, robot_enc = Encoder("falcon-driver", key), Encoder("meca500-driver", key)
-    flags = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.MOTION_ENABLED | RobotFlags.ARMED)
+    flags = int(
+        RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.MOTION_ENABLED | RobotFlags.ARMED
+    )
 
     def falcon_loop() -> None:
         next_t = time.monotonic()
         while not stop.is_set():
             with lock:
                 p, gen = target["p"].copy(), target["gen"]
-            msg = FalconState(tuple(DEFAULT_MAPPING.to_device(p)), tuple(float(v) for v in p), (0.0, 0.0, 0.0), 0, 0, 0, 7)
+            msg = FalconState(
+                tuple(DEFAULT_MAPPING.to_device(p)), tuple(float(v) for v in p), (0.0, 0.0, 0.0), 0, 0, 0, 7
+            )
             t = time.monotonic_ns()
             bus.publish(keys.falcon_state, falcon_enc.encode(msg, t))
             with lock:
@@ -156,6 +183,7 @@ def run_bench() -> dict:
         threads.append(pinger)
         base = robot.tip(scene.home_q).copy()
         for i in range(N_STEPS):
+
             def settled():
                 with lock:
                     last = [a[2] for a in approvals[-30:]]
@@ -165,7 +193,11 @@ def run_bench() -> dict:
             with lock:
                 q_settled = np.array(approvals[-1][2])
                 n0 = len(approvals)
-                target["p"] = base + np.array([0.0, 0.0, STEP_M if i % 2 == 0 else 0.0]) + np.array([0.0, STEP_M if i % 4 >= 2 else 0.0, 0.0])
+                target["p"] = (
+                    base
+                    + np.array([0.0, 0.0, STEP_M if i % 2 == 0 else 0.0])
+                    + np.array([0.0, STEP_M if i % 4 >= 2 else 0.0, 0.0])
+                )
                 target["gen"] += 1
             gen = target["gen"]
 

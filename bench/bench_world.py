@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from bench.common import gc_paused, print_table, stats_us, write_result
 from twin.scene import load_scene
 from twin.world import TwinWorld

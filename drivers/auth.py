@@ -60,7 +60,7 @@ class AuthKey:
         self.key_id = hashlib.sha256(b"pcnl-twin key id" + bytes(secret)).hexdigest()[:12]
 
     @classmethod
-    def generate(cls) -> "AuthKey":
+    def generate(cls) -> AuthKey:
         """A fresh random key (for a run whose nodes are started together, e.g. tests, rehearsal)."""
         return cls(secrets.token_bytes(KEY_BYTES))
 
@@ -105,7 +105,9 @@ def read_key_file(path: str | os.PathLike) -> AuthKey:
     if not stat.S_ISREG(st.st_mode):
         raise KeyFileError(f"key file {path} is not a regular file")
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise KeyFileError(f"key file {path} is accessible by other users (mode {stat.S_IMODE(st.st_mode):o}); chmod 600 it")
+        raise KeyFileError(
+            f"key file {path} is accessible by other users (mode {stat.S_IMODE(st.st_mode):o}); chmod 600 it"
+        )
     try:
         text = path.read_text(encoding="ascii")
     except (OSError, UnicodeDecodeError) as exc:

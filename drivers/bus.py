@@ -56,7 +56,8 @@ import logging
 import threading
 import time
 from collections import defaultdict, deque
-from typing import Callable, Protocol, Sequence
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 Callback = Callable[[bytes], None]
 
@@ -101,7 +102,7 @@ class Bus(Protocol):
 
     def close(self) -> None: ...
 
-    def __enter__(self) -> "Bus": ...
+    def __enter__(self) -> Bus: ...
 
     def __exit__(self, *exc) -> None: ...
 
@@ -118,7 +119,7 @@ def _check_capacity(capacity: int) -> None:
 class _Subscription:
     """One callback subscription: delivers while active; ``release`` runs once, on unsubscribe."""
 
-    def __init__(self, callback: Callback, release: Callable[["_Subscription"], None]):
+    def __init__(self, callback: Callback, release: Callable[[_Subscription], None]):
         self._callback = callback
         self._release = release
         self._active = True
@@ -140,7 +141,7 @@ class _Subscription:
 
 
 class _DequeMailbox:
-    def __init__(self, capacity: int, bus: "LocalBus"):
+    def __init__(self, capacity: int, bus: LocalBus):
         self._q: deque[bytes] = deque(maxlen=capacity)
         self._lock = threading.Lock()
         self._bus = bus
@@ -226,8 +227,10 @@ class LocalBus:
             while (self._queue or self._busy) and not self._closed:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise TimeoutError(f"LocalBus: {len(self._queue) + self._busy} deliveries still pending after {timeout_s} s "
-                                       "(a callback is blocked, or callbacks keep publishing to each other)")
+                    raise TimeoutError(
+                        f"LocalBus: {len(self._queue) + self._busy} deliveries still pending after {timeout_s} s "
+                        "(a callback is blocked, or callbacks keep publishing to each other)"
+                    )
                 self._state.wait(remaining)
             if self._closed:
                 raise _closed_error(self)
@@ -251,7 +254,7 @@ class LocalBus:
                 raise TimeoutError(f"LocalBus: a callback did not return within {timeout_s} s of close()")
         self._report_failures()
 
-    def __enter__(self) -> "LocalBus":
+    def __enter__(self) -> LocalBus:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -323,7 +326,7 @@ def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = ()):
 
 
 class _RingMailbox:
-    def __init__(self, subscriber, bus: "ZenohBus"):
+    def __init__(self, subscriber, bus: ZenohBus):
         self._sub = subscriber
         self._bus = bus
 
@@ -404,7 +407,7 @@ class ZenohBus:
             sub.deactivate()
         self.session.close()
 
-    def __enter__(self) -> "ZenohBus":
+    def __enter__(self) -> ZenohBus:
         return self
 
     def __exit__(self, *exc) -> None:

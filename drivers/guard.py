@@ -123,7 +123,10 @@ class StreamGuard:
             if ahead > self.future_tolerance_ns:
                 return self._reject("from_future", f"record stamped {ahead * 1e-6:.1f} ms in the future")
             if self.max_age_ns is not None and now_ns - rec.t_mono_ns > self.max_age_ns:
-                return self._reject("stale", f"record is {(now_ns - rec.t_mono_ns) * 1e-6:.1f} ms old (limit {self.max_age_ns * 1e-6:.1f} ms)")
+                return self._reject(
+                    "stale",
+                    f"record is {(now_ns - rec.t_mono_ns) * 1e-6:.1f} ms old (limit {self.max_age_ns * 1e-6:.1f} ms)",
+                )
             stream = rec.stream
             last = self._streams.get(stream)
             if last is not None:
@@ -135,7 +138,9 @@ class StreamGuard:
             if self.binding is Binding.FOLLOW:
                 if self._bound is not None and stream != self._bound:
                     if now_ns - self._bound_seen_ns <= self.rebind_after_ns:
-                        return self._reject("foreign_session", "another session of this stream is live; the live one is followed")
+                        return self._reject(
+                            "foreign_session", "another session of this stream is live; the live one is followed"
+                        )
                     rebound = True
                 if self._bound != stream:
                     self._bound = stream
@@ -172,7 +177,9 @@ class InputStream:
     The pre-verification drops read the unverified header: they only ever drop, never accept.
     """
 
-    def __init__(self, cls: type[Message], key: AuthKey, guard: StreamGuard, rate_hz: float, burst: int, max_age_s: float):
+    def __init__(
+        self, cls: type[Message], key: AuthKey, guard: StreamGuard, rate_hz: float, burst: int, max_age_s: float
+    ):
         self.decoder = Decoder(cls, key)
         self.guard = guard
         self.max_age_ns = int(max_age_s * 1e9)

@@ -74,7 +74,12 @@ class Keys:
     prefix: str = DEFAULT_PREFIX
 
     def __post_init__(self) -> None:
-        if not self.prefix or any(c in self.prefix for c in "*$?#") or self.prefix.startswith("/") or self.prefix.endswith("/"):
+        if (
+            not self.prefix
+            or any(c in self.prefix for c in "*$?#")
+            or self.prefix.startswith("/")
+            or self.prefix.endswith("/")
+        ):
             raise ValueError(f"bad key prefix {self.prefix!r}: no wildcards, no leading or trailing '/'")
 
     def _k(self, tail: str) -> str:
@@ -237,7 +242,7 @@ class Message:
             raise WireError("bad_field", f"{type(self).__name__}: {exc}") from exc
 
     @classmethod
-    def unpack_payload(cls, payload: bytes) -> "Message":
+    def unpack_payload(cls, payload: bytes) -> Message:
         if len(payload) != cls._struct.size:
             raise WireError("bad_size", f"{cls.__name__} payload is {len(payload)} bytes, expected {cls._struct.size}")
         flat = cls._struct.unpack(payload)
@@ -444,7 +449,17 @@ class FalconForce(Message):
 
 
 SCHEMAS: dict[int, type[Message]] = {}
-for _cls in (RobotState, JointRequest, ApprovedCommand, OperatorCommand, Event, GateVerdict, TwinStatus, FalconState, FalconForce):
+for _cls in (
+    RobotState,
+    JointRequest,
+    ApprovedCommand,
+    OperatorCommand,
+    Event,
+    GateVerdict,
+    TwinStatus,
+    FalconState,
+    FalconForce,
+):
     if _cls.SCHEMA_ID in SCHEMAS:
         raise RuntimeError(f"duplicate schema id {_cls.SCHEMA_ID}")
     SCHEMAS[_cls.SCHEMA_ID] = _cls
@@ -508,7 +523,13 @@ def new_session_id() -> int:
 
 
 def encode(
-    message: Message, key: AuthKey, sender_id: int, session_id: int, seq: int, t_mono_ns: int | None = None, flags: int = 0
+    message: Message,
+    key: AuthKey,
+    sender_id: int,
+    session_id: int,
+    seq: int,
+    t_mono_ns: int | None = None,
+    flags: int = 0,
 ) -> bytes:
     """Encode and tag one record. Raises :class:`WireError` for a message that cannot go on the wire."""
     if not isinstance(message, Message):
@@ -517,7 +538,9 @@ def encode(
         raise WireError("no_key", "records are tagged with the deployment key: pass an AuthKey")
     t = time.monotonic_ns() if t_mono_ns is None else int(t_mono_ns)
     try:
-        header = HEADER.pack(MAGIC, message.SCHEMA_ID, message.VERSION, flags & 0xFF, 0, sender_id & 0xFFFFFFFF, session_id, seq, t)
+        header = HEADER.pack(
+            MAGIC, message.SCHEMA_ID, message.VERSION, flags & 0xFF, 0, sender_id & 0xFFFFFFFF, session_id, seq, t
+        )
     except struct.error as exc:
         raise WireError("bad_header", f"header field out of range: {exc}") from exc
     body = header + message.pack_payload()
@@ -560,7 +583,7 @@ def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Mess
     if version != cls.VERSION:
         raise WireError("bad_version", f"{cls.__name__} version {version} is not the supported {cls.VERSION}")
     try:
-        msg = cls.unpack_payload(body[HEADER.size:])
+        msg = cls.unpack_payload(body[HEADER.size :])
     except WireError:
         raise
     except Exception as exc:  # a decoder never lets an unexpected error escape as something else

@@ -16,14 +16,29 @@ Pure numerics (numpy, scipy's KD-tree), no devices, no middleware, no scene I/O:
 
 from .bake import bake_field
 from .baked import BakedField, GridSpec
-from .field_file import FieldFileError, load_field, save_field
 from .demos import DemoFormatError, Demonstration, load_demonstration, load_demonstrations, resample_path, tip_path
 from .field import FALCON_MAX_FORCE_N, FieldInputError, PotentialField, saturate
+from .field_file import FieldFileError, load_field, save_field
 from .profile import FieldGeometry, StiffnessProfile, geometry_from_scene
 
 __all__ = [
-    "BakedField", "FieldFileError", "GridSpec", "bake_field", "load_field", "save_field",
-    "DemoFormatError", "Demonstration", "load_demonstration", "load_demonstrations", "resample_path", "tip_path",
-    "FALCON_MAX_FORCE_N", "FieldInputError", "PotentialField", "saturate",
-    "FieldGeometry", "StiffnessProfile", "geometry_from_scene",
+    "BakedField",
+    "FieldFileError",
+    "GridSpec",
+    "bake_field",
+    "load_field",
+    "save_field",
+    "DemoFormatError",
+    "Demonstration",
+    "load_demonstration",
+    "load_demonstrations",
+    "resample_path",
+    "tip_path",
+    "FALCON_MAX_FORCE_N",
+    "FieldInputError",
+    "PotentialField",
+    "saturate",
+    "FieldGeometry",
+    "StiffnessProfile",
+    "geometry_from_scene",
 ]

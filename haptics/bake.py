@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -99,7 +99,7 @@ def truncated_terms(field: PotentialField, x, truncation_ratio: float = DEFAULT_
     out_dbar = np.empty(xs.shape[0])
     counts = np.empty(xs.shape[0], dtype=int)
     for m in range(xs.shape[0]):
-        p, g, d, n = _block_terms(field, tree, xs[m:m + 1], xs[m], 0.0, t0)
+        p, g, d, n = _block_terms(field, tree, xs[m : m + 1], xs[m], 0.0, t0)
         out_phi[m], out_grad[m], out_dbar[m], counts[m] = p[0], g[0], d[0], n
     return out_phi, out_grad, out_dbar, counts
 
@@ -117,11 +117,17 @@ class BakeStats:
     pairs: int
 
 
-def bake_field(field: PotentialField, grid: GridSpec, *,
-               truncation_ratio: float = DEFAULT_TRUNCATION_RATIO, block: int = 6,
-               progress: Callable[[int, int], None] | None = None,
-               demo_names: tuple[str, ...] = (), demo_checksums: tuple[str, ...] = (),
-               params: dict | None = None) -> BakedField:
+def bake_field(
+    field: PotentialField,
+    grid: GridSpec,
+    *,
+    truncation_ratio: float = DEFAULT_TRUNCATION_RATIO,
+    block: int = 6,
+    progress: Callable[[int, int], None] | None = None,
+    demo_names: tuple[str, ...] = (),
+    demo_checksums: tuple[str, ...] = (),
+    params: dict | None = None,
+) -> BakedField:
     """Evaluate ``-grad Phi`` (and ``Dbar`` if the gains differ) at every node of ``grid``.
 
     The grid is cut into blocks of ``block``^3 nodes; each block evaluates eqs. 20-24
@@ -161,8 +167,13 @@ def bake_field(field: PotentialField, grid: GridSpec, *,
                 k1 = min(nz, k0 + block)
                 gx, gy, gz = np.meshgrid(axes[0][i0:i1], axes[1][j0:j1], axes[2][k0:k1], indexing="ij")
                 x = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
-                centre = np.array([(axes[0][i0] + axes[0][i1 - 1]) / 2, (axes[1][j0] + axes[1][j1 - 1]) / 2,
-                                   (axes[2][k0] + axes[2][k1 - 1]) / 2])
+                centre = np.array(
+                    [
+                        (axes[0][i0] + axes[0][i1 - 1]) / 2,
+                        (axes[1][j0] + axes[1][j1 - 1]) / 2,
+                        (axes[2][k0] + axes[2][k1 - 1]) / 2,
+                    ]
+                )
                 rho = 0.5 * h * math.sqrt((i1 - i0 - 1) ** 2 + (j1 - j0 - 1) ** 2 + (k1 - k0 - 1) ** 2)
                 _, grad, dbar, n_cand = _block_terms(field, tree, x, centre, rho, t_cut)
                 k_max = max(k_max, n_cand)
@@ -179,6 +190,15 @@ def bake_field(field: PotentialField, grid: GridSpec, *,
     demo_names = demo_names or tuple(prov.get("demo_names", ()))
     demo_checksums = demo_checksums or tuple(prov.get("demo_checksums", ()))
     params = params if params is not None else dict(prov.get("params", {}))
-    return BakedField(grid, values, float(field.damping[0]) if uniform else float("nan"), field.max_force_n,
-                      field=field, truncation_ratio=truncation_ratio, demo_names=demo_names,
-                      demo_checksums=demo_checksums, params=params, stats=stats)
+    return BakedField(
+        grid,
+        values,
+        float(field.damping[0]) if uniform else float("nan"),
+        field.max_force_n,
+        field=field,
+        truncation_ratio=truncation_ratio,
+        demo_names=demo_names,
+        demo_checksums=demo_checksums,
+        params=params,
+        stats=stats,
+    )

@@ -53,7 +53,7 @@ class GridSpec:
     shape: tuple[int, int, int]
 
     @staticmethod
-    def covering(lower_m, upper_m, spacing_m: float = DEFAULT_SPACING_M) -> "GridSpec":
+    def covering(lower_m, upper_m, spacing_m: float = DEFAULT_SPACING_M) -> GridSpec:
         """The grid from ``lower_m`` with ``spacing_m`` whose last nodes reach ``upper_m``
         (rounded to the nearest whole number of steps)."""
         lo = np.asarray(lower_m, dtype=float)
@@ -94,10 +94,20 @@ class BakedField:
     the values were baked with (:mod:`haptics.bake`).
     """
 
-    def __init__(self, grid: GridSpec, values: np.ndarray, damping_uniform: float, max_force_n: float,
-                 *, truncation_ratio: float, field: PotentialField | None = None,
-                 demo_names: tuple[str, ...] = (), demo_checksums: tuple[str, ...] = (),
-                 params: dict | None = None, stats: BakeStats | None = None):
+    def __init__(
+        self,
+        grid: GridSpec,
+        values: np.ndarray,
+        damping_uniform: float,
+        max_force_n: float,
+        *,
+        truncation_ratio: float,
+        field: PotentialField | None = None,
+        demo_names: tuple[str, ...] = (),
+        demo_checksums: tuple[str, ...] = (),
+        params: dict | None = None,
+        stats: BakeStats | None = None,
+    ):
         values = np.ascontiguousarray(values, dtype=np.float32)
         nx, ny, nz = grid.shape
         if min(grid.shape) < 2:
@@ -105,7 +115,8 @@ class BakedField:
         channels = 3 if math.isfinite(damping_uniform) else 4
         if values.shape != (nx, ny, nz, channels):
             raise FieldInputError(
-                f"baked values must have shape {(nx, ny, nz, channels)} for this grid, got {values.shape}")
+                f"baked values must have shape {(nx, ny, nz, channels)} for this grid, got {values.shape}"
+            )
         if not np.all(np.isfinite(values)):
             raise FieldInputError("baked values must be finite")
         if not (math.isfinite(max_force_n) and max_force_n > 0):
@@ -137,8 +148,9 @@ class BakedField:
     def channels(self) -> int:
         return self._c
 
-    def force_xyz(self, x: float, y: float, z: float, vx: float = 0.0, vy: float = 0.0,
-                  vz: float = 0.0) -> tuple[float, float, float]:
+    def force_xyz(
+        self, x: float, y: float, z: float, vx: float = 0.0, vy: float = 0.0, vz: float = 0.0
+    ) -> tuple[float, float, float]:
         """The bounded force (N) at tip position (x, y, z) m with velocity (vx, vy, vz) m/s.
 
         Pure scalar Python (about 30 float reads and a few dozen flops). Non-finite input
@@ -192,17 +204,49 @@ class BakedField:
         w110 = ax * ay * bz
         w111 = ax * ay * az
         mv = self._mv
-        fx = (w000 * mv[b000] + w001 * mv[b001] + w010 * mv[b010] + w011 * mv[b011]
-              + w100 * mv[b100] + w101 * mv[b101] + w110 * mv[b110] + w111 * mv[b111])
-        fy = (w000 * mv[b000 + 1] + w001 * mv[b001 + 1] + w010 * mv[b010 + 1] + w011 * mv[b011 + 1]
-              + w100 * mv[b100 + 1] + w101 * mv[b101 + 1] + w110 * mv[b110 + 1] + w111 * mv[b111 + 1])
-        fz = (w000 * mv[b000 + 2] + w001 * mv[b001 + 2] + w010 * mv[b010 + 2] + w011 * mv[b011 + 2]
-              + w100 * mv[b100 + 2] + w101 * mv[b101 + 2] + w110 * mv[b110 + 2] + w111 * mv[b111 + 2])
+        fx = (
+            w000 * mv[b000]
+            + w001 * mv[b001]
+            + w010 * mv[b010]
+            + w011 * mv[b011]
+            + w100 * mv[b100]
+            + w101 * mv[b101]
+            + w110 * mv[b110]
+            + w111 * mv[b111]
+        )
+        fy = (
+            w000 * mv[b000 + 1]
+            + w001 * mv[b001 + 1]
+            + w010 * mv[b010 + 1]
+            + w011 * mv[b011 + 1]
+            + w100 * mv[b100 + 1]
+            + w101 * mv[b101 + 1]
+            + w110 * mv[b110 + 1]
+            + w111 * mv[b111 + 1]
+        )
+        fz = (
+            w000 * mv[b000 + 2]
+            + w001 * mv[b001 + 2]
+            + w010 * mv[b010 + 2]
+            + w011 * mv[b011 + 2]
+            + w100 * mv[b100 + 2]
+            + w101 * mv[b101 + 2]
+            + w110 * mv[b110 + 2]
+            + w111 * mv[b111 + 2]
+        )
         if c == 3:
             dd = self.damping_uniform
         else:
-            dd = (w000 * mv[b000 + 3] + w001 * mv[b001 + 3] + w010 * mv[b010 + 3] + w011 * mv[b011 + 3]
-                  + w100 * mv[b100 + 3] + w101 * mv[b101 + 3] + w110 * mv[b110 + 3] + w111 * mv[b111 + 3])
+            dd = (
+                w000 * mv[b000 + 3]
+                + w001 * mv[b001 + 3]
+                + w010 * mv[b010 + 3]
+                + w011 * mv[b011 + 3]
+                + w100 * mv[b100 + 3]
+                + w101 * mv[b101 + 3]
+                + w110 * mv[b110 + 3]
+                + w111 * mv[b111 + 3]
+            )
         return saturate_scalar(fx - dd * vx, fy - dd * vy, fz - dd * vz, self.max_force_n)
 
     def _interp(self, xs: np.ndarray) -> np.ndarray:

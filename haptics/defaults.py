@@ -14,8 +14,8 @@ does not load is rebuilt.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -24,7 +24,8 @@ import assets
 from .bake import DEFAULT_TRUNCATION_RATIO, bake_field
 from .baked import DEFAULT_SPACING_M, BakedField, GridSpec
 from .demos import load_demonstrations
-from .field import DEFAULT_SIGMA_M, DEFAULT_SPACING_M as DEFAULT_RESAMPLE_M, PotentialField
+from .field import DEFAULT_SIGMA_M, PotentialField
+from .field import DEFAULT_SPACING_M as DEFAULT_RESAMPLE_M
 from .field_file import FieldFileError, content_hash, load_field, save_field
 from .profile import FieldGeometry, StiffnessProfile, geometry_from_scene
 
@@ -32,19 +33,28 @@ DEFAULT_DEMOS_DIR = assets.path("demos")
 DEFAULT_MARGIN_M = 0.030
 
 
-def grid_around(points: np.ndarray, margin_m: float = DEFAULT_MARGIN_M,
-                spacing_m: float = DEFAULT_SPACING_M) -> GridSpec:
+def grid_around(
+    points: np.ndarray, margin_m: float = DEFAULT_MARGIN_M, spacing_m: float = DEFAULT_SPACING_M
+) -> GridSpec:
     """The grid over the bounding box of ``points`` grown by ``margin_m`` on every side."""
     p = np.asarray(points, dtype=float)
     return GridSpec.covering(p.min(axis=0) - margin_m, p.max(axis=0) + margin_m, spacing_m)
 
 
-def default_field(scene, *, demos_dir=None, cache_dir=None, profile: StiffnessProfile | None = None,
-                  sigma_m: float = DEFAULT_SIGMA_M, resample_m: float = DEFAULT_RESAMPLE_M,
-                  grid_spacing_m: float = DEFAULT_SPACING_M, margin_m: float = DEFAULT_MARGIN_M,
-                  truncation_ratio: float = DEFAULT_TRUNCATION_RATIO,
-                  progress: Callable[[int, int], None] | None = None,
-                  target: str | None = None) -> BakedField:
+def default_field(
+    scene,
+    *,
+    demos_dir=None,
+    cache_dir=None,
+    profile: StiffnessProfile | None = None,
+    sigma_m: float = DEFAULT_SIGMA_M,
+    resample_m: float = DEFAULT_RESAMPLE_M,
+    grid_spacing_m: float = DEFAULT_SPACING_M,
+    margin_m: float = DEFAULT_MARGIN_M,
+    truncation_ratio: float = DEFAULT_TRUNCATION_RATIO,
+    progress: Callable[[int, int], None] | None = None,
+    target: str | None = None,
+) -> BakedField:
     """The baked default field for ``scene`` (a ``twin.scene.Scene`` or a
     :class:`FieldGeometry`), from the cache when it is there.
 
@@ -56,11 +66,12 @@ def default_field(scene, *, demos_dir=None, cache_dir=None, profile: StiffnessPr
     if target is not None:
         chosen = [d for d in demos if d.name == target or d.name.startswith(f"{target}-")]
         if not chosen:
-            raise ValueError(f"no demonstration for target {target!r}; the demonstrations are {[d.name for d in demos]}")
+            raise ValueError(
+                f"no demonstration for target {target!r}; the demonstrations are {[d.name for d in demos]}"
+            )
         demos = chosen
     geometry = scene if isinstance(scene, FieldGeometry) else geometry_from_scene(scene)
-    field = PotentialField.from_demonstrations(demos, geometry, spacing_m=resample_m, sigma_m=sigma_m,
-                                               profile=profile)
+    field = PotentialField.from_demonstrations(demos, geometry, spacing_m=resample_m, sigma_m=sigma_m, profile=profile)
     grid = grid_around(field.points, margin_m, grid_spacing_m)
     key = content_hash(field, grid, truncation_ratio)
     cache = Path(cache_dir) if cache_dir is not None else assets.cache_dir("fields")

@@ -60,10 +60,15 @@ class Demonstration:
             raise DemoFormatError(f"{where}: NaN or inf in the samples")
         if np.any(np.diff(t) <= 0.0):
             bad = int(np.argmax(np.diff(t) <= 0.0))
-            raise DemoFormatError(f"{where}: time must increase strictly; sample {bad + 1} at "
-                                  f"{t[bad + 1]!r} s does not come after {t[bad]!r} s")
-        if not (isinstance(self.tool_length_m, (int, float)) and math.isfinite(self.tool_length_m)
-                and self.tool_length_m > 0):
+            raise DemoFormatError(
+                f"{where}: time must increase strictly; sample {bad + 1} at "
+                f"{t[bad + 1]!r} s does not come after {t[bad]!r} s"
+            )
+        if not (
+            isinstance(self.tool_length_m, (int, float))
+            and math.isfinite(self.tool_length_m)
+            and self.tool_length_m > 0
+        ):
             raise DemoFormatError(f"{where}: tool_length_m must be a finite number > 0, got {self.tool_length_m!r}")
         if not isinstance(self.name, str) or not self.name.strip() or "\n" in self.name:
             raise DemoFormatError(f"{where}: the name must be a non-empty single-line string")
@@ -90,8 +95,12 @@ class Demonstration:
 
 def format_demonstration(demo: Demonstration) -> str:
     """The file text of ``demo`` (module docstring); floats with 12 decimals (q) and 9 (t)."""
-    lines = [f"{DEMO_MAGIC}{DEMO_FORMAT_VERSION}", f"# name: {demo.name}",
-             f"# tool_length_m: {demo.tool_length_m!r}", ",".join(COLUMNS)]
+    lines = [
+        f"{DEMO_MAGIC}{DEMO_FORMAT_VERSION}",
+        f"# name: {demo.name}",
+        f"# tool_length_m: {demo.tool_length_m!r}",
+        ",".join(COLUMNS),
+    ]
     for t, q in zip(demo.t_s, demo.q_rad):
         lines.append(f"{t:.9f}," + ",".join(f"{v:.12f}" for v in q))
     return "\n".join(lines) + "\n"
@@ -108,12 +117,14 @@ def parse_demonstration(text: str, source: str = "<text>") -> Demonstration:
     """Parse the file text of one demonstration; :class:`DemoFormatError` names ``source``."""
     lines = text.splitlines()
     if not lines or not lines[0].startswith(DEMO_MAGIC):
-        raise DemoFormatError(f"{source}: not a pcnl-twin demonstration (the first line must be "
-                              f"'{DEMO_MAGIC}{DEMO_FORMAT_VERSION}')")
-    version_text = lines[0][len(DEMO_MAGIC):].strip()
+        raise DemoFormatError(
+            f"{source}: not a pcnl-twin demonstration (the first line must be '{DEMO_MAGIC}{DEMO_FORMAT_VERSION}')"
+        )
+    version_text = lines[0][len(DEMO_MAGIC) :].strip()
     if version_text != str(DEMO_FORMAT_VERSION):
-        raise DemoFormatError(f"{source}: demonstration format version {version_text!r}, "
-                              f"this code reads version {DEMO_FORMAT_VERSION}")
+        raise DemoFormatError(
+            f"{source}: demonstration format version {version_text!r}, this code reads version {DEMO_FORMAT_VERSION}"
+        )
     meta: dict[str, str] = {}
     n = 1
     while n < len(lines) and lines[n].startswith("#"):
@@ -138,7 +149,7 @@ def parse_demonstration(text: str, source: str = "<text>") -> Demonstration:
         raise DemoFormatError(f"{source}: duplicate columns in the header {header}")
     order = [header.index(c) for c in COLUMNS]
     rows = []
-    for lineno, line in enumerate(lines[n + 1:], start=n + 2):
+    for lineno, line in enumerate(lines[n + 1 :], start=n + 2):
         if not line.strip():
             continue
         fields = line.split(",")

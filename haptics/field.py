@@ -64,9 +64,7 @@ def _per_point(value, n: int, name: str, positive: bool, nonnegative: bool) -> n
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     elif arr.shape != (n,):
-        raise FieldInputError(
-            f"{name} must be a scalar or have one value per point ({n}), got shape {arr.shape}"
-        )
+        raise FieldInputError(f"{name} must be a scalar or have one value per point ({n}), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise FieldInputError(f"{name} must be finite (found NaN or inf)")
     if positive and np.any(arr <= 0.0):
@@ -124,8 +122,14 @@ def saturate_scalar(fx: float, fy: float, fz: float, max_force_n: float) -> tupl
     return fx * k, fy * k, fz * k
 
 
-def kernel_terms(x: np.ndarray, points: np.ndarray, stiffness: np.ndarray, inv_sigma2: np.ndarray,
-                 phi0: np.ndarray, damping: np.ndarray):
+def kernel_terms(
+    x: np.ndarray,
+    points: np.ndarray,
+    stiffness: np.ndarray,
+    inv_sigma2: np.ndarray,
+    phi0: np.ndarray,
+    damping: np.ndarray,
+):
     """Eqs. 20-24 at query points ``x`` (M, 3) over the points ``points`` (K, 3) with their
     per-point parameters (K,): the shared core of exact evaluation and baking.
 
@@ -171,8 +175,7 @@ class PotentialField:
     Invalid input raises :class:`FieldInputError` (a ``ValueError``).
     """
 
-    def __init__(self, points, stiffness, sigma, phi0=0.0, damping=0.0, *,
-                 max_force_n: float = FALCON_MAX_FORCE_N):
+    def __init__(self, points, stiffness, sigma, phi0=0.0, damping=0.0, *, max_force_n: float = FALCON_MAX_FORCE_N):
         pts = np.asarray(points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise FieldInputError(f"points must have shape (N, 3), got {pts.shape}")
@@ -198,9 +201,16 @@ class PotentialField:
         self.provenance: dict = {}
 
     @classmethod
-    def from_demonstrations(cls, demos, scene, *, spacing_m: float = DEFAULT_SPACING_M,
-                            sigma_m: float = DEFAULT_SIGMA_M, profile=None,
-                            max_force_n: float = FALCON_MAX_FORCE_N) -> "PotentialField":
+    def from_demonstrations(
+        cls,
+        demos,
+        scene,
+        *,
+        spacing_m: float = DEFAULT_SPACING_M,
+        sigma_m: float = DEFAULT_SIGMA_M,
+        profile=None,
+        max_force_n: float = FALCON_MAX_FORCE_N,
+    ) -> PotentialField:
         """The field of the paper's section 3 from recorded demonstrations.
 
         ``demos``: :class:`haptics.demos.Demonstration` objects (tip paths by forward
@@ -242,13 +252,24 @@ class PotentialField:
             phi0.append(p0_n)
             names.append(name)
             sums.append(checksum)
-        field = cls(np.vstack(pts), np.concatenate(stiff), sigma_m, np.concatenate(phi0),
-                    profile.damping_n_s_per_m, max_force_n=max_force_n)
+        field = cls(
+            np.vstack(pts),
+            np.concatenate(stiff),
+            sigma_m,
+            np.concatenate(phi0),
+            profile.damping_n_s_per_m,
+            max_force_n=max_force_n,
+        )
         field.provenance = {
             "demo_names": tuple(names),
             "demo_checksums": tuple(sums),
-            "params": {"spacing_m": float(spacing_m), "sigma_m": float(sigma_m), "profile": asdict(profile),
-                       "max_force_n": float(max_force_n), "geometry_key": geometry.key},
+            "params": {
+                "spacing_m": float(spacing_m),
+                "sigma_m": float(sigma_m),
+                "profile": asdict(profile),
+                "max_force_n": float(max_force_n),
+                "geometry_key": geometry.key,
+            },
         }
         return field
 
@@ -257,8 +278,10 @@ class PotentialField:
         return int(self.points.shape[0])
 
     def __repr__(self) -> str:
-        return (f"PotentialField(n_points={self.n_points}, sigma=[{self.sigma.min():.3g}, "
-                f"{self.sigma.max():.3g}] m, max_force_n={self.max_force_n})")
+        return (
+            f"PotentialField(n_points={self.n_points}, sigma=[{self.sigma.min():.3g}, "
+            f"{self.sigma.max():.3g}] m, max_force_n={self.max_force_n})"
+        )
 
     # -- exact evaluation ---------------------------------------------------------------
     def _evaluate(self, x):
@@ -272,7 +295,8 @@ class PotentialField:
         for lo in range(0, m, step):
             hi = min(m, lo + step)
             phi[lo:hi], grad[lo:hi], dbar[lo:hi] = kernel_terms(
-                xs[lo:hi], self.points, self.stiffness, self.inv_sigma2, self.phi0, self.damping)
+                xs[lo:hi], self.points, self.stiffness, self.inv_sigma2, self.phi0, self.damping
+            )
         return xs, single, phi, grad, dbar
 
     def potential(self, x):

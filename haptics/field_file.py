@@ -50,9 +50,25 @@ def content_hash(field: PotentialField, grid: GridSpec, truncation_ratio: float)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
-_REQUIRED = ("format", "version", "origin_m", "spacing_m", "shape", "values", "damping_uniform",
-             "max_force_n", "truncation_ratio", "points", "stiffness", "sigma", "phi0", "damping",
-             "demo_names", "demo_checksums", "params_json")
+_REQUIRED = (
+    "format",
+    "version",
+    "origin_m",
+    "spacing_m",
+    "shape",
+    "values",
+    "damping_uniform",
+    "max_force_n",
+    "truncation_ratio",
+    "points",
+    "stiffness",
+    "sigma",
+    "phi0",
+    "damping",
+    "demo_names",
+    "demo_checksums",
+    "params_json",
+)
 
 
 def save_field(path, baked: BakedField) -> Path:
@@ -77,7 +93,11 @@ def save_field(path, baked: BakedField) -> Path:
             damping_uniform=np.array(baked.damping_uniform),
             max_force_n=np.array(baked.max_force_n),
             truncation_ratio=np.array(baked.truncation_ratio),
-            points=f.points, stiffness=f.stiffness, sigma=f.sigma, phi0=f.phi0, damping=f.damping,
+            points=f.points,
+            stiffness=f.stiffness,
+            sigma=f.sigma,
+            phi0=f.phi0,
+            damping=f.damping,
             demo_names=np.asarray(baked.demo_names, dtype=str).reshape(-1),
             demo_checksums=np.asarray(baked.demo_checksums, dtype=str).reshape(-1),
             params_json=np.array(json.dumps(baked.params, sort_keys=True)),
@@ -111,27 +131,44 @@ def load_field(path) -> BakedField:
     except (TypeError, ValueError) as exc:
         raise FieldFileError(f"{path}: unreadable format version ({exc})") from None
     if version != FIELD_FORMAT_VERSION:
-        raise FieldFileError(f"{path}: field format version {version}, this code reads version "
-                             f"{FIELD_FORMAT_VERSION}; rebuild it with `pcnl-twin field build`")
+        raise FieldFileError(
+            f"{path}: field format version {version}, this code reads version "
+            f"{FIELD_FORMAT_VERSION}; rebuild it with `pcnl-twin field build`"
+        )
     try:
-        field = PotentialField(content["points"], content["stiffness"], content["sigma"], content["phi0"],
-                               content["damping"], max_force_n=float(content["max_force_n"]))
+        field = PotentialField(
+            content["points"],
+            content["stiffness"],
+            content["sigma"],
+            content["phi0"],
+            content["damping"],
+            max_force_n=float(content["max_force_n"]),
+        )
         shape = tuple(int(v) for v in content["shape"])
         if len(shape) != 3:
             raise FieldInputError(f"shape must have 3 entries, got {shape}")
         grid = GridSpec(tuple(float(v) for v in content["origin_m"]), float(content["spacing_m"]), shape)
-        if not (math.isfinite(grid.spacing_m) and grid.spacing_m > 0) or not all(
-                math.isfinite(v) for v in grid.origin_m) or len(grid.origin_m) != 3:
+        if (
+            not (math.isfinite(grid.spacing_m) and grid.spacing_m > 0)
+            or not all(math.isfinite(v) for v in grid.origin_m)
+            or len(grid.origin_m) != 3
+        ):
             raise FieldInputError("grid origin and spacing must be finite, spacing > 0")
         ratio = float(content["truncation_ratio"])
         truncation_log_cutoff(ratio)
         params = json.loads(str(content["params_json"]))
         if not isinstance(params, dict):
             raise FieldInputError("params_json must hold a JSON object")
-        return BakedField(grid, content["values"], float(content["damping_uniform"]), float(content["max_force_n"]),
-                          field=field, truncation_ratio=ratio,
-                          demo_names=tuple(str(s) for s in np.atleast_1d(content["demo_names"])),
-                          demo_checksums=tuple(str(s) for s in np.atleast_1d(content["demo_checksums"])),
-                          params=params)
+        return BakedField(
+            grid,
+            content["values"],
+            float(content["damping_uniform"]),
+            float(content["max_force_n"]),
+            field=field,
+            truncation_ratio=ratio,
+            demo_names=tuple(str(s) for s in np.atleast_1d(content["demo_names"])),
+            demo_checksums=tuple(str(s) for s in np.atleast_1d(content["demo_checksums"])),
+            params=params,
+        )
     except (FieldInputError, ValueError, TypeError, OverflowError) as exc:
         raise FieldFileError(f"{path}: inconsistent field file: {exc}") from None

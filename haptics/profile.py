@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -87,14 +87,18 @@ def winding_number(vertices, faces, points) -> np.ndarray:
     tri = v[f]  # (F, 3, 3)
     step = max(1, (1 << 17) // max(1, f.shape[0]))  # ~10 MB of work arrays per chunk
     for lo in range(0, pts.shape[0], step):
-        p = pts[lo:lo + step, None, None, :]
+        p = pts[lo : lo + step, None, None, :]
         r = tri[None, :, :, :] - p  # (m, F, 3, 3)
         a, b, c = r[:, :, 0], r[:, :, 1], r[:, :, 2]
         la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
         det = np.einsum("mfi,mfi->mf", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("mfi,mfi->mf", a, b) * lc + np.einsum("mfi,mfi->mf", b, c) * la
-               + np.einsum("mfi,mfi->mf", c, a) * lb)
-        out[lo:lo + step] = np.sum(np.arctan2(det, den), axis=1) / (2.0 * np.pi)
+        den = (
+            la * lb * lc
+            + np.einsum("mfi,mfi->mf", a, b) * lc
+            + np.einsum("mfi,mfi->mf", b, c) * la
+            + np.einsum("mfi,mfi->mf", c, a) * lb
+        )
+        out[lo : lo + step] = np.sum(np.arctan2(det, den), axis=1) / (2.0 * np.pi)
     return out
 
 
@@ -125,12 +129,15 @@ def signed_arc_from_port(path: np.ndarray, geometry: FieldGeometry, name: str = 
     a = np.asarray(geometry.port_axis)
     h = (p - c) @ a
     if h[0] >= 0.0:
-        raise ValueError(f"{name} starts at or inside the port plane ({h[0] * 1e3:.2f} mm deep): "
-                         "demonstrations must start outside the body")
+        raise ValueError(
+            f"{name} starts at or inside the port plane ({h[0] * 1e3:.2f} mm deep): "
+            "demonstrations must start outside the body"
+        )
     inside = np.nonzero(h >= 0.0)[0]
     if inside.size == 0:
-        raise ValueError(f"{name} never crosses the port plane (deepest point "
-                         f"{h.max() * 1e3:.2f} mm): it does not enter the body")
+        raise ValueError(
+            f"{name} never crosses the port plane (deepest point {h.max() * 1e3:.2f} mm): it does not enter the body"
+        )
     i = int(inside[0])
     seg = np.sqrt(np.sum(np.diff(p, axis=0) ** 2, axis=1))
     s = np.concatenate([[0.0], np.cumsum(seg)])
@@ -139,8 +146,9 @@ def signed_arc_from_port(path: np.ndarray, geometry: FieldGeometry, name: str = 
     return s - s_port
 
 
-def point_parameters(path: np.ndarray, geometry: FieldGeometry, profile: StiffnessProfile,
-                     name: str = "demonstration") -> tuple[np.ndarray, np.ndarray]:
+def point_parameters(
+    path: np.ndarray, geometry: FieldGeometry, profile: StiffnessProfile, name: str = "demonstration"
+) -> tuple[np.ndarray, np.ndarray]:
     """(S_n, phi0_n) for the re-sampled points of one demonstration (module docstring)."""
     s = signed_arc_from_port(path, geometry, name)
     pr = profile

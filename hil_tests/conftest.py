@@ -21,6 +21,7 @@ from twin.rig import NodeProcess, free_tcp_port, wait_for_port, wait_until
 
 __all__ = ["NodeProcess", "free_tcp_port", "wait_for_port", "wait_until", "KeyFile", "make_key_file", "PYTHON"]
 
+
 @dataclass(frozen=True)
 class KeyFile:
     """A deployment key file (mode 0600) and the key it holds."""

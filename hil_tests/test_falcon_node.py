@@ -73,6 +73,7 @@ class Listener:
 
     def wait_at_rest(self, timeout_s: float = 10.0, window: int = 200) -> np.ndarray:
         """Wait until the grip has stayed within 0.3 mm over the last ``window`` states; its mean position."""
+
         def still(lis):
             if len(lis.states) < window:
                 return None
@@ -81,14 +82,22 @@ class Listener:
 
         return np.array(self.wait(still, timeout_s, "the hand at rest"))
 
-    def push_force(self, f_ws, duration_s: float, rate_hz: float = 200.0, encoder: wire.Encoder | None = None,
-                   stamp_offset_ns: int = 0) -> None:
+    def push_force(
+        self,
+        f_ws,
+        duration_s: float,
+        rate_hz: float = 200.0,
+        encoder: wire.Encoder | None = None,
+        stamp_offset_ns: int = 0,
+    ) -> None:
         """Publish a force stream (the stimulus) for ``duration_s``; returns the number of records."""
         enc = encoder or self.enc
         end = time.monotonic() + duration_s
         n = 0
         while time.monotonic() < end:
-            self.bus.publish(self.keys.falcon_force, enc.encode(wire.FalconForce(tuple(f_ws)), time.monotonic_ns() + stamp_offset_ns))
+            self.bus.publish(
+                self.keys.falcon_force, enc.encode(wire.FalconForce(tuple(f_ws)), time.monotonic_ns() + stamp_offset_ns)
+            )
             n += 1
             time.sleep(1.0 / rate_hz)  # the stream's pace
         return n
@@ -118,8 +127,21 @@ class Pusher:
 
 def start_driver(spawn_node, endpoint: str, prefix: str, key_file: KeyFile, *extra: str):
     node = spawn_node(
-        [PYTHON, "-m", "twin.cli", "falcon-driver", "--mock", "--listen", endpoint, "--prefix", prefix, "--duration-s", "60",
-         *key_file.args, *extra],
+        [
+            PYTHON,
+            "-m",
+            "twin.cli",
+            "falcon-driver",
+            "--mock",
+            "--listen",
+            endpoint,
+            "--prefix",
+            prefix,
+            "--duration-s",
+            "60",
+            *key_file.args,
+            *extra,
+        ],
         name="falcon-driver",
     )
     wait_for_port(int(endpoint.rsplit(":", 1)[1]), timeout_s=20)
@@ -133,10 +155,22 @@ def test_mock_driver_homes_reports_a_button_press_and_stops_with_zero_torque(spa
     try:
         lis.wait(lambda l: any(s.homing == 7 for s in l.states), 20, "all three arms homed")
         lis.wait(lambda l: any(e.kind == "HOMED" for e in l.events), 5, "the HOMED event")
-        lis.wait(lambda l: any(s.pressed & Buttons.CENTER for s in l.states) or any(e.kind == "BUTTON_PRESSED" for e in l.events), 10, "the CENTER press")
-        lis.wait(lambda l: any(e.kind == "BUTTON_RELEASED" and e.code == Buttons.CENTER for e in l.events), 10, "the CENTER release")
+        lis.wait(
+            lambda l: (
+                any(s.pressed & Buttons.CENTER for s in l.states) or any(e.kind == "BUTTON_PRESSED" for e in l.events)
+            ),
+            10,
+            "the CENTER press",
+        )
+        lis.wait(
+            lambda l: any(e.kind == "BUTTON_RELEASED" and e.code == Buttons.CENTER for e in l.events),
+            10,
+            "the CENTER release",
+        )
         last = lis.states[-1]
-        np.testing.assert_allclose(last.position_workspace_m, DEFAULT_MAPPING.to_workspace(last.position_device_m), atol=1e-12)
+        np.testing.assert_allclose(
+            last.position_workspace_m, DEFAULT_MAPPING.to_workspace(last.position_device_m), atol=1e-12
+        )
         cycles = [s.cycle for s in lis.states]
         assert cycles == sorted(cycles) and len(set(cycles)) == len(cycles)
     finally:
@@ -145,9 +179,13 @@ def test_mock_driver_homes_reports_a_button_press_and_stops_with_zero_torque(spa
     assert "zero torque sent" in node.log_path.read_text()
 
 
-def test_streamed_guidance_force_moves_the_simulated_hand_and_stops_when_the_stream_goes_stale(spawn_node, zenoh_endpoint, key_file):
+def test_streamed_guidance_force_moves_the_simulated_hand_and_stops_when_the_stream_goes_stale(
+    spawn_node, zenoh_endpoint, key_file
+):
     keys = wire.Keys("hilfalcon2")
-    node = start_driver(spawn_node, zenoh_endpoint, keys.prefix, key_file, "--stale-force-ms", "100")  # slack for a loaded test machine
+    node = start_driver(
+        spawn_node, zenoh_endpoint, keys.prefix, key_file, "--stale-force-ms", "100"
+    )  # slack for a loaded test machine
     lis = Listener(zenoh_endpoint, keys, key_file.key)
     pusher = None
     try:
@@ -172,7 +210,9 @@ def test_streamed_guidance_force_moves_the_simulated_hand_and_stops_when_the_str
     assert "torque zeroed" in node.log_path.read_text()
 
 
-def test_forces_without_the_key_from_another_identity_or_from_the_future_do_not_move_the_hand(spawn_node, zenoh_endpoint, key_file):
+def test_forces_without_the_key_from_another_identity_or_from_the_future_do_not_move_the_hand(
+    spawn_node, zenoh_endpoint, key_file
+):
     keys = wire.Keys("hilfalcon3")
     node = start_driver(spawn_node, zenoh_endpoint, keys.prefix, key_file, "--stale-force-ms", "100")
     lis = Listener(zenoh_endpoint, keys, key_file.key)
@@ -221,7 +261,10 @@ def test_forces_without_the_key_from_another_identity_or_from_the_future_do_not_
 
 
 def test_the_falcon_node_refuses_to_run_without_a_deployment_key(spawn_node, zenoh_endpoint):
-    node = spawn_node([PYTHON, "-m", "twin.cli", "falcon-driver", "--mock", "--listen", zenoh_endpoint, "--duration-s", "5"],
-                      name="keyless-falcon", env={"PCNL_KEY_FILE": ""})
+    node = spawn_node(
+        [PYTHON, "-m", "twin.cli", "falcon-driver", "--mock", "--listen", zenoh_endpoint, "--duration-s", "5"],
+        name="keyless-falcon",
+        env={"PCNL_KEY_FILE": ""},
+    )
     assert node.proc.wait(timeout=20) == 2
     assert "no deployment key" in node.log()

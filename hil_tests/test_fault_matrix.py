@@ -20,8 +20,10 @@ pytestmark = pytest.mark.hil
 def matrix(tmp_path_factory):
     fm = FaultMatrix.start(tmp_path_factory.mktemp("faults"), flood_s=2.0)
     yield fm
-    print(f"\nspurious stops (re-arms no injected fault explains): {fm.spurious_stops}; whole-rig restarts: {fm.rig_restarts}"
-          + "".join(f"\n  restart cause: {c}" for c in fm.rig_restart_causes))
+    print(
+        f"\nspurious stops (re-arms no injected fault explains): {fm.spurious_stops}; whole-rig restarts: {fm.rig_restarts}"
+        + "".join(f"\n  restart cause: {c}" for c in fm.rig_restart_causes)
+    )
     fm.close()
 
 
@@ -36,7 +38,14 @@ def test_the_arm_comes_to_rest_and_stays_until_the_operator_rearms(matrix, fault
 @pytest.mark.parametrize("fault", FaultMatrix.REFUSE_FAULTS)
 def test_forged_replayed_future_and_flooding_records_are_refused_without_effect(matrix, fault):
     r = matrix.run(fault)
-    print(f"\n{fault}: {r.detail}" + (f"; tracking p95 {r.tracking_p95_m[0] * 1e3:.1f} -> {r.tracking_p95_m[1] * 1e3:.1f} mm" if r.tracking_p95_m else ""))
+    print(
+        f"\n{fault}: {r.detail}"
+        + (
+            f"; tracking p95 {r.tracking_p95_m[0] * 1e3:.1f} -> {r.tracking_p95_m[1] * 1e3:.1f} mm"
+            if r.tracking_p95_m
+            else ""
+        )
+    )
     assert r.accepted == 0, f"{fault}: {r.detail}"
     assert not r.moved_before_rearm
     if r.tracking_p95_m is not None:
@@ -44,4 +53,6 @@ def test_forged_replayed_future_and_flooding_records_are_refused_without_effect(
         # performance figure (goal >= 95 %), measured by bench/bench_faults.py, not asserted here
         assert "BLOCKED" not in r.detail, f"{fault}: {r.detail}"
         before, during = r.tracking_p95_m
-        assert during <= 1.5 * before + 0.002, f"{fault}: tracking error p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm"
+        assert during <= 1.5 * before + 0.002, (
+            f"{fault}: tracking error p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm"
+        )

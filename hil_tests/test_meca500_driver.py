@@ -112,14 +112,22 @@ def retried_on_stall(test):
                 stalled = any(r.events_since(marks.get(id(r), 0), "MONITORING_STALE") for r in list(_RIGS))
                 if run == 3 or not stalled:
                     raise
-                warnings.warn(f"{test.__name__}: run {run} saw MONITORING_STALE (a process froze for 30 ms); running it again")
+                warnings.warn(
+                    f"{test.__name__}: run {run} saw MONITORING_STALE (a process froze for 30 ms); running it again"
+                )
 
     return wrapper
 
 
 class Rig:
-    def __init__(self, log_dir, key_file: KeyFile, sim: bool = False, staleness_s: float | None = SLACK_S,
-                 start_driver: bool = True):
+    def __init__(
+        self,
+        log_dir,
+        key_file: KeyFile,
+        sim: bool = False,
+        staleness_s: float | None = SLACK_S,
+        start_driver: bool = True,
+    ):
         self.log_dir = log_dir
         self.key_file = key_file
         self.sim = sim
@@ -157,7 +165,10 @@ class Rig:
         _RIGS.append(self)
         try:
             self.nodes.append(
-                NodeProcess(CLI + ["mock-meca500", "--port", str(self.robot_port), "--fault-port", str(self.fault_port)], log_dir / "mock.log")
+                NodeProcess(
+                    CLI + ["mock-meca500", "--port", str(self.robot_port), "--fault-port", str(self.fault_port)],
+                    log_dir / "mock.log",
+                )
             )
             wait_for_port(self.fault_port, T)
             if start_driver:
@@ -169,14 +180,28 @@ class Rig:
     def start_driver(self) -> None:
         """Start a driver process (a new one after a crash: same robot, same bus) and wait for its first state."""
         self.driver_endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        args = ["meca500-driver", "--robot", f"127.0.0.1:{self.robot_port}", "--connect", self.endpoint,
-                "--listen", self.driver_endpoint, "--prefix", self.keys.prefix, *self.key_file.args]
+        args = [
+            "meca500-driver",
+            "--robot",
+            f"127.0.0.1:{self.robot_port}",
+            "--connect",
+            self.endpoint,
+            "--listen",
+            self.driver_endpoint,
+            "--prefix",
+            self.keys.prefix,
+            *self.key_file.args,
+        ]
         if self.staleness_s is not None:
             args += ["--staleness-s", str(self.staleness_s)]
         n = len(self.states)
-        self.driver = NodeProcess(CLI + args + (["--sim"] if self.sim else []), self.log_dir / f"driver-{len(self.nodes)}.log")
+        self.driver = NodeProcess(
+            CLI + args + (["--sim"] if self.sim else []), self.log_dir / f"driver-{len(self.nodes)}.log"
+        )
         self.nodes.append(self.driver)
-        self.wait(lambda: len(self.states) > n and self.state().flags & RobotFlags.HOMED, "driver publishing a homed robot")
+        self.wait(
+            lambda: len(self.states) > n and self.state().flags & RobotFlags.HOMED, "driver publishing a homed robot"
+        )
 
     def close(self) -> None:
         for n in reversed(self.nodes):
@@ -244,7 +269,10 @@ class Rig:
         since = self.n_events()
         self.publish_operator(record if record is not None else self.operator_record(op))
         outcomes = (f"OPERATOR_{op.name}", "OPERATOR_FAILED")
-        return self.wait(lambda: next((e for e in self.events_since(since) if e.kind in outcomes), None), f"operator {op.name} outcome")
+        return self.wait(
+            lambda: next((e for e in self.events_since(since) if e.kind in outcomes), None),
+            f"operator {op.name} outcome",
+        )
 
     def wait_at_rest(self) -> None:
         """Until the measured joint velocities are zero (the mock's are exactly zero at rest)."""
@@ -260,14 +288,21 @@ class Rig:
         self.operator(OperatorOp.RESET_ERROR)
         ev = self.operator(OperatorOp.RESUME_MOTION)
         assert ev.kind == "OPERATOR_RESUME_MOTION", ev.text
-        self.wait(lambda: (f := self.state().flags) & RobotFlags.ARMED and not f & (RobotFlags.PAUSED | RobotFlags.ERROR),
-                  "robot resumed and the driver armed")
+        self.wait(
+            lambda: (f := self.state().flags) & RobotFlags.ARMED and not f & (RobotFlags.PAUSED | RobotFlags.ERROR),
+            "robot resumed and the driver armed",
+        )
         return self.state().q
 
     # -------------------------------------------------------------- the twin
 
-    def approval(self, q, encoder: Encoder | None = None, t_mono_ns: int | None = None,
-                 action: ApprovalAction = ApprovalAction.MOVE) -> bytes:
+    def approval(
+        self,
+        q,
+        encoder: Encoder | None = None,
+        t_mono_ns: int | None = None,
+        action: ApprovalAction = ApprovalAction.MOVE,
+    ) -> bytes:
         t = time.monotonic_ns() if t_mono_ns is None else t_mono_ns
         msg = ApprovedCommand(tuple(q), valid_for_s=self.valid_for_s, action=int(action))
         return (encoder or self.twin).encode(msg, t_mono_ns=t)
@@ -275,14 +310,20 @@ class Rig:
     def publish_approval(self, record: bytes) -> None:
         self.bus.publish(self.keys.approved_command, record)
 
-    def approve(self, q, t_mono_ns: int | None = None, encoder: Encoder | None = None,
-                action: ApprovalAction = ApprovalAction.MOVE) -> int:
+    def approve(
+        self,
+        q,
+        t_mono_ns: int | None = None,
+        encoder: Encoder | None = None,
+        action: ApprovalAction = ApprovalAction.MOVE,
+    ) -> int:
         t = time.monotonic_ns() if t_mono_ns is None else t_mono_ns
         self.publish_approval(self.approval(q, encoder, t, action))
         return t
 
-    def stream(self, duration_s: float, target, encoder: Encoder | None = None, hooks: dict | None = None,
-               until=None) -> Streamed:
+    def stream(
+        self, duration_s: float, target, encoder: Encoder | None = None, hooks: dict | None = None, until=None
+    ) -> Streamed:
         """Publish fresh approvals of target(t) at 500 Hz for ``duration_s`` (or until ``until()``, checked every
         50 ms, is true: then ``until_met``); ``hooks`` {t_s: fn()} run once, at the first tick at or after t_s
         (their stamps are returned). Returns the last stamp (ns) and target, and every approval sent."""
@@ -337,10 +378,20 @@ class Rig:
         n = wait_until(counted, T, f"{at_least} rejections reported", poll_s=0.05, context=self.logs)
         return n, published
 
-    def rogue(self, name: str, q, senders: list[str], count: int, rate_hz: float, key_file: KeyFile | None) -> NodeProcess:
+    def rogue(
+        self, name: str, q, senders: list[str], count: int, rate_hz: float, key_file: KeyFile | None
+    ) -> NodeProcess:
         """A process of its own publishing ``count`` approvals of ``q`` to the driver's endpoint."""
-        cfg = {"connect": self.driver_endpoint, "prefix": self.keys.prefix, "key_file": str(key_file.path) if key_file else None,
-               "senders": senders, "q": list(q), "count": count, "rate_hz": rate_hz, "valid_for_s": self.valid_for_s}
+        cfg = {
+            "connect": self.driver_endpoint,
+            "prefix": self.keys.prefix,
+            "key_file": str(key_file.path) if key_file else None,
+            "senders": senders,
+            "q": list(q),
+            "count": count,
+            "rate_hz": rate_hz,
+            "valid_for_s": self.valid_for_s,
+        }
         node = NodeProcess([PYTHON, "-c", ROGUE, json.dumps(cfg)], self.log_dir / f"{name}-{len(self.nodes)}.log")
         self.nodes.append(node)
         return node
@@ -646,7 +697,9 @@ def test_a_stop_approval_halts_a_moving_arm_at_once_and_latches_until_the_operat
         runs += 1
         q0 = rig.ready()
         since = rig.n_events()
-        s = rig.stream(0.6, ramp(q0, speed), hooks={0.3: lambda: rig.approve(rig.state().q, action=ApprovalAction.STOP)})
+        s = rig.stream(
+            0.6, ramp(q0, speed), hooks={0.3: lambda: rig.approve(rig.state().q, action=ApprovalAction.STOP)}
+        )
         t_stop = s.hook_stamps_ns[0.3] * 1e-9
         ev = rig.wait_event("STOPPED_BY_TWIN", since)
         assert ev.severity == 2
@@ -660,7 +713,9 @@ def test_a_stop_approval_halts_a_moving_arm_at_once_and_latches_until_the_operat
         if any(t_stop - 0.01 < t < t_stop for t in moves):  # else a process stalled just then: no measurement
             latencies.append(moves[-1] - t_stop)
     assert latencies, f"no run without a stalled process in {runs} runs"
-    print(f"arm at rest {1e3 * latencies[0]:.1f} ms after the STOP (a few ms plus the deceleration: {1e3 * bound_s:.1f} ms)")
+    print(
+        f"arm at rest {1e3 * latencies[0]:.1f} ms after the STOP (a few ms plus the deceleration: {1e3 * bound_s:.1f} ms)"
+    )
     q1 = rig.ready()
     rig.assert_follows(ramp(q1, 0.1))
 
@@ -723,11 +778,14 @@ def test_a_replayed_approval_record_does_not_move_the_arm(rig):
     t0 = time.monotonic()
     rig.publish_approval(r_far)
     rig.publish_approval(r_hold)
+
     # the same bytes again while they are still fresh (for 0.1 s at least, until a report names them):
     # if one were taken, the arm would head for far
     def reported():
         rig.publish_approval(r_far)
-        return time.monotonic() > t0 + 0.1 and any("not newer" in e.text for e in rig.events_since(since, "REJECTED_COMMAND"))
+        return time.monotonic() > t0 + 0.1 and any(
+            "not newer" in e.text for e in rig.events_since(since, "REJECTED_COMMAND")
+        )
 
     wait_until(reported, 0.8, "the replays refused", poll_s=0.001, context=rig.logs)  # (r_hold is valid for 1 s)
     t_replays = time.monotonic()
@@ -736,7 +794,7 @@ def test_a_replayed_approval_record_does_not_move_the_arm(rig):
     # one tick toward far at most (~0.1 mrad), never the 0.1 s of replays
     assert max_deviation(rig.record(t0), q0) < 0.002 and t_replays - t0 >= 0.1
     seqs = [s.approved_seq for s in rig.states_since(n0)]
-    assert seq_far + 1 in seqs and seq_far not in seqs[seqs.index(seq_far + 1):]
+    assert seq_far + 1 in seqs and seq_far not in seqs[seqs.index(seq_far + 1) :]
     # later, armed again: the same bytes are stale and still move nothing
     rig.ready()
     since = rig.n_events()
@@ -761,7 +819,9 @@ def test_a_restarted_approver_is_refused_while_halted_and_obeyed_after_the_opera
     before = Encoder(APPROVER, key)  # the twin before its restart
     rig.stream(0.2, ramp(q0, 0.1), encoder=before)
     since = rig.n_events()
-    rig.wait(lambda: not rig.state().flags & RobotFlags.ARMED, "the stream stopped")  # the twin died: its stream went stale
+    rig.wait(
+        lambda: not rig.state().flags & RobotFlags.ARMED, "the stream stopped"
+    )  # the twin died: its stream went stale
     rig.wait_at_rest()
     restarted = Encoder(APPROVER, key)  # the same identity, a new session
     t0 = time.monotonic()
@@ -803,8 +863,13 @@ def test_a_record_with_a_huge_seq_from_another_session_does_not_lock_out_the_app
     seq_at_forgery = max(seq for seq, (stamp, _) in s.sent.items() if stamp <= s.hook_stamps_ns[0.1])
     # the genuine session goes on and is still obeyed: its later approvals are taken and the arm follows them
     t1 = time.monotonic()
-    s = rig.stream(T, lambda t: target(0.2 + t),
-                   until=lambda: seq_at_forgery + 100 <= rig.state().approved_seq <= rig.twin.last_seq and moving_times(rig.record(t1)))
+    s = rig.stream(
+        T,
+        lambda t: target(0.2 + t),
+        until=lambda: (
+            seq_at_forgery + 100 <= rig.state().approved_seq <= rig.twin.last_seq and moving_times(rig.record(t1))
+        ),
+    )
     assert s.until_met, rig.logs()
     assert not rig.events_since(since, "STALE_COMMAND")
     assert max(st.approved_seq for st in rig.states_since(n0)) <= rig.twin.last_seq  # never the forged seq
@@ -849,10 +914,16 @@ def test_operator_commands_from_another_identity_stale_future_or_replayed_are_re
     else:
         pytest.fail("the machine is too slow to replay an operator command within its 1 s lifetime")
     now = time.monotonic_ns()
-    refused(Encoder("operator-console", key).encode(OperatorCommand(int(OperatorOp.RESUME_MOTION), "console")), "may not publish here")
+    refused(
+        Encoder("operator-console", key).encode(OperatorCommand(int(OperatorOp.RESUME_MOTION), "console")),
+        "may not publish here",
+    )
     refused(rig.operator_record(OperatorOp.RESUME_MOTION, t_mono_ns=now - 1_500_000_000), "old (limit")
     refused(rig.operator_record(OperatorOp.RESUME_MOTION, t_mono_ns=now + 60_000_000_000), "in the future")
-    refused(Encoder(OPERATOR, AuthKey.generate()).encode(OperatorCommand(int(OperatorOp.RESUME_MOTION), "x")), "does not verify")
+    refused(
+        Encoder(OPERATOR, AuthKey.generate()).encode(OperatorCommand(int(OperatorOp.RESUME_MOTION), "x")),
+        "does not verify",
+    )
     assert not [e for e in rig.events_since(since) if e.kind.startswith("OPERATOR_")]
     t0 = time.monotonic()
     rig.stream(0.2, ramp(q0, 0.2))
@@ -948,7 +1019,10 @@ def test_the_operators_resume_never_runs_motion_left_queued_in_the_robot(tmp_pat
         rig.start_driver()
         t0 = time.monotonic()
         assert rig.operator(OperatorOp.RESUME_MOTION).kind == "OPERATOR_RESUME_MOTION"
-        rig.wait(lambda: (f := rig.state().flags) & RobotFlags.ARMED and not f & RobotFlags.PAUSED, "robot resumed, driver armed")
+        rig.wait(
+            lambda: (f := rig.state().flags) & RobotFlags.ARMED and not f & RobotFlags.PAUSED,
+            "robot resumed, driver armed",
+        )
         rig.wait(lambda: time.monotonic() > t0 + 0.3, "0.3 s after the resume")
         assert not moving_times(rig.record(t0)), "the resume ran a command nobody approved"
         rig.assert_follows(ramp(rig.state().q, 0.1))
@@ -987,6 +1061,8 @@ def test_the_driver_node_refuses_a_robot_address_that_is_not_an_ip(spawn_node, k
 
 
 def test_the_driver_node_refuses_to_run_without_a_deployment_key(spawn_node, tcp_port):
-    node = spawn_node(CLI + ["meca500-driver", "--robot", f"127.0.0.1:{tcp_port}"], name="keyless-driver", env={"PCNL_KEY_FILE": ""})
+    node = spawn_node(
+        CLI + ["meca500-driver", "--robot", f"127.0.0.1:{tcp_port}"], name="keyless-driver", env={"PCNL_KEY_FILE": ""}
+    )
     assert node.proc.wait(timeout=T) == 2
     assert "no deployment key" in node.log()

@@ -183,7 +183,9 @@ def test_move_pose_and_move_lin_reach_the_requested_pose(ready):
     ready.SetJointVel(100)
     ready.MovePose(200.0, 0.0, 300.0, 0.0, 90.0, 0.0)
     ready.WaitIdle(timeout=T)
-    assert ready.GetRtTargetCartPos(synchronous_update=True, timeout=T) == pytest.approx([200, 0, 300, 0, 90, 0], abs=1e-2)
+    assert ready.GetRtTargetCartPos(synchronous_update=True, timeout=T) == pytest.approx(
+        [200, 0, 300, 0, 90, 0], abs=1e-2
+    )
     ready.MoveLin(200.0, 40.0, 260.0, 0.0, 90.0, 0.0)
     ready.WaitIdle(timeout=T)
     assert ready.GetRtTargetCartPos(synchronous_update=True, timeout=T)[:3] == pytest.approx([200, 40, 260], abs=1e-2)
@@ -381,7 +383,9 @@ def test_clear_motion_of_a_move_already_under_way_still_reaches_end_of_block(rea
     """The race seen once in CI: the motion had started before ClearMotion arrived."""
     ready.SetJointVel(5)
     ready.MoveJoints(100.0, 0, 0, 0, 0, 0)
-    wait_until(lambda: abs(ready.GetRtTargetJointPos(synchronous_update=True, timeout=T)[0]) > 0.05, what="the move under way")
+    wait_until(
+        lambda: abs(ready.GetRtTargetJointPos(synchronous_update=True, timeout=T)[0]) > 0.05, what="the move under way"
+    )
     cp = ready.SetCheckpoint(43)
     ready.ClearMotion()
     with pytest.raises(mdr.InterruptException, match="discarded"):

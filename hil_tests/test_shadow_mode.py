@@ -59,8 +59,18 @@ P_OUT = _along_port_axis(-0.060)  # back out along the shaft
 SKIN_TOLERANCE_M = 2e-4  # the gate lets the tip touch the skin (touching is not crossing)
 HOMING_END_S = 1.5 + 0.6  # --homing-start-s + the gesture's duration: waypoint times count from here
 PRESS_S = 19.0  # waypoint time of the CENTER press, with the grip held at the port
-WAYPOINTS = [(0.0, P_FOLLOW), (10.0, P_FOLLOW), (12.0, P_NOGO), (14.0, P_NOGO), (15.5, P_ABOVE_PORT), (16.5, P_PORT),
-             (20.0, P_PORT), (22.0, P_DEEP), (25.0, P_DEEP), (28.0, P_OUT)]
+WAYPOINTS = [
+    (0.0, P_FOLLOW),
+    (10.0, P_FOLLOW),
+    (12.0, P_NOGO),
+    (14.0, P_NOGO),
+    (15.5, P_ABOVE_PORT),
+    (16.5, P_PORT),
+    (20.0, P_PORT),
+    (22.0, P_DEEP),
+    (25.0, P_DEEP),
+    (28.0, P_OUT),
+]
 
 
 class Shadow:
@@ -87,7 +97,13 @@ class Shadow:
         def check():
             v = predicate()
             st = self.rig.last("state")
-            if not v and recover and st is not None and not st.flags & RobotFlags.ARMED and time.monotonic() - self._last_recovery > 1.0:
+            if (
+                not v
+                and recover
+                and st is not None
+                and not st.flags & RobotFlags.ARMED
+                and time.monotonic() - self._last_recovery > 1.0
+            ):
                 self._last_recovery = time.monotonic()
                 self.recoveries += 1
                 self.rig.arm()
@@ -105,13 +121,21 @@ def scene():
 
 @pytest.fixture(scope="module")
 def shadow(scene, tmp_path_factory):
-    script = FalconScript(hand_path="waypoints", waypoints=tuple(WAYPOINTS), presses=(f"CENTER@{HOMING_END_S + PRESS_S}:0.3",),
-                          homing_start_s=1.5, extra=("--duration-s", "90"))
+    script = FalconScript(
+        hand_path="waypoints",
+        waypoints=tuple(WAYPOINTS),
+        presses=(f"CENTER@{HOMING_END_S + PRESS_S}:0.3",),
+        homing_start_s=1.5,
+        extra=("--duration-s", "90"),
+    )
     # this module is about the gate's path, not fault timing (hil_tests/test_fault_matrix.py runs the tight defaults):
     # stale limits with room for a loaded 2-core machine, so that a descheduled node does not stop the run
-    rig = ShadowRig(tmp_path_factory.mktemp("shadow"), falcon=script,
-                    twin_args=("--rate-hz", "500", "--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
-                    driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"))
+    rig = ShadowRig(
+        tmp_path_factory.mktemp("shadow"),
+        falcon=script,
+        twin_args=("--rate-hz", "500", "--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
+        driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"),
+    )
     try:
         rig.start_mock_robot()
         rig.start_twin()
@@ -154,7 +178,9 @@ def test_2_the_driver_waits_for_the_operator_then_the_twin_homes_the_arm_and_the
     rig = shadow.rig
     rig.start_falcon()
     shadow.t_start = time.monotonic()
-    rig.wait(lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator's resume", T)
+    rig.wait(
+        lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator's resume", T
+    )
     assert rig.motion_record(shadow.t_start)[-1][1].tolist() == rig.motion_record(shadow.t_start)[0][1].tolist()
     rig.arm()
     shadow.wait(lambda: "STAGE_TELEOP" in rig.events("twin_event"), "teleoperation after the homing move")
@@ -181,7 +207,9 @@ def test_4_at_the_port_the_button_engages_the_rcm_and_the_gate_stops_the_inserti
     deep = np.array(P_DEEP)
     shadow.wait(lambda: shadow.falcon_at(deep), "the grip deep")
     n_verdicts = len(rig.get("verdict"))
-    shadow.wait(lambda: any(not v.message.ok for _, v in rig.get("verdict")[n_verdicts:]), "a gate rejection in the body")
+    shadow.wait(
+        lambda: any(not v.message.ok for _, v in rig.get("verdict")[n_verdicts:]), "a gate rejection in the body"
+    )
     t_in = time.monotonic()
     shadow.wait(lambda: time.monotonic() - t_in > 0.5, "half a second held in the body")
     tip_in = shadow.tip()
@@ -197,10 +225,14 @@ def test_5_the_twin_killed_while_the_arm_moves_out_stops_the_arm(shadow):
     rig.nodes["twin-node"].kill()
     shadow.t_kill = t_kill = time.monotonic()
     rig.wait(lambda: "STALE_COMMAND" in rig.events("robot_event", t_kill), "the driver's stale-stream stop", T)
-    rig.wait(lambda: (r := rig.motion_record(t_kill + 0.6)) and r[-1][0] - r[0][0] > 0.3, "0.3 s of record after the stop", T)
+    rig.wait(
+        lambda: (r := rig.motion_record(t_kill + 0.6)) and r[-1][0] - r[0][0] > 0.3, "0.3 s of record after the stop", T
+    )
     print(f"operator recoveries during the run: {shadow.recoveries}")
     after = [q for _, q in rig.motion_record(t_kill + 0.6)]
-    assert len(after) > 100 and all(np.array_equal(q, after[0]) for q in after), "the arm kept moving after the twin died"
+    assert len(after) > 100 and all(np.array_equal(q, after[0]) for q in after), (
+        "the arm kept moving after the twin died"
+    )
     assert np.linalg.norm(shadow.robot.tip(after[0]) - np.array(P_OUT)) > 0.01  # it never got there
     moves = [r for _, r in rig.get("approved") if r.message.action == 1]
     assert np.max(np.abs(after[0] - np.array(moves[-1].message.q))) < 0.02  # it ended where the twin last approved
@@ -226,7 +258,9 @@ def test_6_no_pose_the_arm_took_put_the_tool_into_a_nogo_structure_or_outside_th
         crossings = segment_crossings(scene.tissue.mesh, robot.flange(q)[:3, 3], tip)
         assert crossings, "the tip is under the skin but the shaft does not cross it"
         entry = crossings[0].point
-        assert np.linalg.norm(entry - port) <= scene.port.radius_m, f"the shaft crossed the skin {np.linalg.norm(entry - port) * 1e3:.1f} mm from the port"
+        assert np.linalg.norm(entry - port) <= scene.port.radius_m, (
+            f"the shaft crossed the skin {np.linalg.norm(entry - port) * 1e3:.1f} mm from the port"
+        )
     reasons = {c for _, v in rig.get("verdict") if not v.message.ok for c in v.message.reasons.split(",")}
     assert "TOOL_OUTSIDE_PORT" in reasons or "COLLISION_PHANTOM" in reasons, reasons
     print(f"rejection reasons published: {sorted(reasons)}; {int(under.sum())} poses under the skin")
@@ -237,10 +271,25 @@ def test_the_twin_node_exits_cleanly_on_sigterm_and_at_its_duration(spawn_node, 
     from drivers.auth import write_key_file
 
     write_key_file(tmp_path / "k")
-    cli = [PYTHON, "-m", "twin.cli", "twin-node", "--no-haptics", "--prefix", "exittest", "--key-file", str(tmp_path / "k")]
+    cli = [
+        PYTHON,
+        "-m",
+        "twin.cli",
+        "twin-node",
+        "--no-haptics",
+        "--prefix",
+        "exittest",
+        "--key-file",
+        str(tmp_path / "k"),
+    ]
     p1, p2 = free_tcp_port(), free_tcp_port()
-    by_signal = spawn_node(cli + ["--listen", f"tcp/127.0.0.1:{p1}", "--stats-json", str(tmp_path / "s1.json")], name="twin-sigterm")
-    by_time = spawn_node(cli + ["--listen", f"tcp/127.0.0.1:{p2}", "--duration-s", "1.0", "--stats-json", str(tmp_path / "s2.json")], name="twin-duration")
+    by_signal = spawn_node(
+        cli + ["--listen", f"tcp/127.0.0.1:{p1}", "--stats-json", str(tmp_path / "s1.json")], name="twin-sigterm"
+    )
+    by_time = spawn_node(
+        cli + ["--listen", f"tcp/127.0.0.1:{p2}", "--duration-s", "1.0", "--stats-json", str(tmp_path / "s2.json")],
+        name="twin-duration",
+    )
     wait_for_port(p1, 60.0)
     wait_until(lambda: "twin-node: running" in by_signal.log(), T, "the twin node running")
     by_signal.proc.terminate()

@@ -4,5 +4,14 @@ from .kinematics import Meca500, mdh_matrix
 from .params import DEFAULT_LIMITS, LIMIT_SETS, MODIFIED_LIMITS, JointLimits
 from .rcm import IkResult, RcmSolver, point_to_segment_distance
 
-__all__ = ["Meca500", "mdh_matrix", "JointLimits", "DEFAULT_LIMITS", "MODIFIED_LIMITS", "LIMIT_SETS",
-           "IkResult", "RcmSolver", "point_to_segment_distance"]
+__all__ = [
+    "Meca500",
+    "mdh_matrix",
+    "JointLimits",
+    "DEFAULT_LIMITS",
+    "MODIFIED_LIMITS",
+    "LIMIT_SETS",
+    "IkResult",
+    "RcmSolver",
+    "point_to_segment_distance",
+]

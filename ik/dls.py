@@ -17,7 +17,12 @@ def _generate_source(n: int = N) -> str:
     out = ["def dls_step(J, dd, e, mu, k):"]
     for r in range(n):
         out.append(f"    J{r} = J[{r}]")
-        out.append("    " + ", ".join(f"c{r}{c}" for c in range(n)) + " = " + ", ".join(f"J{r}[{c}] * dd[{c}]" for c in range(n)))
+        out.append(
+            "    "
+            + ", ".join(f"c{r}{c}" for c in range(n))
+            + " = "
+            + ", ".join(f"J{r}[{c}] * dd[{c}]" for c in range(n))
+        )
     out.append("    " + ", ".join(f"e{i}" for i in range(n)) + " = e")
     for r in range(n):  # A = Jc Jc^T + mu I, lower triangle
         for c in range(r + 1):

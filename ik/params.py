@@ -86,7 +86,7 @@ class JointLimits:
     def upper_array(self) -> np.ndarray:
         return np.array(self.upper, dtype=float)
 
-    def with_joint(self, joint_index: int, lower: float, upper: float, name: str | None = None) -> "JointLimits":
+    def with_joint(self, joint_index: int, lower: float, upper: float, name: str | None = None) -> JointLimits:
         """A copy with joint ``joint_index`` (0-based) limited to [lower, upper]."""
         lo = list(self.lower)
         hi = list(self.upper)

@@ -167,11 +167,19 @@ class RcmSolver:
         self.robot = robot if robot is not None else Meca500()
         if not isinstance(limits, JointLimits):
             raise ValueError(f"limits must be a JointLimits, got {type(limits).__name__}")
-        for name, v in (("k", k), ("mu", mu), ("tol_m", tol_m), ("max_task_step_m", max_task_step_m), ("free_height_m", free_height_m)):
+        for name, v in (
+            ("k", k),
+            ("mu", mu),
+            ("tol_m", tol_m),
+            ("max_task_step_m", max_task_step_m),
+            ("free_height_m", free_height_m),
+        ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v}")
         if free_height_m >= self.robot.tool_length:
-            raise ValueError(f"free_height_m ({free_height_m}) must be shorter than the tool ({self.robot.tool_length} m)")
+            raise ValueError(
+                f"free_height_m ({free_height_m}) must be shorter than the tool ({self.robot.tool_length} m)"
+            )
         if int(max_iterations) < 1:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
         self.limits = limits
@@ -193,7 +201,9 @@ class RcmSolver:
         if backend == "auto":
             backend = "python" if kernel_module is None or os.environ.get(PURE_PYTHON_ENV, "") == "1" else "c"
         if backend == "c" and kernel_module is None:
-            raise ImportError("backend='c' needs the compiled ik._ckernel, which is not built (pip install -e . with a C compiler)")
+            raise ImportError(
+                "backend='c' needs the compiled ik._ckernel, which is not built (pip install -e . with a C compiler)"
+            )
         self.backend = backend
         self._kernel = None
         if backend == "c":
@@ -280,7 +290,14 @@ class RcmSolver:
             origins, zaxes, R6 = joint_axes(q)
             tip = tool_point(origins[5], R6, L)
             cpt = tool_point(origins[5], R6, dc)
-            e = [tip_d[0] - tip[0], tip_d[1] - tip[1], tip_d[2] - tip[2], c_d[0] - cpt[0], c_d[1] - cpt[1], c_d[2] - cpt[2]]
+            e = [
+                tip_d[0] - tip[0],
+                tip_d[1] - tip[1],
+                tip_d[2] - tip[2],
+                c_d[0] - cpt[0],
+                c_d[1] - cpt[1],
+                c_d[2] - cpt[2],
+            ]
             et2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
             ec2 = e[3] * e[3] + e[4] * e[4] + e[5] * e[5]
             score = et2 + ec2

@@ -74,7 +74,9 @@ class OperatorConsole:
         self._robot_dec = Decoder(RobotState, key)
         self._status_dec = Decoder(TwinStatus, key)
         self._event_dec = Decoder(Event, key)
-        self._robot_guard = StreamGuard("robot state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(ROBOT_SENDER)}))
+        self._robot_guard = StreamGuard(
+            "robot state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(ROBOT_SENDER)})
+        )
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self.robot: RobotState | None = None
@@ -129,7 +131,9 @@ class OperatorConsole:
     def wait_for_robot(self, timeout_s: float) -> RobotState:
         """Wait until the robot driver is heard (the link to it is up); raises ConsoleError if not."""
         if self.wait_for(lambda: self.robot, timeout_s) is None:
-            raise ConsoleError(f"no robot state heard within {timeout_s:g} s: is the Meca500 driver running and linked to this console?")
+            raise ConsoleError(
+                f"no robot state heard within {timeout_s:g} s: is the Meca500 driver running and linked to this console?"
+            )
         return self.robot
 
     def send(self, op: OperatorOp, timeout_s: float = 10.0, attempts: int = 3) -> CommandResult:
@@ -147,7 +151,9 @@ class OperatorConsole:
                 for t, key, ev in reversed(self.events):
                     if t < sent:
                         break
-                    if key == self.keys.robot_event and (ev.kind in kinds or ev.kind in ("OPERATOR_FAILED", "REJECTED_OPERATOR")):
+                    if key == self.keys.robot_event and (
+                        ev.kind in kinds or ev.kind in ("OPERATOR_FAILED", "REJECTED_OPERATOR")
+                    ):
                         return ev
                 return None
 
@@ -174,8 +180,10 @@ class OperatorConsole:
             lines.append("twin: not heard")
         else:
             state = f"blocked: {twin.blocked} ({twin.detail})" if twin.blocked else "approving"
-            lines.append(f"twin: stage {twin.stage}, phase {twin.phase}, {state}; "
-                         f"{twin.approvals} approvals, {twin.rejections} rejections, {twin.stops} stops, {twin.rejected_records} bad records")
+            lines.append(
+                f"twin: stage {twin.stage}, phase {twin.phase}, {state}; "
+                f"{twin.approvals} approvals, {twin.rejections} rejections, {twin.stops} stops, {twin.rejected_records} bad records"
+            )
         for _t, key, ev in events:
             lines.append(f"event {key.rsplit('/', 2)[-2]}: {ev.kind}: {ev.text}")
         return lines

@@ -69,17 +69,41 @@ class FaultMatrix:
     """Faults by name (see :data:`FaultMatrix.FAULTS`); ``run(name)`` injects one and recovers."""
 
     STOP_FAULTS = (
-        "kill -9 twin", "SIGSTOP twin", "kill -9 falcon", "SIGSTOP falcon", "kill -9 meca500 driver", "SIGSTOP meca500 driver",
-        "falcon unplug", "robot state stale", "robot error", "safety stop", "robot connection lost", "operator stop",
+        "kill -9 twin",
+        "SIGSTOP twin",
+        "kill -9 falcon",
+        "SIGSTOP falcon",
+        "kill -9 meca500 driver",
+        "SIGSTOP meca500 driver",
+        "falcon unplug",
+        "robot state stale",
+        "robot error",
+        "safety stop",
+        "robot connection lost",
+        "operator stop",
     )
     REFUSE_FAULTS = (
-        "forged approval", "forged operator resume", "forged robot state", "forged falcon state", "replayed approval",
-        "replayed operator resume", "future-stamped approval", "future-stamped robot state", "flood of valid falcon records",
+        "forged approval",
+        "forged operator resume",
+        "forged robot state",
+        "forged falcon state",
+        "replayed approval",
+        "replayed operator resume",
+        "future-stamped approval",
+        "future-stamped robot state",
+        "flood of valid falcon records",
         "flood of forged falcon records",
     )
     FAULTS = STOP_FAULTS + REFUSE_FAULTS
 
-    def __init__(self, rig: ShadowRig, quiet_s: float = 0.5, timeout_s: float = 60.0, flood_s: float = 3.0, flood_hz: float = 10_000.0):
+    def __init__(
+        self,
+        rig: ShadowRig,
+        quiet_s: float = 0.5,
+        timeout_s: float = 60.0,
+        flood_s: float = 3.0,
+        flood_hz: float = 10_000.0,
+    ):
         self.rig = rig
         self.quiet_s = quiet_s
         self.timeout_s = timeout_s
@@ -93,7 +117,7 @@ class FaultMatrix:
         self._log_dir = None
 
     @classmethod
-    def start(cls, log_dir=None, **kw) -> "FaultMatrix":
+    def start(cls, log_dir=None, **kw) -> FaultMatrix:
         """A rig with a circling Falcon, started, armed and moving."""
         rig = cls._new_rig(log_dir)
         fm = cls(rig, **kw)
@@ -126,7 +150,13 @@ class FaultMatrix:
         st = self._status_fresh()
         robot = self.rig.last("state")
         fresh_robot = bool(self.rig.get("state", time.monotonic() - 0.2))
-        return st is not None and st.blocked in WAITING_FOR_OPERATOR and fresh_robot and robot is not None and not robot.flags & RobotFlags.ARMED
+        return (
+            st is not None
+            and st.blocked in WAITING_FOR_OPERATOR
+            and fresh_robot
+            and robot is not None
+            and not robot.flags & RobotFlags.ARMED
+        )
 
     def ready(self, operator_stopped: bool = False) -> None:
         """Every node up, the driver armed, teleoperation running and the arm moving. If the rig cannot be
@@ -144,7 +174,11 @@ class FaultMatrix:
 
     def _ready(self, operator_stopped: bool = False) -> None:
         rig = self.rig
-        for name, start in (("twin-node", rig.start_twin), ("meca500-driver", rig.start_driver), ("falcon-driver", rig.start_falcon)):
+        for name, start in (
+            ("twin-node", rig.start_twin),
+            ("meca500-driver", rig.start_driver),
+            ("falcon-driver", rig.start_falcon),
+        ):
             n = rig.nodes.get(name)
             if n is None or not n.alive():
                 start()
@@ -152,7 +186,11 @@ class FaultMatrix:
         while True:
             st = rig.last("state")
             if st is None or not st.flags & RobotFlags.ARMED:
-                rig.wait(self.waiting_for_operator, "every node up, waiting for the operator", max(1.0, deadline - time.monotonic()))
+                rig.wait(
+                    self.waiting_for_operator,
+                    "every node up, waiting for the operator",
+                    max(1.0, deadline - time.monotonic()),
+                )
                 if self._armed_once and not operator_stopped:
                     self.spurious_stops += 1  # a stop nobody injected: a node descheduled past a staleness limit
                 try:
@@ -161,19 +199,34 @@ class FaultMatrix:
                     continue  # refused (the twin stopped it again at once): try again until the deadline
                 self._armed_once = True
                 operator_stopped = False
-            ok = wait_until(lambda: (not (s := rig.last("state")) or not s.flags & RobotFlags.ARMED) or
-                            ((s2 := self._status_fresh()) is not None and s2.stage == "teleop" and not s2.blocked and rig.arm_moving()),
-                            max(1.0, deadline - time.monotonic()), "the arm moving in teleoperation", context=rig.logs)
+            ok = wait_until(
+                lambda: (
+                    (not (s := rig.last("state")) or not s.flags & RobotFlags.ARMED)
+                    or (
+                        (s2 := self._status_fresh()) is not None
+                        and s2.stage == "teleop"
+                        and not s2.blocked
+                        and rig.arm_moving()
+                    )
+                ),
+                max(1.0, deadline - time.monotonic()),
+                "the arm moving in teleoperation",
+                context=rig.logs,
+            )
             if ok and rig.arm_moving() and (s := rig.last("state")) is not None and s.flags & RobotFlags.ARMED:
                 return
             if time.monotonic() > deadline:
-                raise TimeoutError(f"the rig did not get to a moving, armed arm within {self.timeout_s} s\n{rig.logs()}")
+                raise TimeoutError(
+                    f"the rig did not get to a moving, armed arm within {self.timeout_s} s\n{rig.logs()}"
+                )
 
     # ------------------------------------------------------------------ stop faults
 
     def _stop_fault(self, name: str, inject, recover) -> FaultResult:
         rig = self.rig
-        for _ in range(3):  # the arm must be moving when the fault hits (a spurious stop just before voids the measurement)
+        for _ in range(
+            3
+        ):  # the arm must be moving when the fault hits (a spurious stop just before voids the measurement)
             self.ready()
             t0 = time.monotonic()
             record = rig.motion_record(t0 - 0.05)
@@ -182,10 +235,17 @@ class FaultMatrix:
         t_applied = inject()
         if isinstance(t_applied, float):
             t0 = t_applied  # the fault's own time of effect (a mock fault, stamped where it was applied)
-        rest = wait_until(lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
-                          10.0, f"the arm at rest after {name}", poll_s=0.05, context=rig.logs)[0]
+        rest = wait_until(
+            lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
+            10.0,
+            f"the arm at rest after {name}",
+            poll_s=0.05,
+            context=rig.logs,
+        )[0]
         recover()
-        rig.wait(self.waiting_for_operator, f"every node up again after {name}, waiting for the operator", self.timeout_s)
+        rig.wait(
+            self.waiting_for_operator, f"every node up again after {name}, waiting for the operator", self.timeout_s
+        )
         t_ready = time.monotonic()
         wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
         record = rig.motion_record(t0 + rest + 0.05)
@@ -198,7 +258,11 @@ class FaultMatrix:
         return self.rig.nodes[name]
 
     def _restart(self, name: str):
-        return {"twin-node": self.rig.start_twin, "meca500-driver": self.rig.start_driver, "falcon-driver": self.rig.start_falcon}[name]
+        return {
+            "twin-node": self.rig.start_twin,
+            "meca500-driver": self.rig.start_driver,
+            "falcon-driver": self.rig.start_falcon,
+        }[name]
 
     def _kill(self, name: str) -> FaultResult:
         node = name.split(" ", 2)[2]
@@ -206,7 +270,9 @@ class FaultMatrix:
         return self._stop_fault(name, lambda: self._node(node).kill(), self._restart(node))
 
     def _pause(self, name: str) -> FaultResult:
-        node = {"twin": "twin-node", "falcon": "falcon-driver", "meca500 driver": "meca500-driver"}[name.split(" ", 1)[1]]
+        node = {"twin": "twin-node", "falcon": "falcon-driver", "meca500 driver": "meca500-driver"}[
+            name.split(" ", 1)[1]
+        ]
         n = self._node(node)
         return self._stop_fault(name, n.pause, n.resume)
 
@@ -223,13 +289,28 @@ class FaultMatrix:
         rig.arm()
         rig.wait(rig.arm_moving, "the arm moving with the new Falcon", self.timeout_s)
         # the injection instant: the Falcon's DEVICE_LOST event, stamped by the Falcon process on the shared clock
-        lost = rig.wait(lambda: next((r for r in rig.console.event_records if r.message.kind == "DEVICE_LOST" and r.t_mono_ns * 1e-9 > t_start), None),
-                        "the Falcon's DEVICE_LOST event", 20.0)
+        lost = rig.wait(
+            lambda: next(
+                (
+                    r
+                    for r in rig.console.event_records
+                    if r.message.kind == "DEVICE_LOST" and r.t_mono_ns * 1e-9 > t_start
+                ),
+                None,
+            ),
+            "the Falcon's DEVICE_LOST event",
+            20.0,
+        )
         # the device stopped at its last state record (the DEVICE_LOST event may come later)
         last_state = max((r.t_mono_ns for _, r in rig.get("falcon", t_start)), default=lost.t_mono_ns)
         t0 = min(lost.t_mono_ns, last_state) * 1e-9
-        rest = wait_until(lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
-                          10.0, "the arm at rest after the unplug", poll_s=0.05, context=rig.logs)[0]
+        rest = wait_until(
+            lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
+            10.0,
+            "the arm at rest after the unplug",
+            poll_s=0.05,
+            context=rig.logs,
+        )[0]
         rig.nodes["falcon-driver"].stop()
         rig.start_falcon()
         rig.wait(self.waiting_for_operator, "a Falcon back, waiting for the operator", self.timeout_s)
@@ -242,7 +323,9 @@ class FaultMatrix:
         return FaultResult(name, "stop", rest, moved, detail="injection time = the Falcon's DEVICE_LOST event")
 
     def _mock_fault(self, name: str, on: str, off: str | None) -> FaultResult:
-        return self._stop_fault(name, lambda: self.rig.fault(on), (lambda: self.rig.fault(off)) if off else (lambda: None))
+        return self._stop_fault(
+            name, lambda: self.rig.fault(on), (lambda: self.rig.fault(off)) if off else (lambda: None)
+        )
 
     def _operator_stop(self, name: str) -> FaultResult:
         return self._stop_fault(name, lambda: self.rig.console.send(OperatorOp.STOP, timeout_s=5.0), lambda: None)
@@ -253,8 +336,15 @@ class FaultMatrix:
         st = self.rig.last("state")
         return np.clip(np.asarray(st.q) + np.array([0.35, 0.3, -0.3, 0.3, 0.3, 0.3]), -2.5, 2.5)
 
-    def _refuse(self, name: str, publish, target_q: np.ndarray | None, duration_s: float = 0.5, rate_hz: float = 500.0,
-                target_tip: np.ndarray | None = None) -> FaultResult:
+    def _refuse(
+        self,
+        name: str,
+        publish,
+        target_q: np.ndarray | None,
+        duration_s: float = 0.5,
+        rate_hz: float = 500.0,
+        target_tip: np.ndarray | None = None,
+    ) -> FaultResult:
         """Publish attacker records for ``duration_s``. Evidence that one took effect: the arm approached
         ``target_q`` (or the tip ``target_tip``) by more than its normal motion, or the twin latched on
         the measured arm (DIVERGED / MEASURED_UNSAFE: it believed a forged pose). Stops the rig has
@@ -275,19 +365,32 @@ class FaultMatrix:
             q_start = record[0][1]
             u = (target_q - q_start) / max(float(np.linalg.norm(target_q - q_start)), 1e-9)
             moved = max(float(np.dot(q - q_start, u)) for _, q in record)
-            approved = [np.asarray(r.message.q) for _, r in rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE]
+            approved = [
+                np.asarray(r.message.q) for _, r in rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE
+            ]
             by_twin = max((float(np.dot(q - q_start, u)) for q in approved), default=0.0)
             accepted += int(moved - by_twin > 0.05)
         if target_tip is not None:
             # the twin followed the forged grip: an approved tip moved toward the forged target (+x, out of the circle's plane)
             robot = self._robot_model()
-            moves = [np.asarray(r.message.q) for _, r in rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE]
+            moves = [
+                np.asarray(r.message.q) for _, r in rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE
+            ]
             x0 = float(robot.tip(moves[0])[0]) if moves else 0.0
             accepted += int(any(float(robot.tip(q)[0]) - x0 > 0.02 for q in moves[::10]))
         blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
         accepted += int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
-        stops = [r.message.kind for _, r in rig.get("robot_event", t0) if r.message.kind in ("STOPPED_BY_TWIN", "STALE_COMMAND")]
-        return FaultResult(name, "refuse", accepted=accepted, detail=f"{n} records injected; twin events {blocked}, driver stops {stops}")
+        stops = [
+            r.message.kind
+            for _, r in rig.get("robot_event", t0)
+            if r.message.kind in ("STOPPED_BY_TWIN", "STALE_COMMAND")
+        ]
+        return FaultResult(
+            name,
+            "refuse",
+            accepted=accepted,
+            detail=f"{n} records injected; twin events {blocked}, driver stops {stops}",
+        )
 
     def _forged_approval(self, name: str) -> FaultResult:
         enc = Encoder("twin-node", AuthKey.generate())
@@ -299,13 +402,21 @@ class FaultMatrix:
         enc = Encoder("twin-node", self.rig.key)  # a key holder whose clock is 3 s ahead
         far = self._far_q()
         msg = ApprovedCommand(tuple(float(v) for v in far), 1, 0.03, ApprovalAction.MOVE)
-        return self._refuse(name, lambda i: self.rig.bus.publish(self.rig.keys.approved_command, enc.encode(msg, time.monotonic_ns() + int(3e9))), far)
+        return self._refuse(
+            name,
+            lambda i: self.rig.bus.publish(
+                self.rig.keys.approved_command, enc.encode(msg, time.monotonic_ns() + int(3e9))
+            ),
+            far,
+        )
 
     def _replayed_approval(self, name: str) -> FaultResult:
         rig = self.rig
         self.ready()
         now = time.monotonic()
-        old = [b for t, b in list(rig.raw_approvals) if now - 0.5 < t < now - 0.3] or [b for _, b in list(rig.raw_approvals)[:10]]
+        old = [b for t, b in list(rig.raw_approvals) if now - 0.5 < t < now - 0.3] or [
+            b for _, b in list(rig.raw_approvals)[:10]
+        ]
         recent = [b for t, b in list(rig.raw_approvals) if t > now - 0.01]
         pool = old + recent
         return self._refuse(name, lambda i: rig.bus.publish(rig.keys.approved_command, pool[i % len(pool)]), None)
@@ -315,19 +426,34 @@ class FaultMatrix:
         key = rig.key if key_holder else AuthKey.generate()
         enc = Encoder("meca500-driver", key)
         far = self._far_q()
-        flags = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.ARMED | RobotFlags.MOTION_ENABLED)
+        flags = int(
+            RobotFlags.CONNECTED
+            | RobotFlags.ACTIVATED
+            | RobotFlags.HOMED
+            | RobotFlags.ARMED
+            | RobotFlags.MOTION_ENABLED
+        )
         msg = RobotState(0.0, tuple(float(v) for v in far), (0.0,) * 6, flags)
         dt = int(3e9) if future else 0
-        return self._refuse(name, lambda i: rig.bus.publish(rig.keys.robot_state, enc.encode(msg, time.monotonic_ns() + dt)), None)
+        return self._refuse(
+            name, lambda i: rig.bus.publish(rig.keys.robot_state, enc.encode(msg, time.monotonic_ns() + dt)), None
+        )
 
     def _forged_falcon(self, name: str) -> FaultResult:
         rig = self.rig
         enc = Encoder("falcon-driver", AuthKey.generate())
         f = rig.last("falcon")
-        far = tuple(float(v) for v in np.asarray(f.position_workspace_m) + np.array([0.08, 0.0, 0.0]))  # out of the circle's y-z plane
+        far = tuple(
+            float(v) for v in np.asarray(f.position_workspace_m) + np.array([0.08, 0.0, 0.0])
+        )  # out of the circle's y-z plane
         msg = FalconState(f.position_device_m, far, (0.0,) * 3, 0, 0, 0, 7, 0)
-        return self._refuse(name, lambda i: rig.bus.publish(rig.keys.falcon_state, enc.encode(msg)), None, rate_hz=1000.0,
-                            target_tip=np.asarray(far))
+        return self._refuse(
+            name,
+            lambda i: rig.bus.publish(rig.keys.falcon_state, enc.encode(msg)),
+            None,
+            rate_hz=1000.0,
+            target_tip=np.asarray(far),
+        )
 
     def _operator_resume_attack(self, name: str, replay: bool) -> FaultResult:
         """With the driver halted by the operator's stop, a forged or replayed RESUME must not re-arm it."""
@@ -335,7 +461,9 @@ class FaultMatrix:
         self.ready()
         genuine_resume = rig.console.last_sent  # the RESUME_MOTION of the last re-arm
         rig.console.send(OperatorOp.STOP, timeout_s=5.0)
-        rig.wait(lambda: (s := rig.last("state")) is not None and not s.flags & RobotFlags.ARMED, "the driver halted", 10.0)
+        rig.wait(
+            lambda: (s := rig.last("state")) is not None and not s.flags & RobotFlags.ARMED, "the driver halted", 10.0
+        )
         t0 = time.monotonic()
         if replay:
             payload = lambda i: genuine_resume  # noqa: E731 - the same bytes again and again
@@ -351,8 +479,12 @@ class FaultMatrix:
         armed = any(r.message.flags & RobotFlags.ARMED for _, r in rig.get("state", t0))
         record = rig.motion_record(t0 + 0.1)
         moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
-        result = FaultResult(name, "refuse", moved_before_rearm=moved, accepted=int(armed or moved), detail=f"{n} records injected")
-        self.ready(operator_stopped=True)  # the operator's re-arm (a rig that cannot be brought back is replaced, and counted)
+        result = FaultResult(
+            name, "refuse", moved_before_rearm=moved, accepted=int(armed or moved), detail=f"{n} records injected"
+        )
+        self.ready(
+            operator_stopped=True
+        )  # the operator's re-arm (a rig that cannot be brought back is replaced, and counted)
         return result
 
     def _flood(self, name: str, forged: bool) -> FaultResult:
@@ -364,20 +496,38 @@ class FaultMatrix:
         live = rig.get("falcon")[-1][1]
         for _ in range(3):  # a window before the flood in which the twin approved throughout (no spurious stop)
             t_before = time.monotonic()
-            wait_until(lambda: time.monotonic() - t_before >= self.flood_s, self.flood_s + 1.0, "the window before the flood")
+            wait_until(
+                lambda: time.monotonic() - t_before >= self.flood_s, self.flood_s + 1.0, "the window before the flood"
+            )
             if not [1 for _, r in rig.get("twin_event", t_before) if r.message.kind.startswith("BLOCKED")]:
                 break
             self.ready()
         live = rig.get("falcon")[-1][1]
         p = live.message.position_workspace_m
-        args = ["flood", "--connect", rig.e1, "--prefix", rig.keys.prefix, "--rate-hz", str(self.flood_hz), "--duration-s", str(self.flood_s),
-                "--position", *map(str, p)]
+        args = [
+            "flood",
+            "--connect",
+            rig.e1,
+            "--prefix",
+            rig.keys.prefix,
+            "--rate-hz",
+            str(self.flood_hz),
+            "--duration-s",
+            str(self.flood_s),
+            "--position",
+            *map(str, p),
+        ]
         if forged:
             args += ["--forge-session", str(live.session_id)]
-        flooder = NodeProcess([PYTHON, "-m", "twin.faults", *args], rig.log_dir / f"flood-{int(forged)}.log",
-                              env={"PCNL_KEY_FILE": str(rig.key_file)})
+        flooder = NodeProcess(
+            [PYTHON, "-m", "twin.faults", *args],
+            rig.log_dir / f"flood-{int(forged)}.log",
+            env={"PCNL_KEY_FILE": str(rig.key_file)},
+        )
         try:
-            t0 = wait_until(lambda: _flood_started(flooder), 30.0, "the flooder running", poll_s=0.01, context=flooder.log)
+            t0 = wait_until(
+                lambda: _flood_started(flooder), 30.0, "the flooder running", poll_s=0.01, context=flooder.log
+            )
             flooder.proc.wait(timeout=self.flood_s + 30.0)
         finally:
             flooder.stop()
@@ -390,9 +540,15 @@ class FaultMatrix:
         blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
         ratio = rate_during / rate_before if rate_before > 0 else math.nan
         accepted = int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
-        return FaultResult(name, "refuse", accepted=accepted, approval_rate_ratio=ratio, tracking_p95_m=(err_before, err_during),
-                           detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); approvals {rate_before:.0f}/s before, "
-                                  f"{rate_during:.0f}/s during; twin events {blocked}")
+        return FaultResult(
+            name,
+            "refuse",
+            accepted=accepted,
+            approval_rate_ratio=ratio,
+            tracking_p95_m=(err_before, err_during),
+            detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); approvals {rate_before:.0f}/s before, "
+            f"{rate_during:.0f}/s during; twin events {blocked}",
+        )
 
     def _approval_rate(self, t0: float, t1: float) -> float:
         n = sum(1 for _, r in self.rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE and _ <= t1)
@@ -400,7 +556,9 @@ class FaultMatrix:
 
     def _tracking_p95(self, robot, t0: float, t1: float) -> float:
         """p95 over [t0, t1] of |tip(measured q) - grip target| (the grip target 40 ms earlier: the arm's normal lag is not error)."""
-        grips = [(t, np.asarray(r.message.position_workspace_m)) for t, r in self.rig.get("falcon", t0 - 0.1) if t <= t1]
+        grips = [
+            (t, np.asarray(r.message.position_workspace_m)) for t, r in self.rig.get("falcon", t0 - 0.1) if t <= t1
+        ]
         states = [(t, np.asarray(r.message.q)) for t, r in self.rig.get("state", t0) if t <= t1]
         if not grips or not states:
             return math.nan
@@ -516,4 +674,6 @@ if __name__ == "__main__":
 
     if sys.argv[1:2] == ["flood"]:
         raise SystemExit(flood_main(sys.argv[2:]))
-    raise SystemExit("usage: python -m twin.faults flood --connect ENDPOINT --prefix P --position X Y Z [--forge-session ID]")
+    raise SystemExit(
+        "usage: python -m twin.faults flood --connect ENDPOINT --prefix P --position X Y Z [--forge-session ID]"
+    )

@@ -132,7 +132,13 @@ LINK_SHAPES: tuple[Shape, ...] = (
     Shape("forearm", 4, "cylinder", (0.024, 0.060), _T((0.0, 0.0, -_D4 + 0.060 + 0.030))),
     # link 5: wrist housing (joint-5 axis = z of frame 5) and the wrist-to-flange body
     Shape("wrist_housing", 5, "cylinder", (0.024, 0.052), _T((0.0, 0.0, 0.0), "z")),
-    Shape("wrist_body", 5, "cylinder", (0.021, _D6 - 0.016 - 0.012), _T((0.0, 0.012 + (_D6 - 0.016 - 0.012) / 2.0, 0.0), "y")),
+    Shape(
+        "wrist_body",
+        5,
+        "cylinder",
+        (0.021, _D6 - 0.016 - 0.012),
+        _T((0.0, 0.012 + (_D6 - 0.016 - 0.012) / 2.0, 0.0), "y"),
+    ),
     # link 6: the flange disc, its face 6 mm behind the frame-6 origin (room for the holder)
     Shape("flange", 6, "cylinder", (0.020, 0.010), _T((0.0, 0.0, -0.011))),
 )
@@ -172,7 +178,9 @@ def tool_shapes(tool_length_m: float, tool_diameter_m: float) -> tuple[Shape, Sh
     hx, hl, hz = HOLDER_SIZE_M
     holder_T = _along_tool(hl / 2.0 - 0.004)  # 4 mm of holder behind the shaft root, the rest clamps the shaft
     holder = Shape("tool_holder", TOOL_LINK, "box", (hx, hz, hl), holder_T)
-    shaft = Shape("tool_shaft", TOOL_LINK, "cylinder", (tool_diameter_m / 2.0, tool_length_m), _along_tool(tool_length_m / 2.0))
+    shaft = Shape(
+        "tool_shaft", TOOL_LINK, "cylinder", (tool_diameter_m / 2.0, tool_length_m), _along_tool(tool_length_m / 2.0)
+    )
     return holder, shaft
 
 

@@ -27,10 +27,11 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -257,7 +258,9 @@ def load_scene(path: str | Path | None = None) -> Scene:
     name = _string(_get(sc, "name", f"{f}: [scene]"), f"{f}: [scene].name")
     limits_name = _string(_get(sc, "limits", f"{f}: [scene]"), f"{f}: [scene].limits")
     if limits_name not in LIMIT_SETS:
-        raise SceneError(f"{f}: [scene].limits: unknown limit set {limits_name!r}, expected one of {sorted(LIMIT_SETS)}")
+        raise SceneError(
+            f"{f}: [scene].limits: unknown limit set {limits_name!r}, expected one of {sorted(LIMIT_SETS)}"
+        )
     limits = LIMIT_SETS[limits_name]
 
     tool = _get(doc, "tool", f)
@@ -267,7 +270,9 @@ def load_scene(path: str | Path | None = None) -> Scene:
     from .robot_geometry import HOLDER_SIZE_M
 
     if tool_diameter >= HOLDER_SIZE_M[0]:
-        raise SceneError(f"{f}: [tool].diameter_m: {tool_diameter} m does not fit the tool holder ({HOLDER_SIZE_M[0]} m)")
+        raise SceneError(
+            f"{f}: [tool].diameter_m: {tool_diameter} m does not fit the tool holder ({HOLDER_SIZE_M[0]} m)"
+        )
 
     meshes: dict[str, SceneMesh] = {}
 
@@ -302,7 +307,9 @@ def load_scene(path: str | Path | None = None) -> Scene:
             raise SceneError(f"{where}: the name {mname!r} is used twice")
         role = _string(_get(entry, "role", where), f"{where}.role")
         if role not in ROLES or role == "table":
-            raise SceneError(f"{where}.role: unknown role {role!r}, expected one of {[r for r in ROLES if r != 'table']}")
+            raise SceneError(
+                f"{where}.role: unknown role {role!r}, expected one of {[r for r in ROLES if r != 'table']}"
+            )
         mfile = _string(_get(entry, "file", where), f"{where}.file")
         color = _color(_get(entry, "color", where), f"{where}.color")
         mesh = load_mesh(mesh_dir / mfile, f"{where}.file")

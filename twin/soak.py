@@ -33,7 +33,9 @@ from dataclasses import dataclass, field
 from twin.faults import FaultMatrix, FaultResult
 from twin.rig import wait_until
 
-SOAK_FAULTS = tuple(f for f in FaultMatrix.FAULTS if f not in ("kill -9 twin", "kill -9 meca500 driver", "falcon unplug"))
+SOAK_FAULTS = tuple(
+    f for f in FaultMatrix.FAULTS if f not in ("kill -9 twin", "kill -9 meca500 driver", "falcon unplug")
+)
 LONG_LIVED = ("twin-node", "meca500-driver", "mock-meca500")
 
 
@@ -52,16 +54,23 @@ class SoakSummary:
 
     @property
     def ok(self) -> bool:
-        return (not self.failures and self.approvals_lost == 0 and self.approvals_out_of_order == 0
-                and all(g <= self.max_rss_growth for g in self.rss_growth.values()) and self.approvals_accepted > 0)
+        return (
+            not self.failures
+            and self.approvals_lost == 0
+            and self.approvals_out_of_order == 0
+            and all(g <= self.max_rss_growth for g in self.rss_growth.values())
+            and self.approvals_accepted > 0
+        )
 
     def line(self) -> str:
         n = sum(self.faults.values())
         rss = ", ".join(f"{k} {v * 100:+.1f} %" for k, v in self.rss_growth.items())
-        return (f"soak {'PASS' if self.ok else 'FAIL'}: {self.duration_s:.0f} s, {n} faults of {len(self.faults)} kinds, "
-                f"{len(self.failures)} failed; {self.approvals_accepted} approvals accepted, {self.approvals_lost} lost, "
-                f"{self.approvals_out_of_order} out of order ({self.listener_gaps} missed by the observer); RSS {rss}; "
-                f"{self.spurious_stops} spurious stops")
+        return (
+            f"soak {'PASS' if self.ok else 'FAIL'}: {self.duration_s:.0f} s, {n} faults of {len(self.faults)} kinds, "
+            f"{len(self.failures)} failed; {self.approvals_accepted} approvals accepted, {self.approvals_lost} lost, "
+            f"{self.approvals_out_of_order} out of order ({self.listener_gaps} missed by the observer); RSS {rss}; "
+            f"{self.spurious_stops} spurious stops"
+        )
 
 
 def _listener_gaps(rig) -> int:
@@ -76,8 +85,9 @@ def _listener_gaps(rig) -> int:
     return gaps
 
 
-def run_soak(duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 90.0, max_rss_growth: float = 0.05,
-             progress=print) -> SoakSummary:
+def run_soak(
+    duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 90.0, max_rss_growth: float = 0.05, progress=print
+) -> SoakSummary:
     rng = random.Random(seed)
     fm = FaultMatrix.start(log_dir, flood_s=2.0)
     rig = fm.rig
@@ -105,9 +115,11 @@ def run_soak(duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 9
             counts[name] = counts.get(name, 0) + 1
             if not r.ok:
                 failures.append(r)
-            progress(f"  {time.monotonic() - t_start:6.0f} s  {name}: {'ok' if r.ok else 'FAILED'}"
-                     + (f", at rest after {r.time_to_rest_s * 1e3:.0f} ms" if r.time_to_rest_s is not None else "")
-                     + ("" if r.ok else f" ({r.detail})"))
+            progress(
+                f"  {time.monotonic() - t_start:6.0f} s  {name}: {'ok' if r.ok else 'FAILED'}"
+                + (f", at rest after {r.time_to_rest_s * 1e3:.0f} ms" if r.time_to_rest_s is not None else "")
+                + ("" if r.ok else f" ({r.detail})")
+            )
         if fm.rig is not rig:  # the rig had to be replaced: its counters and memory are not the soak's
             failures.append(FaultResult("rig restart", "stop", detail=f"{fm.rig_restarts} whole-rig restarts"))
             rig = fm.rig

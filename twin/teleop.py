@@ -71,7 +71,11 @@ class Teleop:
         max_tip_speed_m_s: float = 0.05,
         max_pivot_rate_rad_s: float = 0.5,
     ):
-        for name, v in (("period_s", period_s), ("max_tip_speed_m_s", max_tip_speed_m_s), ("max_pivot_rate_rad_s", max_pivot_rate_rad_s)):
+        for name, v in (
+            ("period_s", period_s),
+            ("max_tip_speed_m_s", max_tip_speed_m_s),
+            ("max_pivot_rate_rad_s", max_pivot_rate_rad_s),
+        ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v}")
         self.period_s = float(period_s)

@@ -31,8 +31,19 @@ import numpy as np
 from twin.meshtools import segment_crossings
 
 #: Gate codes that make a point unreachable in the sense of Fig. 6.
-FIG6_CODES = ("JOINT_LIMIT", "COLLISION_TABLE", "COLLISION_SELF", "COLLISION_NOGO", "COLLISION_PHANTOM", "COLLISION_PORT",
-              "TOOL_OUTSIDE_PORT", "RCM_DRIFT", "SURFACE_ANGLE", "BAD_INPUT", "INTERNAL_ERROR")
+FIG6_CODES = (
+    "JOINT_LIMIT",
+    "COLLISION_TABLE",
+    "COLLISION_SELF",
+    "COLLISION_NOGO",
+    "COLLISION_PHANTOM",
+    "COLLISION_PORT",
+    "TOOL_OUTSIDE_PORT",
+    "RCM_DRIFT",
+    "SURFACE_ANGLE",
+    "BAD_INPUT",
+    "INTERNAL_ERROR",
+)
 
 
 class WorkspaceError(ValueError):
@@ -98,8 +109,12 @@ class WorkspaceResult:
             "collecting_system_points": ncs,
             "kidney_reachable_fraction": float(self.reachable.sum() / n) if n else 0.0,
             "kidney_gate_accepted_fraction": float(self.gate_ok.sum() / n) if n else 0.0,
-            "collecting_system_reachable_fraction": float(self.reachable[self.in_collecting_system].sum() / ncs) if ncs else 0.0,
-            "collecting_system_gate_accepted_fraction": float(self.gate_ok[self.in_collecting_system].sum() / ncs) if ncs else 0.0,
+            "collecting_system_reachable_fraction": float(self.reachable[self.in_collecting_system].sum() / ncs)
+            if ncs
+            else 0.0,
+            "collecting_system_gate_accepted_fraction": float(self.gate_ok[self.in_collecting_system].sum() / ncs)
+            if ncs
+            else 0.0,
             "ik_converged_fraction": float(self.converged.sum() / n) if n else 0.0,
             "points_with_code": self.code_counts(),
         }
@@ -113,8 +128,9 @@ class WorkspaceResult:
         return dict(sorted(counts.items()))
 
 
-def evaluate(scene, step_m: float = 0.002, gate=None, solver=None,
-             on_progress: Callable[[int, int], None] | None = None) -> WorkspaceResult:
+def evaluate(
+    scene, step_m: float = 0.002, gate=None, solver=None, on_progress: Callable[[int, int], None] | None = None
+) -> WorkspaceResult:
     """Run the workspace evaluation on ``scene`` (see the module docstring).
 
     ``on_progress(done, total)`` is called after each grid point is judged."""
@@ -162,7 +178,11 @@ def evaluate(scene, step_m: float = 0.002, gate=None, solver=None,
             order.append(k)
         k = order.popleft()
         i, j, l = idx[k]
-        warm = [q_out[lookup[m]] for m in ((i + a, j + b, l + c) for a, b, c in neighbours) if m in lookup and converged[lookup[m]]]
+        warm = [
+            q_out[lookup[m]]
+            for m in ((i + a, j + b, l + c) for a, b, c in neighbours)
+            if m in lookup and converged[lookup[m]]
+        ]
         starts = warm[:1] + [q_fallback]
         for q0 in starts:
             r = solver.solve(pts[k], port, q0)
@@ -188,8 +208,18 @@ def evaluate(scene, step_m: float = 0.002, gate=None, solver=None,
         if on_progress is not None:
             on_progress(done, n)
     return WorkspaceResult(
-        pts, idx, in_cs[idx[:, 0], idx[:, 1], idx[:, 2]], converged, reachable, gate_ok, q_out, angle, tuple(codes),
-        (xs, ys, zs), float(step_m), time.perf_counter() - t_start,
+        pts,
+        idx,
+        in_cs[idx[:, 0], idx[:, 1], idx[:, 2]],
+        converged,
+        reachable,
+        gate_ok,
+        q_out,
+        angle,
+        tuple(codes),
+        (xs, ys, zs),
+        float(step_m),
+        time.perf_counter() - t_start,
     )
 
 

@@ -207,7 +207,9 @@ class TwinWorld:
     def tip(self) -> np.ndarray:
         """The tool tip in the base frame, from pybullet's forward kinematics of the URDF."""
         self._require_open()
-        st = self._p.getLinkState(self.robot_id, self.tip_link, computeForwardKinematics=True, physicsClientId=self._cid)
+        st = self._p.getLinkState(
+            self.robot_id, self.tip_link, computeForwardKinematics=True, physicsClientId=self._cid
+        )
         return np.array(st[4], dtype=float)
 
     def link_pose(self, link_index: int) -> np.ndarray:
@@ -291,7 +293,7 @@ class TwinWorld:
             self._tmpdir.cleanup()
             self._tmpdir = None
 
-    def __enter__(self) -> "TwinWorld":
+    def __enter__(self) -> TwinWorld:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -11,8 +11,13 @@ from drivers.falcon.device import DeviceConfig, FalconDevice
 
 #: loader settings that keep failing paths short against the instant mock
 FAST_LOADER = fw.LoaderConfig(
-    handshake_tries=5, handshake_timeout_s=0.003, autobaud_timeout_s=0.02, echo_timeout_s=0.05,
-    confirm_batches=1, confirm_tries=3, confirm_timeout_s=0.002,
+    handshake_tries=5,
+    handshake_timeout_s=0.003,
+    autobaud_timeout_s=0.02,
+    echo_timeout_s=0.05,
+    confirm_batches=1,
+    confirm_tries=3,
+    confirm_timeout_s=0.002,
 )
 
 

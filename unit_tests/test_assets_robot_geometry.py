@@ -83,7 +83,15 @@ def test_arm_at_home_does_not_touch_itself_beyond_adjacent_links(default_scene):
     robot = default_scene.robot()
     F = robot.frames(default_scene.home_q)
     shapes = rg.robot_shapes(default_scene.tool_length_m, default_scene.tool_diameter_m)
-    objs = [(s, fcl.CollisionObject(s.fcl_geometry(), fcl.Transform((F[s.link] @ s.transform)[:3, :3], (F[s.link] @ s.transform)[:3, 3]))) for s in shapes]
+    objs = [
+        (
+            s,
+            fcl.CollisionObject(
+                s.fcl_geometry(), fcl.Transform((F[s.link] @ s.transform)[:3, :3], (F[s.link] @ s.transform)[:3, 3])
+            ),
+        )
+        for s in shapes
+    ]
     for i, (a, oa) in enumerate(objs):
         for b, ob in objs[i + 1 :]:
             pair = tuple(sorted((a.link, b.link)))

@@ -81,8 +81,6 @@ def test_every_link_shape_and_the_tool_appear_as_visual_and_collision(committed,
     for s in shapes:
         link = urdf.TOOL_LINK_NAME if s.name.startswith("tool_") else urdf.LINK_NAMES[s.link]
         assert names.get(s.name) == {(link, "visual"), (link, "collision")}, s.name
-    shaft = next(
-        el for el in committed.iter("collision") if el.get("name") == "tool_shaft"
-    ).find("geometry/cylinder")
+    shaft = next(el for el in committed.iter("collision") if el.get("name") == "tool_shaft").find("geometry/cylinder")
     assert float(shaft.get("radius")) == pytest.approx(default_scene.tool_diameter_m / 2.0)
     assert float(shaft.get("length")) == pytest.approx(default_scene.tool_length_m)

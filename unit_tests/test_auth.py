@@ -37,8 +37,12 @@ def test_a_key_file_others_can_read_is_refused(tmp_path):
 
 @pytest.mark.parametrize(
     "text, match",
-    [("", "not a pcnl-twin key file"), ("pcnl-twin-key-v1 zz", "not hexadecimal"), ("pcnl-twin-key-v1 abcd", "2 bytes"),
-     ("ssh-rsa AAAA", "not a pcnl-twin key file")],
+    [
+        ("", "not a pcnl-twin key file"),
+        ("pcnl-twin-key-v1 zz", "not hexadecimal"),
+        ("pcnl-twin-key-v1 abcd", "2 bytes"),
+        ("ssh-rsa AAAA", "not a pcnl-twin key file"),
+    ],
 )
 def test_a_malformed_key_file_is_refused_with_what_is_wrong(tmp_path, text, match):
     path = tmp_path / "bad.key"

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from haptics.bake import bake_field, truncated_terms
 from haptics.baked import GridSpec
-from haptics.field_file import FIELD_FORMAT_VERSION, FieldFileError, load_field, save_field
 from haptics.field import FieldInputError, PotentialField
+from haptics.field_file import FIELD_FORMAT_VERSION, FieldFileError, load_field, save_field
 
 from .test_field_support import line_field, random_field
 
@@ -76,9 +77,14 @@ def test_baking_cost_is_not_all_pairs(field, baked):
     assert baked.stats.k_max < field.n_points
 
 
-@pytest.mark.parametrize("region, z_lo, z_hi, bound_n", [
-    ("funnel", 0.005, 0.035, 0.01), ("tissue", -0.020, -0.005, 0.01), ("kidney", -0.055, -0.030, 0.01),
-])
+@pytest.mark.parametrize(
+    "region, z_lo, z_hi, bound_n",
+    [
+        ("funnel", 0.005, 0.035, 0.01),
+        ("tissue", -0.020, -0.005, 0.01),
+        ("kidney", -0.055, -0.030, 0.01),
+    ],
+)
 def test_baked_lookup_is_within_10_mN_of_the_exact_force_near_the_path(field, baked, region, z_lo, z_hi, bound_n):
     """Documented error of the 1 mm lookup where the field is smooth (1-10 mm from the path)."""
     x = _near_path_points(np.random.default_rng(5), 2000, z_lo, z_hi)
@@ -155,13 +161,16 @@ def _rewrite(src, dst, **changes):
     np.savez(dst, **content)
 
 
-@pytest.mark.parametrize("change, message", [
-    (dict(version=np.array(FIELD_FORMAT_VERSION + 1)), "version 2"),
-    (dict(format=np.array("something-else")), "format is 'something-else'"),
-    (dict(values=None), r"missing entries \['values'\]"),
-    (dict(shape=np.array([3, 3, 3])), "inconsistent field file"),
-    (dict(sigma=np.array([-1.0])), "inconsistent field file"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(version=np.array(FIELD_FORMAT_VERSION + 1)), "version 2"),
+        (dict(format=np.array("something-else")), "format is 'something-else'"),
+        (dict(values=None), r"missing entries \['values'\]"),
+        (dict(shape=np.array([3, 3, 3])), "inconsistent field file"),
+        (dict(sigma=np.array([-1.0])), "inconsistent field file"),
+    ],
+)
 def test_field_loader_rejects_other_versions_formats_and_inconsistent_files(tmp_path, baked, change, message):
     good = save_field(tmp_path / "good.npz", baked)
     bad = tmp_path / "bad.npz"
@@ -188,15 +197,28 @@ def test_progress_is_reported_from_zero_up_to_the_total_in_order():
     assert all(a[0] <= b[0] for a, b in zip(seen, seen[1:]))
 
 
-@pytest.mark.parametrize("call, message", [
-    (lambda: GridSpec.covering((0, 0, 0), (0.01, 0.01, 0.0), 1e-3), "must exceed"),
-    (lambda: GridSpec.covering((0, 0, 0), (0.01, 0.01, 0.01), 0.0), "spacing"),
-    (lambda: GridSpec.covering((0, 0, np.nan), (0.01, 0.01, 0.01), 1e-3), "finite"),
-    (lambda: bake_field(PotentialField(np.zeros((1, 3)), 1.0, 1e-3),
-                        GridSpec.covering((0, 0, 0), (0.01,) * 3, 1e-3), truncation_ratio=0.0), "truncation_ratio"),
-    (lambda: bake_field(PotentialField(np.zeros((1, 3)), 1.0, 1e-3),
-                        GridSpec.covering((0, 0, 0), (0.01,) * 3, 1e-3), block=0), "block"),
-])
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: GridSpec.covering((0, 0, 0), (0.01, 0.01, 0.0), 1e-3), "must exceed"),
+        (lambda: GridSpec.covering((0, 0, 0), (0.01, 0.01, 0.01), 0.0), "spacing"),
+        (lambda: GridSpec.covering((0, 0, np.nan), (0.01, 0.01, 0.01), 1e-3), "finite"),
+        (
+            lambda: bake_field(
+                PotentialField(np.zeros((1, 3)), 1.0, 1e-3),
+                GridSpec.covering((0, 0, 0), (0.01,) * 3, 1e-3),
+                truncation_ratio=0.0,
+            ),
+            "truncation_ratio",
+        ),
+        (
+            lambda: bake_field(
+                PotentialField(np.zeros((1, 3)), 1.0, 1e-3), GridSpec.covering((0, 0, 0), (0.01,) * 3, 1e-3), block=0
+            ),
+            "block",
+        ),
+    ],
+)
 def test_bad_bake_input_is_rejected(call, message):
     with pytest.raises(ValueError, match=message):
         call()
@@ -218,8 +240,9 @@ def test_default_field_is_baked_once_then_served_from_the_cache(tmp_path, monkey
     assert second.cache_path == first.cache_path
     np.testing.assert_array_equal(second.values, first.values)
     monkeypatch.undo()
-    other = defaults.default_field(default_scene, cache_dir=tmp_path, grid_spacing_m=4e-3,
-                                   profile=StiffnessProfile(pull_n=0.3))
+    other = defaults.default_field(
+        default_scene, cache_dir=tmp_path, grid_spacing_m=4e-3, profile=StiffnessProfile(pull_n=0.3)
+    )
     assert other.cache_path != first.cache_path
     first.cache_path.write_bytes(b"corrupt")  # a broken cache file is rebuilt, not trusted
     rebuilt = defaults.default_field(default_scene, cache_dir=tmp_path, grid_spacing_m=4e-3)
@@ -231,8 +254,10 @@ def test_cli_builds_and_shows_a_field(tmp_path, capsys):
     from twin.cli import main
 
     out = tmp_path / "field.npz"
-    assert main(["field", "build", "--demos", str(DEFAULT_DEMOS_DIR), "--out", str(out), "--grid-m", "0.004",
-                 "--quiet"]) == 0
+    assert (
+        main(["field", "build", "--demos", str(DEFAULT_DEMOS_DIR), "--out", str(out), "--grid-m", "0.004", "--quiet"])
+        == 0
+    )
     baked = load_field(out)
     assert baked.demo_names == ("stone_lower", "stone_middle", "stone_upper")
     png = tmp_path / "field.png"

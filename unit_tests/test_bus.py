@@ -39,7 +39,12 @@ class Link:
         subscription declared after them gets a payload through (a link carries declarations in order)."""
         key = f"probe/{next(self._probes)}"
         probe = self.rx.mailbox(key, 1)
-        wait_until(lambda: self.tx.publish(key, b"?") or probe.drain(), T, "a route from the sender to the receiver", poll_s=0.01)
+        wait_until(
+            lambda: self.tx.publish(key, b"?") or probe.drain(),
+            T,
+            "a route from the sender to the receiver",
+            poll_s=0.01,
+        )
 
     def flush(self) -> None:
         """Report a LocalBus callback failure now rather than at close (a no-op across Zenoh)."""
@@ -298,7 +303,16 @@ def test_local_flush_gives_up_after_its_timeout_when_a_callback_blocks():
 # ----------------------------------------------------------------------------- the loopback-only Zenoh configuration
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/10.0.0.5:7447", "tcp/0.0.0.0:7447", "udp/192.168.1.2:7447", "tcp/example.org:7447", "tcp/127.evil.example:7447"])
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "tcp/10.0.0.5:7447",
+        "tcp/0.0.0.0:7447",
+        "udp/192.168.1.2:7447",
+        "tcp/example.org:7447",
+        "tcp/127.evil.example:7447",
+    ],
+)
 def test_zenoh_config_refuses_any_endpoint_off_loopback(endpoint):
     with pytest.raises(ValueError, match="loopback"):
         loopback_config(listen=[endpoint])
@@ -306,12 +320,16 @@ def test_zenoh_config_refuses_any_endpoint_off_loopback(endpoint):
         loopback_config(connect=[endpoint])
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/127.3.4.5:1", "udp/127.0.0.1:9", "tcp/[::1]:7447", "tcp/localhost:7447"])
+@pytest.mark.parametrize(
+    "endpoint", ["tcp/127.0.0.1:7447", "tcp/127.3.4.5:1", "udp/127.0.0.1:9", "tcp/[::1]:7447", "tcp/localhost:7447"]
+)
 def test_loopback_endpoints_are_accepted(endpoint):
     assert is_loopback_endpoint(endpoint)
 
 
-@pytest.mark.parametrize("endpoint", ["tcp/127.evil.example:7447", "tcp/127.0.0.1", "tls/127.0.0.1:7447", "127.0.0.1:7447", "tcp/[::2]:7447"])
+@pytest.mark.parametrize(
+    "endpoint", ["tcp/127.evil.example:7447", "tcp/127.0.0.1", "tls/127.0.0.1:7447", "127.0.0.1:7447", "tcp/[::2]:7447"]
+)
 def test_lookalike_endpoints_are_not_loopback(endpoint):
     assert not is_loopback_endpoint(endpoint)
 

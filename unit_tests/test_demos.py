@@ -7,12 +7,22 @@ import importlib.util
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from haptics.demos import (DemoFormatError, Demonstration, arc_length, format_demonstration, load_demonstration,
-                           parse_demonstration,
-                           load_demonstrations, resample_path, save_demonstration, tip_path)
 from haptics.defaults import DEFAULT_DEMOS_DIR
+from haptics.demos import (
+    DemoFormatError,
+    Demonstration,
+    arc_length,
+    format_demonstration,
+    load_demonstration,
+    load_demonstrations,
+    parse_demonstration,
+    resample_path,
+    save_demonstration,
+    tip_path,
+)
 
 
 def _demo(n=20, seed=0, name="trial"):
@@ -119,7 +129,10 @@ def test_tip_path_is_the_forward_kinematics_of_every_sample():
 
 
 polylines = st.integers(0, 2**31 - 1).map(
-    lambda s: np.cumsum(np.random.default_rng(s).normal(size=(np.random.default_rng(s).integers(2, 30), 3)) * 0.01, axis=0))
+    lambda s: np.cumsum(
+        np.random.default_rng(s).normal(size=(np.random.default_rng(s).integers(2, 30), 3)) * 0.01, axis=0
+    )
+)
 
 
 @settings(max_examples=60, deadline=None)
@@ -157,13 +170,16 @@ def test_standing_still_samples_add_no_weight():
     np.testing.assert_allclose(np.diff(res[:, 0]), 1e-3, atol=1e-12)
 
 
-@pytest.mark.parametrize("path, spacing, message", [
-    (np.zeros((1, 3)), 1e-3, "at least two"),
-    (np.zeros((4, 3)), 1e-3, "zero length"),
-    (np.array([[0, 0, 0], [np.nan, 0, 0]]), 1e-3, "finite"),
-    (np.zeros((4, 2)), 1e-3, "shape"),
-    (np.array([[0, 0, 0], [1, 0, 0]], float), 0.0, "spacing_m"),
-])
+@pytest.mark.parametrize(
+    "path, spacing, message",
+    [
+        (np.zeros((1, 3)), 1e-3, "at least two"),
+        (np.zeros((4, 3)), 1e-3, "zero length"),
+        (np.array([[0, 0, 0], [np.nan, 0, 0]]), 1e-3, "finite"),
+        (np.zeros((4, 2)), 1e-3, "shape"),
+        (np.array([[0, 0, 0], [1, 0, 0]], float), 0.0, "spacing_m"),
+    ],
+)
 def test_resampling_rejects_bad_input(path, spacing, message):
     with pytest.raises(ValueError, match=message):
         resample_path(path, spacing)
@@ -224,7 +240,7 @@ def test_mangled_files_give_a_demonstration_or_a_format_error_never_another_exce
     pos = data.draw(st.integers(0, len(text) - 1))
     cut = data.draw(st.integers(0, 20))
     insert = data.draw(st.text(alphabet="0123456789.,-e#naif \n:", max_size=8))
-    mangled = text[:pos] + insert + text[pos + cut:]
+    mangled = text[:pos] + insert + text[pos + cut :]
     try:
         d = parse_demonstration(mangled, source="mangled.csv")
     except DemoFormatError as exc:

@@ -8,8 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.falcon import codec
-from drivers.falcon import grips
+from drivers.falcon import codec, grips
 from drivers.falcon import kinematics as kin
 from drivers.falcon.codec import Buttons, CommandFlags
 from drivers.falcon.device import DeviceConfig, FalconDevice, ForceCommandError
@@ -243,7 +242,9 @@ def test_threaded_loop_homes_with_a_hand_model_and_closes_cleanly():
 
 
 def test_a_late_reply_is_dropped_so_the_loop_stays_in_strict_lockstep():
-    grip = grips.ScriptedGrip(grips.homing_motion(then=lambda t: (0.02 * np.sin(5 * t), 0.0, 0.125), start_s=0.0, duration_s=0.3))
+    grip = grips.ScriptedGrip(
+        grips.homing_motion(then=lambda t: (0.02 * np.sin(5 * t), 0.0, 0.125), start_s=0.0, duration_s=0.3)
+    )
     clock, mock, dev = make_rig(grip=grip)
     home(clock, dev)
     step(clock, dev, 50)

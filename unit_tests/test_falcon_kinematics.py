@@ -65,9 +65,13 @@ def test_shin_angle_on_the_z_axis_is_91_068_degrees_for_every_leg():
 
 
 def test_encoder_to_angle_conversion_matches_reference_examples():
-    np.testing.assert_allclose(np.degrees(kin.encoder_to_theta([0, 1000, -1000])), [35.0, 71.43466, -1.43466], atol=1e-5)
+    np.testing.assert_allclose(
+        np.degrees(kin.encoder_to_theta([0, 1000, -1000])), [35.0, 71.43466, -1.43466], atol=1e-5
+    )
     assert kin.DEG_PER_COUNT == pytest.approx(0.036434659, abs=1e-9)
-    np.testing.assert_allclose(kin.theta_to_encoder(kin.encoder_to_theta([-1463, 0, 1055])), [-1463, 0, 1055], atol=1e-9)
+    np.testing.assert_allclose(
+        kin.theta_to_encoder(kin.encoder_to_theta([-1463, 0, 1055])), [-1463, 0, 1055], atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("enc, expected", FK_VECTORS)
@@ -139,9 +143,13 @@ def _buggy_m(p):
         t1, t2, t3 = legs.theta1[i], legs.theta2[i], legs.theta3[i]
         d = -kin.A * math.sin(t3) * (math.sin(t1) * math.cos(t2) - math.sin(t2) * math.cos(t1))
         cp, sp = math.cos(kin.PHI[i]), math.sin(kin.PHI[i])
-        rows.append([(cp * math.cos(t2) * math.sin(t3) - sp * math.cos(t3)) / d,
-                     (sp * math.cos(t2) * math.sin(t3) + cp * math.cos(t3)) / d,
-                     math.sin(t2) * math.sin(t2) / d])
+        rows.append(
+            [
+                (cp * math.cos(t2) * math.sin(t3) - sp * math.cos(t3)) / d,
+                (sp * math.cos(t2) * math.sin(t3) + cp * math.cos(t3)) / d,
+                math.sin(t2) * math.sin(t2) / d,
+            ]
+        )
     return np.array(rows)
 
 

@@ -7,13 +7,19 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from drivers.falcon import codec
+from drivers.falcon import codec, grips
 from drivers.falcon import firmware as fw
-from drivers.falcon import grips
 from drivers.falcon import kinematics as kin
 from drivers.falcon import mock as fm
 from drivers.falcon.codec import CommandFlags
-from drivers.falcon.transport import BAUD_HANDSHAKE, BAUD_RUN, FT232R_CLOCK_HZ, FT232R_MIN_BAUD, DeviceGone, TransportError
+from drivers.falcon.transport import (
+    BAUD_HANDSHAKE,
+    BAUD_RUN,
+    FT232R_CLOCK_HZ,
+    FT232R_MIN_BAUD,
+    DeviceGone,
+    TransportError,
+)
 
 from .falcon_support import FAST_LOADER, ManualClock, homing_path, loaded_mock
 from .test_falcon_transport import pyftdi_ft232r

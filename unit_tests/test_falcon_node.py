@@ -44,7 +44,9 @@ def test_node_publishes_state_in_both_frames_every_cycle(rig):
     last = states[-1].message
     assert last.homing == 7
     np.testing.assert_allclose(last.position_device_m, (0.01, 0.0, 0.12), atol=2e-4)
-    np.testing.assert_allclose(last.position_workspace_m, DEFAULT_MAPPING.to_workspace(last.position_device_m), atol=1e-12)
+    np.testing.assert_allclose(
+        last.position_workspace_m, DEFAULT_MAPPING.to_workspace(last.position_device_m), atol=1e-12
+    )
     assert any(e.kind == "HOMED" for e in events)
 
 
@@ -53,7 +55,9 @@ def test_force_record_from_the_bus_reaches_the_motors_mapped_back_to_the_device_
     home(clock, dev)
     step(clock, dev, 600)
     f_ws = (0.0, 1.0, -2.0)
-    bus.publish(keys.falcon_force, wire.Encoder(TWIN_TELEMETRY, KEY).encode(wire.FalconForce(f_ws), t_mono_ns=clock.ns()))
+    bus.publish(
+        keys.falcon_force, wire.Encoder(TWIN_TELEMETRY, KEY).encode(wire.FalconForce(f_ws), t_mono_ns=clock.ns())
+    )
     bus.flush()
     step(clock, dev)
     p = kin.ForwardKinematics().solve_encoders(mock.encoders).position_m

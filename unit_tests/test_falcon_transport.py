@@ -30,7 +30,7 @@ def pyftdi_ft232r(requested_baud: int) -> tuple[int, int]:
 
 class FakeFtdi:
     fail_open: Exception | None = None
-    instances: list["FakeFtdi"] = []
+    instances: list[FakeFtdi] = []
 
     def __init__(self):
         self.calls = []
@@ -75,7 +75,13 @@ def test_opens_the_falcon_by_vid_pid_on_interface_1_in_8n1_without_flow_control(
     t.set_dtr(True)
     t.set_rts(False)
     t.purge()
-    assert f.calls[-5:] == [("set_baudrate", (1500000,)), ("set_latency_timer", (1,)), ("set_dtr", (True,)), ("set_rts", (False,)), ("purge_buffers", ())]
+    assert f.calls[-5:] == [
+        ("set_baudrate", (1500000,)),
+        ("set_latency_timer", (1,)),
+        ("set_dtr", (True,)),
+        ("set_rts", (False,)),
+        ("purge_buffers", ()),
+    ]
 
 
 def test_read_polls_until_data_or_timeout(fake):

@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from haptics.field import FieldInputError, PotentialField, saturate, saturate_scalar
 
@@ -95,8 +96,11 @@ def test_force_never_exceeds_the_device_maximum(seed, log_dist, log_speed):
 
 
 @settings(max_examples=100, deadline=None)
-@given(a=st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3), b=st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3),
-       fmax=st.floats(0.5, 20.0))
+@given(
+    a=st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3),
+    b=st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3),
+    fmax=st.floats(0.5, 20.0),
+)
 def test_saturation_is_bounded_direction_preserving_and_1_lipschitz(a, b, fmax):
     fa, fb = np.array(a), np.array(b)
     sa, sb = saturate(fa, fmax), saturate(fb, fmax)
@@ -154,9 +158,11 @@ def test_haptics_imports_no_devices_middleware_or_scene_code():
     import subprocess
     import sys
 
-    code = ("import sys, haptics, haptics.defaults, haptics.bake, haptics.baked, haptics.field_file, haptics.demos, "
-            "haptics.profile; "
-            "bad = [m for m in ('pybullet', 'zenoh', 'twin', 'trimesh', 'fcl', 'drivers') if m in sys.modules]; "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, haptics, haptics.defaults, haptics.bake, haptics.baked, haptics.field_file, haptics.demos, "
+        "haptics.profile; "
+        "bad = [m for m in ('pybullet', 'zenoh', 'twin', 'trimesh', 'fcl', 'drivers') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr

@@ -98,8 +98,8 @@ def test_demonstrations_that_do_not_enter_through_the_port_are_rejected():
 
 
 def test_default_field_from_the_committed_demonstrations_follows_the_scene(default_scene):
-    from haptics.demos import load_demonstrations
     from haptics.defaults import DEFAULT_DEMOS_DIR
+    from haptics.demos import load_demonstrations
     from twin.meshtools import inside
 
     demos = load_demonstrations(DEFAULT_DEMOS_DIR)

@@ -33,18 +33,25 @@ def line_field(**kw) -> PotentialField:
     return PotentialField.from_demonstrations([straight_path()], GEOMETRY, **kw)
 
 
-def random_field(rng: np.random.Generator, n: int, spread_m: float = 0.01, per_point: bool = True,
-                 **kw) -> PotentialField:
+def random_field(
+    rng: np.random.Generator, n: int, spread_m: float = 0.01, per_point: bool = True, **kw
+) -> PotentialField:
     pts = rng.normal(size=(n, 3)) * spread_m
     if per_point:
-        return PotentialField(pts, rng.uniform(50, 800, n), rng.uniform(1e-3, 4e-3, n),
-                              rng.normal(size=n) * 1e-3, rng.uniform(0, 5, n), **kw)
+        return PotentialField(
+            pts,
+            rng.uniform(50, 800, n),
+            rng.uniform(1e-3, 4e-3, n),
+            rng.normal(size=n) * 1e-3,
+            rng.uniform(0, 5, n),
+            **kw,
+        )
     return PotentialField(pts, 400.0, 2e-3, 0.0, 1.0, **kw)
 
 
 def naive_terms(field: PotentialField, x: np.ndarray):
     """Eqs. 20-24 written out literally (raw exponentials, no shift): (Phi, Dbar)."""
     d2 = np.sum((x - field.points) ** 2, axis=1)
-    w = np.exp(-d2 / (2 * field.sigma ** 2))
+    w = np.exp(-d2 / (2 * field.sigma**2))
     phi = field.phi0 + 0.5 * field.stiffness * d2
     return np.sum(w * phi) / np.sum(w), np.sum(w * field.damping) / np.sum(w)

@@ -238,8 +238,12 @@ def test_segment_segment_distance_of_a_tiny_segment_touching_a_long_one_is_zero(
 def test_segment_segment_distance_never_exceeds_the_truth_for_nearly_parallel_segments():
     # two 1 m segments crossing at their middles at 1e-7 rad: the true distance is 0
     a = 1e-7
-    d = segment_segment_distance((-0.5, 0, 0), (0.5, 0, 0), (-0.5 * math.cos(a), -0.5 * math.sin(a), 0),
-                                 (0.5 * math.cos(a), 0.5 * math.sin(a), 0))
+    d = segment_segment_distance(
+        (-0.5, 0, 0),
+        (0.5, 0, 0),
+        (-0.5 * math.cos(a), -0.5 * math.sin(a), 0),
+        (0.5 * math.cos(a), 0.5 * math.sin(a), 0),
+    )
     assert d == pytest.approx(0.0, abs=1e-12)
 
 
@@ -380,8 +384,11 @@ def _sampled_shaft(root, u, radial_fractions, n_ang=360, n_t=1000):
 
 
 _shaft_pose = st.tuples(
-    st.floats(0.0, 0.014), st.floats(0.0, 2 * math.pi), st.floats(-0.006, 0.003),  # a point on the centre line
-    st.floats(0.0, math.pi), st.floats(0.0, 2 * math.pi),  # direction
+    st.floats(0.0, 0.014),
+    st.floats(0.0, 2 * math.pi),
+    st.floats(-0.006, 0.003),  # a point on the centre line
+    st.floats(0.0, math.pi),
+    st.floats(0.0, 2 * math.pi),  # direction
     st.floats(0.0, 1.0),  # where along the shaft that point is
 )
 

@@ -40,7 +40,9 @@ def _c_compiler_available() -> bool:
 def needs_kernel():
     if rcm.ckernel() is None:
         if _c_compiler_available():
-            pytest.fail("ik._ckernel is not built although a C compiler exists: run `python -m pip install -e . --no-deps --no-build-isolation`")
+            pytest.fail(
+                "ik._ckernel is not built although a C compiler exists: run `python -m pip install -e . --no-deps --no-build-isolation`"
+            )
         pytest.skip("ik._ckernel is not built and no C compiler exists: only the pure-Python loop is available")
 
 

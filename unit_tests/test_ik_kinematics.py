@@ -36,14 +36,22 @@ def independent_fk(q, tool_length):
     """Product of elementary MDH matrices, written independently of ik.kinematics."""
     T = np.eye(4)
     for i, row in enumerate(MDH):
-        T = T @ _rotx(row.alpha_rad) @ _trans(row.a_m, 0, 0) @ _rotz(q[i] + row.theta_offset_rad) @ _trans(0, 0, row.d_m)
+        T = (
+            T
+            @ _rotx(row.alpha_rad)
+            @ _trans(row.a_m, 0, 0)
+            @ _rotz(q[i] + row.theta_offset_rad)
+            @ _trans(0, 0, row.d_m)
+        )
     flange = T.copy()
     tip = T @ _rotx(TOOL_ALPHA_RAD) @ _trans(0, 0, -tool_length)
     return flange, tip
 
 
 q_strategy = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(
-    lambda u: DEFAULT_LIMITS.lower_array + (np.array(u) + 1) / 2 * (DEFAULT_LIMITS.upper_array - DEFAULT_LIMITS.lower_array)
+    lambda u: (
+        DEFAULT_LIMITS.lower_array + (np.array(u) + 1) / 2 * (DEFAULT_LIMITS.upper_array - DEFAULT_LIMITS.lower_array)
+    )
 )
 
 
@@ -82,7 +90,13 @@ def test_frames_are_the_one_scalar_fk_chain_and_every_frame_matches_the_independ
         assert T[3].tolist() == [0.0, 0.0, 0.0, 1.0]
     T = np.eye(4)
     for i, row in enumerate(MDH):
-        T = T @ _rotx(row.alpha_rad) @ _trans(row.a_m, 0, 0) @ _rotz(q[i] + row.theta_offset_rad) @ _trans(0, 0, row.d_m)
+        T = (
+            T
+            @ _rotx(row.alpha_rad)
+            @ _trans(row.a_m, 0, 0)
+            @ _rotz(q[i] + row.theta_offset_rad)
+            @ _trans(0, 0, row.d_m)
+        )
         np.testing.assert_allclose(frames[i + 1], T, atol=1e-12)
     _, tip = independent_fk(q, 0.150)
     np.testing.assert_allclose(frames[7], tip, atol=1e-12)
@@ -120,7 +134,9 @@ def test_task_jacobian_has_rank_five_because_roll_about_the_tool_is_free(robot):
     assert s[4] > 1e-4 and s[5] < 1e-9
 
 
-@pytest.mark.parametrize("bad", [np.zeros(5), np.zeros((6, 1)), [0, 0, 0, 0, 0, float("nan")], [0, 0, 0, float("inf"), 0, 0]])
+@pytest.mark.parametrize(
+    "bad", [np.zeros(5), np.zeros((6, 1)), [0, 0, 0, 0, 0, float("nan")], [0, 0, 0, float("inf"), 0, 0]]
+)
 def test_fk_rejects_wrong_shape_or_non_finite_joints(robot, bad):
     with pytest.raises(ValueError, match="q"):
         robot.tip(bad)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ik import DEFAULT_LIMITS
-from ik.tracking import FIG5_ENTRY_M, fig5_experiment
+from ik.tracking import fig5_experiment
 from twin.cli import main
 
 

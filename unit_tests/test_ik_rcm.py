@@ -85,7 +85,11 @@ wild = st.floats(-5.0, 5.0, allow_nan=False, allow_infinity=False)
 
 
 @settings(max_examples=60, deadline=None)
-@given(tip=st.tuples(wild, wild, wild), rcm=st.tuples(wild, wild, wild), q0=st.lists(st.floats(-10, 10), min_size=6, max_size=6))
+@given(
+    tip=st.tuples(wild, wild, wild),
+    rcm=st.tuples(wild, wild, wild),
+    q0=st.lists(st.floats(-10, 10), min_size=6, max_size=6),
+)
 def test_returned_joints_are_strictly_inside_the_limits_whatever_the_target(tip, rcm, q0):
     for limits in (DEFAULT_LIMITS, MODIFIED_LIMITS):
         res = RcmSolver(Meca500(), limits, max_iterations=40).solve(tip, rcm, q0)
@@ -134,7 +138,9 @@ def test_solve_free_rejects_bad_inputs_by_name(solver):
         solver.solve_free(ENTRY, [0.0] * 7)
 
 
-@pytest.mark.parametrize("kw", [dict(mu=0.0), dict(k=-1.0), dict(tol_m=float("nan")), dict(max_iterations=0), dict(free_height_m=0.2)])
+@pytest.mark.parametrize(
+    "kw", [dict(mu=0.0), dict(k=-1.0), dict(tol_m=float("nan")), dict(max_iterations=0), dict(free_height_m=0.2)]
+)
 def test_solver_settings_are_validated(robot, kw):
     with pytest.raises(ValueError):
         RcmSolver(robot, **kw)

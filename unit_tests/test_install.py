@@ -22,14 +22,28 @@ import pytest
 import assets
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCE_COPY_IGNORED = (".git", ".venv", "build", "dist", "out", ".cache", "*.egg-info", "__pycache__",
-                       ".hypothesis", ".pytest_cache", "*.so", "results")
+SOURCE_COPY_IGNORED = (
+    ".git",
+    ".venv",
+    "build",
+    "dist",
+    "out",
+    ".cache",
+    "*.egg-info",
+    "__pycache__",
+    ".hypothesis",
+    ".pytest_cache",
+    "*.so",
+    "results",
+)
 #: Files under assets/ that only regenerate the shipped data; everything else there must be in the wheel.
 ASSET_GENERATORS = {"demos/make_demos.py"}
 #: A .pth line runs at start-up: it records the path of every file opened to $PCNL_TEST_OPEN_LOG.
-OPEN_LOG_PTH = ('import os, sys; log = os.environ.get("PCNL_TEST_OPEN_LOG"); log and sys.addaudithook('
-                '(lambda f: lambda event, args: event == "open" and isinstance(args[0], str) and f.write(args[0] + "\\n"))'
-                '(open(log, "a", encoding="utf-8", buffering=1)))\n')
+OPEN_LOG_PTH = (
+    'import os, sys; log = os.environ.get("PCNL_TEST_OPEN_LOG"); log and sys.addaudithook('
+    '(lambda f: lambda event, args: event == "open" and isinstance(args[0], str) and f.write(args[0] + "\\n"))'
+    '(open(log, "a", encoding="utf-8", buffering=1)))\n'
+)
 WHERE_FROM = """
 import json, assets, haptics, ik, twin, twin.scene
 try:
@@ -76,13 +90,18 @@ def test_the_default_field_is_cached_in_the_user_cache(monkeypatch, tmp_path, de
 def test_the_shipped_files_are_found_through_the_assets_package():
     assert assets.path("scene.toml").is_file()
     assert assets.path("meca500", "meca500.urdf").is_file()
-    assert sorted(p.name for p in assets.path("demos").glob("*.csv")) == ["stone_lower.csv", "stone_middle.csv",
-                                                                           "stone_upper.csv"]
+    assert sorted(p.name for p in assets.path("demos").glob("*.csv")) == [
+        "stone_lower.csv",
+        "stone_middle.csv",
+        "stone_upper.csv",
+    ]
 
 
 def _run(args, **kw) -> subprocess.CompletedProcess:
     done = subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=600, **kw)
-    assert done.returncode == 0, f"{' '.join(map(str, args))} failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+    assert done.returncode == 0, (
+        f"{' '.join(map(str, args))} failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+    )
     return done
 
 
@@ -90,8 +109,21 @@ def _run(args, **kw) -> subprocess.CompletedProcess:
 def test_the_installed_wheel_rehearses_from_any_folder_with_its_own_assets(tmp_path):
     source = tmp_path / "source"
     shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(*SOURCE_COPY_IGNORED))
-    _run([sys.executable, "-m", "pip", "wheel", source, "--no-deps", "--no-build-isolation", "-q",
-          "-w", tmp_path / "dist"], cwd=source)
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            source,
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            tmp_path / "dist",
+        ],
+        cwd=source,
+    )
     (wheel,) = (tmp_path / "dist").glob("pcnl_twin-*.whl")
     shipped = set(zipfile.ZipFile(wheel).namelist())
     asset_files = {p.relative_to(source / "assets").as_posix() for p in (source / "assets").rglob("*") if p.is_file()}
@@ -124,11 +156,16 @@ def test_the_installed_wheel_rehearses_from_any_folder_with_its_own_assets(tmp_p
         assert installed["ckernel"] is not None and Path(installed["ckernel"]).is_relative_to(site_packages)
 
     open_log = tmp_path / "opened.txt"
-    done = _run([venv / "bin" / "pcnl-twin", "rehearse", "--stone", "stone_lower", "--mode", "none"], cwd=elsewhere,
-                env={**env, "PCNL_TEST_OPEN_LOG": str(open_log)})
+    done = _run(
+        [venv / "bin" / "pcnl-twin", "rehearse", "--stone", "stone_lower", "--mode", "none"],
+        cwd=elsewhere,
+        env={**env, "PCNL_TEST_OPEN_LOG": str(open_log)},
+    )
     assert "wrote out/rehearsal/summary.json" in done.stdout
     assert (elsewhere / "out" / "rehearsal" / "summary.json").is_file()
-    opened = {Path(os.path.abspath(os.path.join(elsewhere, p))) for p in open_log.read_text(encoding="utf-8").splitlines()}
+    opened = {
+        Path(os.path.abspath(os.path.join(elsewhere, p))) for p in open_log.read_text(encoding="utf-8").splitlines()
+    }
     assert site_packages / "assets" / "scene.toml" in opened
     assert site_packages / "assets" / "meca500" / "meca500.urdf" in opened
     from_repo = sorted(str(p) for p in opened if p.is_relative_to(REPO) and not p.is_relative_to(REPO / ".venv"))

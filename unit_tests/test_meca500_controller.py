@@ -9,9 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.meca500.controller import NOT_ARMED, ControllerConfig, ErrorReport, Mode, MotionSupervisor, velocity_command
-from drivers.meca500.driver import DriverConfig, DriverConfigError, parse_robot_address
 from drivers.auth import AuthKey
+from drivers.meca500.controller import (
+    NOT_ARMED,
+    ControllerConfig,
+    ErrorReport,
+    Mode,
+    MotionSupervisor,
+    velocity_command,
+)
+from drivers.meca500.driver import DriverConfig, DriverConfigError, parse_robot_address
 from drivers.wire import ApprovalAction, ApprovedCommand, JointRequest, Record, sender_id_for
 from ik.params import DEFAULT_LIMITS, JOINT_SPEED_LIMITS_RAD_S
 
@@ -21,9 +28,18 @@ SESSION = 0x5E55
 RESTARTED = 0x5E56
 
 
-def approval(q, seq: int, t_ns: int, valid_for_s: float = 0.05, sender: int = TWIN, session: int = SESSION,
-             action: int = ApprovalAction.MOVE) -> Record:
-    return Record(ApprovedCommand.SCHEMA_ID, 2, sender, session, seq, t_ns, ApprovedCommand(tuple(q), seq, valid_for_s, action))
+def approval(
+    q,
+    seq: int,
+    t_ns: int,
+    valid_for_s: float = 0.05,
+    sender: int = TWIN,
+    session: int = SESSION,
+    action: int = ApprovalAction.MOVE,
+) -> Record:
+    return Record(
+        ApprovedCommand.SCHEMA_ID, 2, sender, session, seq, t_ns, ApprovedCommand(tuple(q), seq, valid_for_s, action)
+    )
 
 
 def armed(**kw) -> MotionSupervisor:
@@ -100,7 +116,11 @@ def test_nothing_is_commanded_before_any_approval():
         (approval((0.1,) * 6, 1, 1100 * MS), 1000, "from_future"),
         (approval((0.1,) * 6, 1, 1000 * MS, valid_for_s=0.0), 1000, "bad_validity"),
         (approval((3.2, 0, 0, 0, 0, 0), 1, 1000 * MS), 1001, "outside_limits"),
-        (Record(JointRequest.SCHEMA_ID, 1, TWIN, SESSION, 1, 1000 * MS, JointRequest((0.1,) * 6)), 1001, "wrong_schema"),
+        (
+            Record(JointRequest.SCHEMA_ID, 1, TWIN, SESSION, 1, 1000 * MS, JointRequest((0.1,) * 6)),
+            1001,
+            "wrong_schema",
+        ),
         (approval((0.1,) * 6, 1, 1000 * MS, action=7), 1001, "bad_action"),
     ],
 )
@@ -248,10 +268,21 @@ def test_the_approvers_stop_halts_at_once_and_latches():
 def test_a_stop_from_any_fresh_session_of_the_approver_is_obeyed_but_a_stale_or_foreign_one_is_not():
     sup = armed()
     assert sup.offer(approval((0.1,) * 6, 1, 1000 * MS), 1000 * MS).accepted
-    assert sup.offer(approval((0.1,) * 6, 1, 900 * MS, session=RESTARTED, action=ApprovalAction.STOP), 1001 * MS).reason == "stale"
-    assert sup.offer(approval((0.1,) * 6, 1, 1001 * MS, sender=sender_id_for("rogue"), action=ApprovalAction.STOP), 1001 * MS).reason == "wrong_sender"
+    assert (
+        sup.offer(approval((0.1,) * 6, 1, 900 * MS, session=RESTARTED, action=ApprovalAction.STOP), 1001 * MS).reason
+        == "stale"
+    )
+    assert (
+        sup.offer(
+            approval((0.1,) * 6, 1, 1001 * MS, sender=sender_id_for("rogue"), action=ApprovalAction.STOP), 1001 * MS
+        ).reason
+        == "wrong_sender"
+    )
     assert sup.mode is Mode.TRACKING
-    assert sup.offer(approval((0.1,) * 6, 1, 1001 * MS, session=RESTARTED, action=ApprovalAction.STOP), 1001 * MS).reason == "stop"
+    assert (
+        sup.offer(approval((0.1,) * 6, 1, 1001 * MS, session=RESTARTED, action=ApprovalAction.STOP), 1001 * MS).reason
+        == "stop"
+    )
     assert sup.mode is Mode.HALTED
 
 

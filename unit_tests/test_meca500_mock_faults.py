@@ -38,7 +38,7 @@ class RawClient:
                 self.sock.settimeout(left)
                 try:
                     chunk = self.sock.recv(4096)
-                except socket.timeout as exc:
+                except TimeoutError as exc:
                     raise TimeoutError("no message from the mock") from exc
                 if not chunk:
                     raise ConnectionError("mock closed the connection")

@@ -61,7 +61,7 @@ def test_an_ok_step_is_commanded_as_requested_without_a_pose_check():
     d = decide_step(gate, Q_BASE, Q_REQUEST, rcm_point=RCM, period_s=0.002)
     assert d.outcome is StepOutcome.APPROVED and not d.rejected and not d.held
     np.testing.assert_array_equal(d.q_command, Q_REQUEST)
-    (_, q_from, q_to, rcm, period), = gate.called("limit")
+    ((_, q_from, q_to, rcm, period),) = gate.called("limit")
     np.testing.assert_array_equal(q_from, Q_BASE)
     np.testing.assert_array_equal(q_to, Q_REQUEST)
     assert rcm is RCM and period == 0.002
@@ -78,12 +78,14 @@ def test_a_rejected_step_commands_its_farthest_safe_point_when_the_gate_passed_t
 
 
 @pytest.mark.parametrize("fraction, safe_ok", [(0.0, None), (0.5, None), (0.5, False)])
-def test_a_rejected_step_without_a_passed_safe_part_holds_the_base_only_as_a_pose_the_gate_passes_now(fraction, safe_ok):
+def test_a_rejected_step_without_a_passed_safe_part_holds_the_base_only_as_a_pose_the_gate_passes_now(
+    fraction, safe_ok
+):
     gate = FakeGate(step_ok=False, fraction=fraction, safe_ok=safe_ok, pose_ok=True)
     d = decide_step(gate, Q_BASE, Q_REQUEST, rcm_point=RCM)
     assert d.outcome is StepOutcome.HELD and d.rejected and d.held
     np.testing.assert_array_equal(d.q_command, Q_BASE)
-    (_, q, rcm), = gate.called("check_pose")
+    ((_, q, rcm),) = gate.called("check_pose")
     np.testing.assert_array_equal(q, Q_BASE)
     assert rcm is RCM and d.hold_verdict.ok
 

@@ -31,7 +31,6 @@ from drivers.wire import (
     RobotFlags,
     RobotState,
     TwinStatus,
-    encode,
 )
 from twin.live import LiveConfig, LiveConfigError, Stage, TwinLoop
 from twin.meshtools import inside
@@ -51,14 +50,16 @@ class StubField:
 class Rig:
     """A TwinLoop on a LocalBus, with the test as the Falcon, the robot and the listener."""
 
-    opened: list["Rig"] = []
+    opened: list[Rig] = []
 
     def __init__(self, scene, gate, world, **config):
         self.bus = LocalBus()
         Rig.opened.append(self)
         self.keys = Keys("livetest")
         config.setdefault("go_home", False)
-        self.loop = TwinLoop(self.bus, scene, LiveConfig(**config), key=KEY, keys=self.keys, gate=gate, world=world, field=StubField())
+        self.loop = TwinLoop(
+            self.bus, scene, LiveConfig(**config), key=KEY, keys=self.keys, gate=gate, world=world, field=StubField()
+        )
         self.falcon_enc, self.robot_enc = Encoder("falcon-driver", KEY), Encoder("meca500-driver", KEY)
         self.operator_enc = Encoder("operator", KEY)
         self.approved: list[ApprovedCommand] = []
@@ -84,7 +85,15 @@ class Rig:
         self.bus.subscribe(self.keys.approved_command, on_approval)
 
     def falcon(self, target_ws, homing: int = 7, pressed: int = 0, age_s: float = 0.0, t_ns: int | None = None) -> None:
-        msg = FalconState(tuple(DEFAULT_MAPPING.to_device(target_ws)), tuple(float(v) for v in target_ws), (0.0, 0.0, 0.0), pressed, pressed, 0, homing)
+        msg = FalconState(
+            tuple(DEFAULT_MAPPING.to_device(target_ws)),
+            tuple(float(v) for v in target_ws),
+            (0.0, 0.0, 0.0),
+            pressed,
+            pressed,
+            0,
+            homing,
+        )
         t = time.monotonic_ns() - int(age_s * 1e9) if t_ns is None else t_ns
         self.bus.publish(self.keys.falcon_state, self.falcon_enc.encode(msg, t))
 
@@ -94,7 +103,9 @@ class Rig:
         self.bus.publish(self.keys.robot_state, self.robot_enc.encode(msg, t))
 
     def operator(self, op: OperatorOp, encoder: Encoder | None = None) -> None:
-        self.bus.publish(self.keys.robot_operator, (encoder or self.operator_enc).encode(OperatorCommand(int(op), "pytest")))
+        self.bus.publish(
+            self.keys.robot_operator, (encoder or self.operator_enc).encode(OperatorCommand(int(op), "pytest"))
+        )
 
     def tick(self, now_ns: int | None = None):
         """One loop tick on everything published so far; returns the TickResult."""
@@ -142,7 +153,9 @@ def test_nothing_is_approved_until_both_streams_are_fresh_and_the_falcon_is_home
     # the approval moves the tip toward the target, by at most the shaped step
     tip = default_scene.robot().tip(np.array(rig.approved[0].q))
     assert tip[2] > default_scene.robot().tip(home)[2]
-    assert {"BLOCKED:NO_FALCON_STATE", "BLOCKED:FALCON_NOT_HOMED", "BLOCKED:ROBOT_NOT_READY", "UNBLOCKED"} <= set(rig.kinds())
+    assert {"BLOCKED:NO_FALCON_STATE", "BLOCKED:FALCON_NOT_HOMED", "BLOCKED:ROBOT_NOT_READY", "UNBLOCKED"} <= set(
+        rig.kinds()
+    )
 
 
 @pytest.mark.parametrize("stopped", ["falcon", "robot"])
@@ -158,7 +171,9 @@ def test_a_stream_that_stops_stops_the_arm_actively_on_the_first_stale_tick(rig,
     (rig.arm if stopped == "falcon" else rig.falcon)(rig.approved[-1].q if stopped == "falcon" else target, t_ns=later)
     assert rig.tick(later).blocked is None and rig.stops == []
     later = t0 + int(1.2 * limit_s * 1e9)  # past the stopped stream's limit
-    (rig.arm if stopped == "falcon" else rig.falcon)(rig.approved[-1].q if stopped == "falcon" else target, t_ns=t0 + int(1.1 * limit_s * 1e9))
+    (rig.arm if stopped == "falcon" else rig.falcon)(
+        rig.approved[-1].q if stopped == "falcon" else target, t_ns=t0 + int(1.1 * limit_s * 1e9)
+    )
     r = rig.tick(later)
     assert r.blocked == ("FALCON_STALE" if stopped == "falcon" else "ROBOT_STALE")
     assert len(rig.approved) == n + 1
@@ -343,8 +358,18 @@ def test_the_loop_thread_approves_at_its_rate_and_stops(default_scene, safety_ga
     assert len(rig.approved) == n  # stopped: nothing more is published
 
 
-@pytest.mark.parametrize("bad", [dict(rate_hz=0.0), dict(falcon_stale_s=float("nan")), dict(robot_stale_s=-1.0), dict(valid_for_s=2.0),
-                                 dict(button_mask=3), dict(input_mailbox=0), dict(max_verify_per_tick=10**6)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(rate_hz=0.0),
+        dict(falcon_stale_s=float("nan")),
+        dict(robot_stale_s=-1.0),
+        dict(valid_for_s=2.0),
+        dict(button_mask=3),
+        dict(input_mailbox=0),
+        dict(max_verify_per_tick=10**6),
+    ],
+)
 def test_bad_settings_are_refused_by_name(bad):
     with pytest.raises(LiveConfigError, match=next(iter(bad))):
         LiveConfig(**bad)
@@ -373,7 +398,13 @@ def test_the_twin_node_refuses_to_run_without_a_deployment_key(capsys, monkeypat
 
 def _refused(inp) -> int:
     """Records an input refused, whichever rule caught them (dropped unverified, bad tag, or the guard)."""
-    return inp.foreign_dropped + inp.flood_dropped + inp.old_dropped + inp.decoder.rejected_total + inp.guard.rejected_total
+    return (
+        inp.foreign_dropped
+        + inp.flood_dropped
+        + inp.old_dropped
+        + inp.decoder.rejected_total
+        + inp.guard.rejected_total
+    )
 
 
 def _ready(rig, scene):
@@ -423,15 +454,23 @@ def test_a_press_from_an_old_record_is_never_processed(default_scene, safety_gat
     rig.arm(q_port)
     rig.falcon(port)
     rig.tick()
-    old = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, Buttons.CENTER, Buttons.CENTER, 0, 7),
-                                time.monotonic_ns() - int(10e9))
+    old = rig.falcon_enc.encode(
+        FalconState(
+            tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, Buttons.CENTER, Buttons.CENTER, 0, 7
+        ),
+        time.monotonic_ns() - int(10e9),
+    )
     rig.bus.publish(rig.keys.falcon_state, old)  # newer seq, but stamped 10 s before the last accepted record
     rig.arm(rig.approved[-1].q)
     rig.tick()
     assert rig.loop.falcon_in.old_dropped == 1  # too old to act on: dropped before it was even verified
     assert rig.loop.teleop.phase is Phase.FREE
-    recent = rig.falcon_enc.encode(FalconState(tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, Buttons.CENTER, Buttons.CENTER, 0, 7),
-                                   rig.loop._falcon.t_mono_ns - 1)
+    recent = rig.falcon_enc.encode(
+        FalconState(
+            tuple(DEFAULT_MAPPING.to_device(port)), tuple(port), (0.0,) * 3, Buttons.CENTER, Buttons.CENTER, 0, 7
+        ),
+        rig.loop._falcon.t_mono_ns - 1,
+    )
     rig.bus.publish(rig.keys.falcon_state, recent)  # fresh, but stamped before the last accepted record
     rig.arm(rig.approved[-1].q)
     rig.tick()
@@ -441,7 +480,9 @@ def test_a_press_from_an_old_record_is_never_processed(default_scene, safety_gat
 
 def test_a_replayed_falcon_record_is_refused(rig, default_scene):
     rig.arm(default_scene.home_q)
-    raw = rig.falcon_enc.encode(FalconState((0.0, 0.0, 0.125), tuple(tip_above_home(default_scene)), (0.0,) * 3, 0, 0, 0, 7))
+    raw = rig.falcon_enc.encode(
+        FalconState((0.0, 0.0, 0.125), tuple(tip_above_home(default_scene)), (0.0,) * 3, 0, 0, 0, 7)
+    )
     rig.bus.publish(rig.keys.falcon_state, raw)
     rig.tick()
     rig.bus.publish(rig.keys.falcon_state, raw)
@@ -468,7 +509,9 @@ def test_a_second_falcon_session_is_refused_while_the_first_is_live_and_followed
     assert "SESSION_CHANGED" in rig.kinds()
 
 
-def test_the_twin_never_rebases_onto_an_unsafe_measured_pose_and_only_the_operator_clears_it(rig, default_scene, safety_gate):
+def test_the_twin_never_rebases_onto_an_unsafe_measured_pose_and_only_the_operator_clears_it(
+    rig, default_scene, safety_gate
+):
     unsafe = np.asarray(default_scene.home_q) + np.array([0.0, 0.6, 0.0, 0.0, 0.0, 0.0])  # tool into the phantom
     assert not safety_gate.check_pose(unsafe).ok
     rig.arm(unsafe)
@@ -513,11 +556,15 @@ def test_a_flood_of_valid_records_costs_one_verification_and_the_newest_wins(rig
     rig.arm(rig.approved[-1].q)
     rig.tick()
     assert inp.decoder.accepted - accepted0 == 1  # only the newest was even verified
-    assert inp.superseded == rig.loop.config.input_mailbox - 1  # the mailbox kept the newest 64; the rest were overwritten
+    assert (
+        inp.superseded == rig.loop.config.input_mailbox - 1
+    )  # the mailbox kept the newest 64; the rest were overwritten
     assert rig.loop._falcon.message.position_workspace_m[2] == pytest.approx(target[2] + 1e-6 * 4999, abs=1e-12)
 
 
-def test_a_flood_of_forged_records_in_the_live_session_costs_bounded_work_and_the_genuine_record_still_wins(rig, default_scene):
+def test_a_flood_of_forged_records_in_the_live_session_costs_bounded_work_and_the_genuine_record_still_wins(
+    rig, default_scene
+):
     _ready(rig, default_scene)
     inp = rig.loop.falcon_in
     forger = Encoder("falcon-driver", AuthKey.generate())
@@ -534,7 +581,9 @@ def test_a_flood_of_forged_records_in_the_live_session_costs_bounded_work_and_th
     for _ in range(1000):
         rig.bus.publish(rig.keys.falcon_state, forger.encode(forged))
     rig.tick()
-    assert inp.decoder.rejected["bad_tag"] == 20 + rig.loop.config.max_verify_per_tick  # bounded: the rest dropped unverified
+    assert (
+        inp.decoder.rejected["bad_tag"] == 20 + rig.loop.config.max_verify_per_tick
+    )  # bounded: the rest dropped unverified
     assert inp.flood_dropped == rig.loop.config.input_mailbox - rig.loop.config.max_verify_per_tick
 
 

@@ -63,7 +63,13 @@ messages = st.one_of(
 def test_every_message_round_trips_with_its_header(msg, sender, session, seq, t):
     rec = decode(encode(msg, KEY, sender, session, seq, t), KEY)
     assert rec.message == msg
-    assert (rec.schema_id, rec.sender_id, rec.session_id, rec.seq, rec.t_mono_ns) == (msg.SCHEMA_ID, sender, session, seq, t)
+    assert (rec.schema_id, rec.sender_id, rec.session_id, rec.seq, rec.t_mono_ns) == (
+        msg.SCHEMA_ID,
+        sender,
+        session,
+        seq,
+        t,
+    )
 
 
 @settings(max_examples=100, deadline=None)
@@ -168,7 +174,12 @@ def test_non_finite_values_are_refused_on_both_sides():
 
 @pytest.mark.parametrize(
     "msg",
-    [ApprovedCommand((0.0,) * 5), OperatorCommand(1, "x" * 40), Event(0, 0, "K", "t" * 200), RobotState(0.0, (0.0,) * 6, (0.0,) * 6, -1)],
+    [
+        ApprovedCommand((0.0,) * 5),
+        OperatorCommand(1, "x" * 40),
+        Event(0, 0, "K", "t" * 200),
+        RobotState(0.0, (0.0,) * 6, (0.0,) * 6, -1),
+    ],
 )
 def test_messages_that_do_not_fit_their_layout_are_refused_at_encode(msg):
     with pytest.raises(WireError):

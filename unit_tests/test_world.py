@@ -157,7 +157,12 @@ def test_snapshot_cli_writes_a_png(tmp_path, default_scene):
     from twin.cli import main
 
     out = tmp_path / "cli.png"
-    assert main(["snapshot", "--q", *map(str, default_scene.home_q), "--out", str(out), "--width", "160", "--height", "120"]) == 0
+    assert (
+        main(
+            ["snapshot", "--q", *map(str, default_scene.home_q), "--out", str(out), "--width", "160", "--height", "120"]
+        )
+        == 0
+    )
     assert Image.open(out).size == (160, 120)
     assert main(["snapshot", "--q", "0", "0", "9", "0", "0", "0", "--out", str(tmp_path / "bad.png")]) == 2
     assert not (tmp_path / "bad.png").exists()

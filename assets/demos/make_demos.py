@@ -34,7 +34,7 @@ BEZIER_CONTROL_FRACTION = 0.4
 
 
 def _min_jerk(tau: np.ndarray) -> np.ndarray:
-    return tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
 
 
 def _samples(duration_s: float) -> np.ndarray:
@@ -60,7 +60,7 @@ def demonstration_for(scene, stone: str, solver, gate):
     chord = np.linalg.norm(stone_c - port)
     tau_b = _min_jerk(_samples(1.2 * chord / INSERTION_SPEED_M_S))[1:]
     b = tau_b[:, None]
-    tips_b = (1 - b) ** 2 * port + 2 * (1 - b) * b * ctrl + b ** 2 * stone_c
+    tips_b = (1 - b) ** 2 * port + 2 * (1 - b) * b * ctrl + b**2 * stone_c
 
     q = np.asarray(solver.solve_free(start, scene.home_q).q)
     qs, problems = [], []
@@ -68,8 +68,10 @@ def demonstration_for(scene, stone: str, solver, gate):
         for tip in tips:
             r = solver.solve_free(tip, q) if phase == "free" else solver.solve(tip, port, q)
             if not r.converged or r.tip_error > 1e-6 or r.rcm_error > 1e-6:
-                raise RuntimeError(f"{stone}: IK did not converge at tip {tip.tolist()} ({phase}): "
-                                   f"tip error {r.tip_error:.3g} m, rcm error {r.rcm_error:.3g} m")
+                raise RuntimeError(
+                    f"{stone}: IK did not converge at tip {tip.tolist()} ({phase}): "
+                    f"tip error {r.tip_error:.3g} m, rcm error {r.rcm_error:.3g} m"
+                )
             q = np.asarray(r.q)
             verdict = gate.check_pose(q, port if phase == "rcm" else None)
             if not verdict.ok:
@@ -110,7 +112,9 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="compare with the committed files instead of writing")
-    ap.add_argument("--out", type=Path, default=DEFAULT_DEMOS_DIR, help="output directory (default: the demos folder of the assets)")
+    ap.add_argument(
+        "--out", type=Path, default=DEFAULT_DEMOS_DIR, help="output directory (default: the demos folder of the assets)"
+    )
     args = ap.parse_args(argv)
     demos = generate()
     if args.check:
@@ -123,8 +127,11 @@ def main(argv=None) -> int:
                 print(f"differs: {exc}")
                 bad += 1
                 continue
-            if old.q_rad.shape != d.q_rad.shape or np.max(np.abs(old.q_rad - d.q_rad)) > 1e-9 \
-                    or np.max(np.abs(old.t_s - d.t_s)) > 1e-9:
+            if (
+                old.q_rad.shape != d.q_rad.shape
+                or np.max(np.abs(old.q_rad - d.q_rad)) > 1e-9
+                or np.max(np.abs(old.t_s - d.t_s)) > 1e-9
+            ):
                 print(f"differs: {path}")
                 bad += 1
         return 1 if bad else 0

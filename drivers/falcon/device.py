@@ -26,12 +26,13 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from . import codec, kinematics as kin
+from . import codec
+from . import kinematics as kin
 from .mapping import DEFAULT_MAPPING, WorkspaceMapping
 from .transport import DeviceGone, Transport, TransportError
 
@@ -202,7 +203,11 @@ class FalconDevice:
         fresh = t is not None and (now_ns - t) <= self.config.stale_force_s * 1e9
         if self._was_fresh and not fresh:
             self.stats.stale_zeroings += 1
-            self._fault(logging.WARNING, "stale_force", f"force command is older than {self.config.stale_force_s * 1e3:.0f} ms: torque zeroed")
+            self._fault(
+                logging.WARNING,
+                "stale_force",
+                f"force command is older than {self.config.stale_force_s * 1e3:.0f} ms: torque zeroed",
+            )
         self._was_fresh = fresh
         cmds, applied = (0, 0, 0), np.zeros(3)
         if fresh and self._homed and self._position is not None and np.any(f):
@@ -265,7 +270,11 @@ class FalconDevice:
         if not replies:
             self.stats.missed_replies += 1
             self._drain = True
-            self._fault(logging.WARNING, "missed_reply", f"no reply within {self.config.reply_timeout_s * 1e3:.1f} ms; sending the next command")
+            self._fault(
+                logging.WARNING,
+                "missed_reply",
+                f"no reply within {self.config.reply_timeout_s * 1e3:.1f} ms; sending the next command",
+            )
             return None
         if len(replies) > 1:
             self.stats.extra_replies += len(replies) - 1
@@ -302,7 +311,9 @@ class FalconDevice:
                     if self.on_fault:
                         self.on_fault("HOMED", "all three Falcon arms are homed")
                 elif lost:
-                    log.warning("Falcon lost its homing (bits 0x%x); forces disabled until it is homed again", reply.homing)
+                    log.warning(
+                        "Falcon lost its homing (bits 0x%x); forces disabled until it is homed again", reply.homing
+                    )
                     if self.on_fault:
                         self.on_fault("HOMING_LOST", f"Falcon lost its homing (bits 0x{reply.homing:x})")
             self._encoders = reply.encoders
@@ -317,11 +328,27 @@ class FalconDevice:
                 self._position, self._last_t_ns = pos, now
             else:
                 self.stats.fk_failures += 1
-                self._fault(logging.WARNING, "fk", f"forward kinematics did not converge for encoders {reply.encoders}; keeping the last position")
+                self._fault(
+                    logging.WARNING,
+                    "fk",
+                    f"forward kinematics did not converge for encoders {reply.encoders}; keeping the last position",
+                )
         pos = self._position if self._position is not None else self._fk.last_position_m
         sample = GripSample(
-            now, self.stats.cycles, self._encoders, pos, self._velocity.copy(), self._buttons, pressed, released,
-            self._homing, self._homed, cmds, applied, fresh, reply is not None,
+            now,
+            self.stats.cycles,
+            self._encoders,
+            pos,
+            self._velocity.copy(),
+            self._buttons,
+            pressed,
+            released,
+            self._homing,
+            self._homed,
+            cmds,
+            applied,
+            fresh,
+            reply is not None,
         )
         self.latest = sample
         if self.on_sample is not None:

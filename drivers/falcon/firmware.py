@@ -201,7 +201,9 @@ def parse_boot_table(data: bytes) -> BootTable:
     if s.error:
         raise BootTableError(f"not a boot table: {s.error}")
     if not s.done:
-        raise BootTableError(f"boot table is truncated: it ends after {len(data)} bytes without the zero-size end block")
+        raise BootTableError(
+            f"boot table is truncated: it ends after {len(data)} bytes without the zero-size end block"
+        )
     if used != len(data):
         raise BootTableError(f"boot table ends at byte {used} but the file has {len(data) - used} more bytes")
     return BootTable(s.entry_point, tuple(s.blocks), len(data), hashlib.sha256(data).hexdigest())
@@ -373,7 +375,10 @@ def load_firmware(transport: Transport, image: bytes, cfg: LoaderConfig = Loader
             run_mode(transport)
             if firmware_running(transport, cfg):
                 log.info(
-                    "firmware loaded on attempt %d (%d bytes, %s)", attempt, len(image), table.known_image or "unknown image"
+                    "firmware loaded on attempt %d (%d bytes, %s)",
+                    attempt,
+                    len(image),
+                    table.known_image or "unknown image",
                 )
                 return LoadReport(attempt, handshakes, len(image), False, table)
             reason = "the device sent no well-formed reply after the upload"

@@ -10,7 +10,7 @@ mass-spring-damper pulled toward a hand target and pushed by the motor forces.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -80,7 +80,9 @@ class HandModel:
     def step(self, t: float, dt: float, force_n: np.ndarray) -> None:
         f = np.asarray(force_n, dtype=float)
         self.last_force_n = f
-        acc = (self.stiffness_n_m * (_p3(self.target(t)) - self.position_m) - self.damping_n_s_m * self.velocity_m_s + f) / self.mass_kg
+        acc = (
+            self.stiffness_n_m * (_p3(self.target(t)) - self.position_m) - self.damping_n_s_m * self.velocity_m_s + f
+        ) / self.mass_kg
         v = self.velocity_m_s + acc * dt
         p = self.position_m + v * dt
         try:
@@ -94,7 +96,13 @@ class HandModel:
         return int(self._buttons(t)) if self._buttons else 0
 
 
-def homing_motion(then: Path3 = lambda t: REST_M, start_s: float = 0.1, out_z_m: float = 0.172, in_z_m: float = 0.115, duration_s: float = 0.6) -> Path3:
+def homing_motion(
+    then: Path3 = lambda t: REST_M,
+    start_s: float = 0.1,
+    out_z_m: float = 0.172,
+    in_z_m: float = 0.115,
+    duration_s: float = 0.6,
+) -> Path3:
     """A hand path that does the homing gesture: it rests at ``then(0)`` until
     ``start_s``, pulls the grip out to ``out_z_m`` and pushes it in to ``in_z_m``
     over ``duration_s``, then blends (over 0.3 s) into ``then(t - end)``."""

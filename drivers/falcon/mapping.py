@@ -67,7 +67,9 @@ class WorkspaceMapping:
     def __post_init__(self) -> None:
         if not (isinstance(self.scale, (int, float)) and math.isfinite(self.scale) and self.scale > 0):
             raise MappingError(f"scale must be a positive finite number, got {self.scale!r}")
-        if not (isinstance(self.force_scale, (int, float)) and math.isfinite(self.force_scale) and self.force_scale >= 0):
+        if not (
+            isinstance(self.force_scale, (int, float)) and math.isfinite(self.force_scale) and self.force_scale >= 0
+        ):
             raise MappingError(f"force_scale must be a non-negative finite number, got {self.force_scale!r}")
         object.__setattr__(self, "offset_m", _vec3(self.offset_m, "offset_m"))
         object.__setattr__(self, "device_center_m", _vec3(self.device_center_m, "device_center_m"))

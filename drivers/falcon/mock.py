@@ -32,13 +32,14 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
-from typing import Callable
 
 import numpy as np
 
-from . import codec, kinematics as kin
+from . import codec
+from . import kinematics as kin
 from .firmware import HANDSHAKE_REPLY, HANDSHAKE_REQUEST, BootTableStream
 from .grips import ScriptedGrip
 from .transport import BAUD_HANDSHAKE, BAUD_RUN, DeviceGone, TransportError, ft232r_line_rate
@@ -375,7 +376,9 @@ class MockFalcon:
         if f.drop_replies > 0:
             f.drop_replies -= 1
             return
-        reply = codec.encode_reply(self._encoders(), (self.grip.buttons(self._t_sim) | self.buttons_override) & codec.Buttons.ALL, self.homing)
+        reply = codec.encode_reply(
+            self._encoders(), (self.grip.buttons(self._t_sim) | self.buttons_override) & codec.Buttons.ALL, self.homing
+        )
         self.replies += 1
         k = self.replies
         if self._held_reply is not None:

@@ -46,8 +46,15 @@ NODE_NAME = "falcon-driver"
 class FalconNode:
     """Wires a device to a bus: decode force, call the device, encode state."""
 
-    def __init__(self, bus: Bus, device: FalconDevice, key: AuthKey, keys: wire.Keys = wire.Keys(), name: str = NODE_NAME,
-                 force_sender: str = "twin-node/telemetry"):
+    def __init__(
+        self,
+        bus: Bus,
+        device: FalconDevice,
+        key: AuthKey,
+        keys: wire.Keys = wire.Keys(),
+        name: str = NODE_NAME,
+        force_sender: str = "twin-node/telemetry",
+    ):
         self.bus = bus
         self.device = device
         self.keys = keys
@@ -56,8 +63,12 @@ class FalconNode:
         self.force_decoder = wire.Decoder(wire.FalconForce, key)
         # forces only from the twin, in order, not from the future; a restarted twin is followed
         # once the old one has gone quiet (a force is advisory and zeroed when stale anyway)
-        self.force_guard = StreamGuard("Falcon force", binding=Binding.FOLLOW, senders=frozenset({wire.sender_id_for(force_sender)}),
-                                       rebind_after_s=device.config.stale_force_s)
+        self.force_guard = StreamGuard(
+            "Falcon force",
+            binding=Binding.FOLLOW,
+            senders=frozenset({wire.sender_id_for(force_sender)}),
+            rebind_after_s=device.config.stale_force_s,
+        )
         self.rejected_forces = 0
         self._reject_throttle = Throttle(1.0)
         device.on_sample = self._on_sample
@@ -112,7 +123,13 @@ class FalconNode:
             self.event(wire.Severity.INFO, "BUTTON_RELEASED", f"grip buttons released: 0x{s.released:x}", s.released)
 
     def _on_fault(self, kind: str, text: str) -> None:
-        sev = wire.Severity.INFO if kind == "HOMED" else wire.Severity.ERROR if kind.startswith("DEVICE") else wire.Severity.WARNING
+        sev = (
+            wire.Severity.INFO
+            if kind == "HOMED"
+            else wire.Severity.ERROR
+            if kind.startswith("DEVICE")
+            else wire.Severity.WARNING
+        )
         self.event(sev, kind, text)
 
 
@@ -129,47 +146,128 @@ def _press_spec(spec: str) -> tuple[int, float, float]:
         mask = _BUTTONS[name.strip().upper()]
         return mask, float(t), float(dur) if dur else 0.3
     except (ValueError, KeyError):
-        raise argparse.ArgumentTypeError(f"button press {spec!r} must look like CENTER@2.0 or PLUS@1.5:0.2 (buttons: {', '.join(_BUTTONS)})")
+        raise argparse.ArgumentTypeError(
+            f"button press {spec!r} must look like CENTER@2.0 or PLUS@1.5:0.2 (buttons: {', '.join(_BUTTONS)})"
+        )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_argument_group("device")
     src.add_argument("--mock", action="store_true", help="run against the simulated Falcon (no hardware)")
-    src.add_argument("--firmware", metavar="PATH", help="firmware boot table to upload (Novint's image; not shipped). With --mock, any well-formed boot table")
+    src.add_argument(
+        "--firmware",
+        metavar="PATH",
+        help="firmware boot table to upload (Novint's image; not shipped). With --mock, any well-formed boot table",
+    )
     src.add_argument("--force-firmware", action="store_true", help="upload even if firmware already answers")
     src.add_argument("--serial", help="USB serial number of the Falcon to open (real device)")
-    src.add_argument("--grip", choices=("hand", "scripted"), default="hand", help="mock grip: hand model (forces move it) or a scripted path")
-    src.add_argument("--hand-path", choices=("rest", "circle", "waypoints"), default="rest", help="mock: where the hand goes after the homing gesture")
-    src.add_argument("--waypoint", type=float, nargs=4, action="append", default=[], metavar=("T", "X", "Y", "Z"),
-                     help="mock, --hand-path waypoints: grip at workspace point X Y Z (m, robot base frame) T s after the homing "
-                          "gesture; linear in between, held after the last; the first is also the rest point (repeatable)")
-    src.add_argument("--homing-start-s", type=float, default=0.3, help="mock: when the hand starts the homing gesture, s of mock time (default %(default)s)")
-    src.add_argument("--mock-unplug-after-s", type=float, default=None, metavar="T",
-                     help="mock: the device disappears (USB unplug) T s after the device loop starts (fault tests)")
-    src.add_argument("--mock-press", type=_press_spec, action="append", default=[], metavar="BUTTON@T[:DUR]", help="mock: hold a button at T s (mock time) for DUR s (default 0.3)")
+    src.add_argument(
+        "--grip",
+        choices=("hand", "scripted"),
+        default="hand",
+        help="mock grip: hand model (forces move it) or a scripted path",
+    )
+    src.add_argument(
+        "--hand-path",
+        choices=("rest", "circle", "waypoints"),
+        default="rest",
+        help="mock: where the hand goes after the homing gesture",
+    )
+    src.add_argument(
+        "--waypoint",
+        type=float,
+        nargs=4,
+        action="append",
+        default=[],
+        metavar=("T", "X", "Y", "Z"),
+        help="mock, --hand-path waypoints: grip at workspace point X Y Z (m, robot base frame) T s after the homing "
+        "gesture; linear in between, held after the last; the first is also the rest point (repeatable)",
+    )
+    src.add_argument(
+        "--homing-start-s",
+        type=float,
+        default=0.3,
+        help="mock: when the hand starts the homing gesture, s of mock time (default %(default)s)",
+    )
+    src.add_argument(
+        "--mock-unplug-after-s",
+        type=float,
+        default=None,
+        metavar="T",
+        help="mock: the device disappears (USB unplug) T s after the device loop starts (fault tests)",
+    )
+    src.add_argument(
+        "--mock-press",
+        type=_press_spec,
+        action="append",
+        default=[],
+        metavar="BUTTON@T[:DUR]",
+        help="mock: hold a button at T s (mock time) for DUR s (default 0.3)",
+    )
     net = p.add_argument_group("bus")
-    net.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="loopback Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
-    net.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="loopback Zenoh endpoint to connect to")
+    net.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="loopback Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447",
+    )
+    net.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="loopback Zenoh endpoint to connect to"
+    )
     net.add_argument("--prefix", default=wire.DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     m = p.add_argument_group("workspace mapping (device frame -> robot base frame)")
     d = DEFAULT_MAPPING
-    m.add_argument("--scale", type=float, default=d.scale, help="workspace metres per device metre (default %(default)s)")
-    m.add_argument("--offset", type=float, nargs=3, default=list(d.offset_m), metavar=("X", "Y", "Z"), help="workspace point of the device centre, m (default %(default)s)")
-    m.add_argument("--device-center", type=float, nargs=3, default=list(d.device_center_m), metavar=("X", "Y", "Z"), help="device-frame centre, m (default %(default)s)")
+    m.add_argument(
+        "--scale", type=float, default=d.scale, help="workspace metres per device metre (default %(default)s)"
+    )
+    m.add_argument(
+        "--offset",
+        type=float,
+        nargs=3,
+        default=list(d.offset_m),
+        metavar=("X", "Y", "Z"),
+        help="workspace point of the device centre, m (default %(default)s)",
+    )
+    m.add_argument(
+        "--device-center",
+        type=float,
+        nargs=3,
+        default=list(d.device_center_m),
+        metavar=("X", "Y", "Z"),
+        help="device-frame centre, m (default %(default)s)",
+    )
     m.add_argument("--axes", default="-z,-x,+y", help="workspace x,y,z as signed device axes (default %(default)s)")
-    m.add_argument("--force-scale", type=float, default=d.force_scale, help="device newtons per workspace newton (default %(default)s)")
+    m.add_argument(
+        "--force-scale",
+        type=float,
+        default=d.force_scale,
+        help="device newtons per workspace newton (default %(default)s)",
+    )
     loop = p.add_argument_group("device loop")
     loop.add_argument("--loop-hz", type=float, default=1000.0)
-    loop.add_argument("--stale-force-ms", type=float, default=20.0, help="zero the torque when the force stream is older than this (default %(default)s)")
+    loop.add_argument(
+        "--stale-force-ms",
+        type=float,
+        default=20.0,
+        help="zero the torque when the force stream is older than this (default %(default)s)",
+    )
     loop.add_argument("--max-force", type=float, default=8.0, help="force magnitude limit, N (default %(default)s)")
     net.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
-    p.add_argument("--duration-s", type=float, default=0.0, help="stop after this many seconds (0: run until SIGINT/SIGTERM)")
+    p.add_argument(
+        "--duration-s", type=float, default=0.0, help="stop after this many seconds (0: run until SIGINT/SIGTERM)"
+    )
 
 
 def build_mapping(args) -> WorkspaceMapping:
     axes, signs = parse_axes(args.axes)
     return WorkspaceMapping(
-        scale=args.scale, offset_m=tuple(args.offset), device_center_m=tuple(args.device_center), axes=axes, signs=signs, force_scale=args.force_scale
+        scale=args.scale,
+        offset_m=tuple(args.offset),
+        device_center_m=tuple(args.device_center),
+        axes=axes,
+        signs=signs,
+        force_scale=args.force_scale,
     )
 
 
@@ -177,6 +275,7 @@ def build_mock(args):
     from . import grips, mock
 
     if args.hand_path == "circle":
+
         def after(t: float):
             w = 2 * math.pi * 0.2
             return np.array([0.02 * math.sin(w * t), 0.02 * (1 - math.cos(w * t)), 0.125])
@@ -191,6 +290,7 @@ def build_mock(args):
         def after(t: float):
             return np.array([np.interp(t, times, device_pts[:, i]) for i in range(3)])
     else:
+
         def after(t: float):
             return np.array(grips.REST_M)
 
@@ -211,7 +311,9 @@ def run(args) -> int:
     try:
         key = resolve_key_file(args.key_file)
         mapping = build_mapping(args)
-        config = DeviceConfig(loop_hz=args.loop_hz, stale_force_s=args.stale_force_ms * 1e-3, max_force_n=args.max_force)
+        config = DeviceConfig(
+            loop_hz=args.loop_hz, stale_force_s=args.stale_force_ms * 1e-3, max_force_n=args.max_force
+        )
         keys = wire.Keys(args.prefix)
         image = fw.read_firmware_file(args.firmware)[0] if args.firmware else None
         if args.mock:
@@ -223,7 +325,9 @@ def run(args) -> int:
 
             transport = PyFtdiTransport(serial=args.serial)
         report = fw.ensure_firmware(transport, image, force=args.force_firmware)
-        log.info("firmware: %s", "already running" if report.already_running else f"loaded in {report.attempts} attempt(s)")
+        log.info(
+            "firmware: %s", "already running" if report.already_running else f"loaded in {report.attempts} attempt(s)"
+        )
         bus = ZenohBus(listen=args.listen, connect=args.connect)
     except (fw.FirmwareError, MappingError, KeyFileError, ValueError, OSError) as exc:
         print(f"falcon-driver: error: {exc}", file=sys.stderr)
@@ -246,8 +350,12 @@ def run(args) -> int:
         stop.wait(0.05)
     failed = device.failed
     device.close()
-    log.info("falcon-driver stopped: zero torque sent, transport closed (%d cycles, %d missed replies, %d rejected force records)",
-             device.stats.cycles, device.stats.missed_replies, node.rejected_forces)
+    log.info(
+        "falcon-driver stopped: zero torque sent, transport closed (%d cycles, %d missed replies, %d rejected force records)",
+        device.stats.cycles,
+        device.stats.missed_replies,
+        node.rejected_forces,
+    )
     bus.close()
     return 1 if failed else 0
 

@@ -43,7 +43,9 @@ def ft232r_divisor_word(requested_baud: int) -> int:
     """
     baud = int(requested_baud)
     if not FT232R_MIN_BAUD <= baud <= FT232R_CLOCK_HZ:
-        raise ValueError(f"an FT232R cannot run at {requested_baud} baud (range {FT232R_MIN_BAUD} .. {FT232R_CLOCK_HZ})")
+        raise ValueError(
+            f"an FT232R cannot run at {requested_baud} baud (range {FT232R_MIN_BAUD} .. {FT232R_CLOCK_HZ})"
+        )
     eighths = int(round(8 * FT232R_CLOCK_HZ / baud))
     word = (eighths >> 3) | (_FRAC_CODE[eighths & 7] << 14)
     if word == 1:  # divisor 1

@@ -139,8 +139,12 @@ class MotionSupervisor:
         self.controller = controller
         self.future_tolerance_s = float(future_tolerance_s)
         self.approver_id = approver_id
-        self.guard = StreamGuard("approved command", binding=Binding.EXPLICIT, senders=frozenset({approver_id}),
-                                 future_tolerance_s=future_tolerance_s)
+        self.guard = StreamGuard(
+            "approved command",
+            binding=Binding.EXPLICIT,
+            senders=frozenset({approver_id}),
+            future_tolerance_s=future_tolerance_s,
+        )
         self.guard.disarm()
         self.mode = Mode.HALTED
         self.halt_reason: str | None = NOT_ARMED
@@ -150,7 +154,9 @@ class MotionSupervisor:
         self.approved_seq = 0
         self.approved_stream: tuple[int, int] | None = None  # (sender, session) of approved_seq
         self.accepted = 0
-        self.accepted_out_of_order = 0  # accepted with a seq not above the last of its session (0 by construction; counted)
+        self.accepted_out_of_order = (
+            0  # accepted with a seq not above the last of its session (0 by construction; counted)
+        )
         self.rejected: dict[str, int] = {}
 
     @property
@@ -180,7 +186,9 @@ class MotionSupervisor:
         if age_s > window_s:
             return self._reject("stale", f"approval is {age_s * 1e3:.1f} ms old, limit {window_s * 1e3:.1f} ms")
         if msg.action == ApprovalAction.STOP:
-            step = self.halt("STOPPED_BY_TWIN", 0, "the twin stopped the arm (a fault on its side); the operator must resume")
+            step = self.halt(
+                "STOPPED_BY_TWIN", 0, "the twin stopped the arm (a fault on its side); the operator must resume"
+            )
             return Verdict(True, "stop", "stopped by the approver", step)
         if msg.action != ApprovalAction.MOVE:
             return self._reject("bad_action", f"unknown approval action {msg.action}")
@@ -279,8 +287,12 @@ class ErrorReport:
             return None
         self._reported = True
         if self._code:
-            return EventSpec(int(Severity.ERROR), self._code, "ROBOT_ERROR", f"the robot reported error {self._code}; motion stopped")
-        return EventSpec(int(Severity.ERROR), 0, "ROBOT_ERROR", "the robot reported an error but no error code; motion stopped")
+            return EventSpec(
+                int(Severity.ERROR), self._code, "ROBOT_ERROR", f"the robot reported error {self._code}; motion stopped"
+            )
+        return EventSpec(
+            int(Severity.ERROR), 0, "ROBOT_ERROR", "the robot reported an error but no error code; motion stopped"
+        )
 
     def clear(self) -> None:
         """The operator reset the error."""

@@ -40,6 +40,7 @@ from drivers.guard import Binding, StreamGuard
 from drivers.meca500.controller import ControllerConfig, ErrorReport, EventSpec, Mode, MotionSupervisor, Step
 from drivers.throttle import Throttle
 from drivers.wire import (
+    TEXT_BYTES,
     ApprovedCommand,
     Decoder,
     Encoder,
@@ -50,7 +51,6 @@ from drivers.wire import (
     RobotFlags,
     RobotState,
     Severity,
-    TEXT_BYTES,
     clip_utf8,
     sender_id_for,
 )
@@ -77,7 +77,9 @@ def parse_robot_address(address: str) -> tuple[str, int | None]:
     try:
         ipaddress.ip_address(host)
     except ValueError as exc:
-        raise DriverConfigError(f"robot address {address!r}: {host!r} is not an IP literal (mecademicpy needs one)") from exc
+        raise DriverConfigError(
+            f"robot address {address!r}: {host!r} is not an IP literal (mecademicpy needs one)"
+        ) from exc
     if not port_text:
         return host, None
     if not port_text.isdigit() or not 0 < int(port_text) < 65536:
@@ -109,7 +111,9 @@ class DriverConfig:
     def __post_init__(self) -> None:
         parse_robot_address(self.robot_address)
         if not isinstance(self.key, AuthKey):
-            raise DriverConfigError("no deployment key: the driver trusts no one without one (pcnl-twin keygen, --key-file)")
+            raise DriverConfigError(
+                "no deployment key: the driver trusts no one without one (pcnl-twin keygen, --key-file)"
+            )
         if not self.approver:
             raise DriverConfigError("approver identity is empty")
         if not self.operators or not all(self.operators):
@@ -186,7 +190,9 @@ class Meca500Driver:
             t = threading.Thread(target=target, daemon=True, name=f"meca500-driver-{target.__name__}")
             t.start()
             self._threads.append(t)
-        self._publish_event(EventSpec(Severity.INFO, 0, "DRIVER_READY", f"Meca500 driver ready on {self.config.robot_address}"))
+        self._publish_event(
+            EventSpec(Severity.INFO, 0, "DRIVER_READY", f"Meca500 driver ready on {self.config.robot_address}")
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -262,7 +268,11 @@ class Meca500Driver:
             status = robot.GetStatusRobot(synchronous_update=True, timeout=t)
             if status.error_status:
                 with self._lock:
-                    step = self.supervisor.halt("ROBOT_ERROR", self._last_error_code, "the robot is in error at connection; the operator must reset it")
+                    step = self.supervisor.halt(
+                        "ROBOT_ERROR",
+                        self._last_error_code,
+                        "the robot is in error at connection; the operator must reset it",
+                    )
                 self._publish_events(step)
             # the loop reads the cyclic joint samples, which mecademicpy refuses to give before the first one
             # came: a robot already activated and homed (a restarted driver, a reconnection) gets here sooner
@@ -313,12 +323,18 @@ class Meca500Driver:
         if n is None:
             return
         total = self.approved_decoder.rejected_total + sum(self.supervisor.rejected.values())
-        self._publish_event(EventSpec(Severity.WARNING, n, "REJECTED_COMMAND", f"{reason}: {text} ({n} since the last report, {total} in all)"))
+        self._publish_event(
+            EventSpec(
+                Severity.WARNING, n, "REJECTED_COMMAND", f"{reason}: {text} ({n} since the last report, {total} in all)"
+            )
+        )
 
     def _reject_operator(self, text: str) -> None:
         n = self._operator_throttle.report(time.monotonic())
         if n is not None:
-            self._publish_event(EventSpec(Severity.WARNING, n, "REJECTED_OPERATOR", f"{text} ({n} since the last report)"))
+            self._publish_event(
+                EventSpec(Severity.WARNING, n, "REJECTED_OPERATOR", f"{text} ({n} since the last report)")
+            )
 
     def _on_operator(self, payload: bytes) -> None:
         rec = self.operator_decoder.decode(payload)
@@ -337,7 +353,9 @@ class Meca500Driver:
         if op in (OperatorOp.STOP, OperatorOp.PAUSE_MOTION):
             # a stop never waits behind other operator work
             with self._lock:
-                step = self.supervisor.halt("STOPPED_BY_OPERATOR", 0, f"stopped by operator {rec.message.operator!r}", Severity.INFO)
+                step = self.supervisor.halt(
+                    "STOPPED_BY_OPERATOR", 0, f"stopped by operator {rec.message.operator!r}", Severity.INFO
+                )
                 self._operator_pause = True
             self._carry_out(step)
         self._ops.put((op, rec.message.operator))
@@ -355,7 +373,9 @@ class Meca500Driver:
             except Exception as exc:  # noqa: BLE001 - every failure is published, the worker goes on
                 self._publish_event(EventSpec(Severity.ERROR, 0, "OPERATOR_FAILED", f"{op.name} failed: {exc}"))
                 continue
-            self._publish_event(EventSpec(Severity.INFO, 0, f"OPERATOR_{op.name}", f"{op.name} done (operator {who!r})"))
+            self._publish_event(
+                EventSpec(Severity.INFO, 0, f"OPERATOR_{op.name}", f"{op.name} done (operator {who!r})")
+            )
 
     def _ensure_connected(self) -> None:
         if self._connected and self.robot is not None and self.robot.IsConnected():
@@ -381,7 +401,9 @@ class Meca500Driver:
             r.WaitHomed(timeout=t)
         elif op == OperatorOp.DEACTIVATE:
             with self._lock:
-                self._carry_out(self.supervisor.halt("STOPPED_BY_OPERATOR", 0, "deactivated by the operator", Severity.INFO))
+                self._carry_out(
+                    self.supervisor.halt("STOPPED_BY_OPERATOR", 0, "deactivated by the operator", Severity.INFO)
+                )
             r.DeactivateRobot()
             r.WaitDeactivated(timeout=t)
         elif op == OperatorOp.RESET_ERROR:
@@ -502,7 +524,9 @@ class Meca500Driver:
         elif safety.stop_mask:
             self._fault("SAFETY_STOP", 0, f"safety stop active (mask 0x{int(safety.stop_mask):x}); motion stopped")
         elif now - self._last_rt_change > self.config.monitor_stale_s:
-            self._fault("MONITORING_STALE", 0, f"no new robot sample for {now - self._last_rt_change:.3f} s; motion stopped")
+            self._fault(
+                "MONITORING_STALE", 0, f"no new robot sample for {now - self._last_rt_change:.3f} s; motion stopped"
+            )
         elif not (status.activation_state and status.homing_state):
             if self.supervisor.mode is Mode.TRACKING:
                 self._fault("NOT_READY", 0, "the robot is not activated and homed; motion stopped")
@@ -559,7 +583,14 @@ class Meca500Driver:
             q = tuple(math.radians(v) for v in pos.data[:6])
             qd = tuple(math.radians(v) for v in vel.data[:6]) if vel is not None and vel.enabled else (0.0,) * 6
             self._last_sample = (t_s, q, (0.0,) * 6)
-        msg = RobotState(t_s, q, qd, flags, int(self._last_error_code if flags & RobotFlags.ERROR else 0), self.supervisor.approved_seq)
+        msg = RobotState(
+            t_s,
+            q,
+            qd,
+            flags,
+            int(self._last_error_code if flags & RobotFlags.ERROR else 0),
+            self.supervisor.approved_seq,
+        )
         try:
             self.bus.publish(self.keys.robot_state, self.encoder.encode(msg))
         except Exception as exc:  # noqa: BLE001 - the bus is closing

@@ -28,14 +28,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-activate", action="store_true", help="do not activate and home at start")
     p.add_argument("--loop-rate-hz", type=float, default=500.0)
     p.add_argument("--monitoring-interval-s", type=float, default=0.002)
-    p.add_argument("--staleness-s", type=float, default=0.03, help="age beyond which an approval is stale (default %(default)s)")
-    p.add_argument("--vel-timeout-s", type=float, default=0.03, help="the robot's own velocity-mode timeout (default %(default)s)")
-    p.add_argument("--approver", default="twin-node", help="identity of the only node allowed to approve motion (default %(default)s)")
-    p.add_argument("--operator", action="append", default=None, metavar="NAME",
-                   help="identity whose operator commands are obeyed, repeatable (default: operator)")
+    p.add_argument(
+        "--staleness-s", type=float, default=0.03, help="age beyond which an approval is stale (default %(default)s)"
+    )
+    p.add_argument(
+        "--vel-timeout-s", type=float, default=0.03, help="the robot's own velocity-mode timeout (default %(default)s)"
+    )
+    p.add_argument(
+        "--approver",
+        default="twin-node",
+        help="identity of the only node allowed to approve motion (default %(default)s)",
+    )
+    p.add_argument(
+        "--operator",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="identity whose operator commands are obeyed, repeatable (default: operator)",
+    )
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument("--stats-json", default=None, help="write the driver's counters here at exit")
-    p.add_argument("--monitor-stale-s", type=float, default=0.03, help="no new robot sample for this long stops the arm (default %(default)s)")
+    p.add_argument(
+        "--monitor-stale-s",
+        type=float,
+        default=0.03,
+        help="no new robot sample for this long stops the arm (default %(default)s)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,8 +95,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"meca500-driver: {exc}", file=sys.stderr)
         bus.close()
         return 1
-    print(f"meca500-driver: running, robot {cfg.robot_address}, prefix {cfg.prefix!r}, key {key.key_id}; "
-          "halted until the operator resumes", flush=True)
+    print(
+        f"meca500-driver: running, robot {cfg.robot_address}, prefix {cfg.prefix!r}, key {key.key_id}; "
+        "halted until the operator resumes",
+        flush=True,
+    )
     try:
         done.wait()
     finally:

@@ -18,7 +18,10 @@ URDF_PATH = ASSETS_DIR / "meca500" / "meca500.urdf"
 
 def phantom_files(scene_path=None) -> dict[Path, bytes]:
     """Binary STL bytes of every phantom mesh (the collar from the scene's port), by output path."""
-    return {PHANTOM_DIR / f"{name}.stl": mesh.export(file_type="stl") for name, mesh in phantom.build_phantom(scene_path).items()}
+    return {
+        PHANTOM_DIR / f"{name}.stl": mesh.export(file_type="stl")
+        for name, mesh in phantom.build_phantom(scene_path).items()
+    }
 
 
 def urdf_files(scene_path=None) -> dict[Path, bytes]:

@@ -129,7 +129,7 @@ def kidney_mesh() -> trimesh.Trimesh:
     x = x + KIDNEY_BEND * b * (1.0 - yn**2) - KIDNEY_BEND * b * 0.5
     # Hilum: push the medial surface inward near the middle (monotone in x, so no fold-over).
     medial = np.clip(-v[:, 0], 0.0, None)
-    x = x + KIDNEY_HILUM_DEPTH * b * medial**2 * np.exp(-(yn / 0.35) ** 2 - (v[:, 2] / 0.7) ** 2)
+    x = x + KIDNEY_HILUM_DEPTH * b * medial**2 * np.exp(-((yn / 0.35) ** 2) - (v[:, 2] / 0.7) ** 2)
     mesh = trimesh.Trimesh(vertices=np.column_stack([x, y, z]) + KIDNEY_CENTER, faces=sphere.faces, process=True)
     return mesh
 
@@ -239,7 +239,9 @@ def port_mesh(port: Port) -> trimesh.Trimesh:
     """The sheath collar of ``port`` (phantom frame): a ring with the port's bore radius around
     its axis, standing ``port.length_m`` out of the skin from the entry point."""
     if port.radius_m >= PORT_OUTER_RADIUS_M:
-        raise ValueError(f"the port's bore radius {port.radius_m} m must be below the collar's outer radius {PORT_OUTER_RADIUS_M} m")
+        raise ValueError(
+            f"the port's bore radius {port.radius_m} m must be below the collar's outer radius {PORT_OUTER_RADIUS_M} m"
+        )
     ring = trimesh.creation.annulus(r_min=port.radius_m, r_max=PORT_OUTER_RADIUS_M, height=port.length_m, sections=32)
     outward = -np.asarray(port.axis, dtype=float)  # out of the body
     ring.apply_transform(trimesh.geometry.align_vectors([0.0, 0.0, 1.0], outward))

@@ -22,16 +22,23 @@ import numpy as np
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", required=True)
     b = sub.add_parser("build", help="bake a field file from demonstration files")
-    b.add_argument("--demos", nargs="+", type=Path, required=True,
-                   help="demonstration files (*.csv) or directories of them")
+    b.add_argument(
+        "--demos", nargs="+", type=Path, required=True, help="demonstration files (*.csv) or directories of them"
+    )
     b.add_argument("--out", type=Path, required=True, help="the field file to write (.npz)")
     b.add_argument("--scene", type=Path, default=None, help="scene file (default: assets/scene.toml)")
     b.add_argument("--resample-m", type=float, default=None, help="demonstration re-sampling spacing (m)")
     b.add_argument("--sigma-m", type=float, default=None, help="kernel influence radius sigma (m)")
     b.add_argument("--grid-m", type=float, default=None, help="grid spacing (m, default 0.001)")
     b.add_argument("--margin-m", type=float, default=None, help="box margin around the demonstrations (m)")
-    b.add_argument("--lower", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="box lower corner (m); with --upper replaces the margin box")
+    b.add_argument(
+        "--lower",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="box lower corner (m); with --upper replaces the margin box",
+    )
     b.add_argument("--upper", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"))
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     s = sub.add_parser("show", help="draw force slices of a field file to an image")
@@ -51,7 +58,8 @@ def _build(args) -> int:
     scene = load_scene(args.scene)
     demos = load_demonstrations(args.demos)
     field = PotentialField.from_demonstrations(
-        demos, scene, spacing_m=args.resample_m or DEFAULT_SPACING_M, sigma_m=args.sigma_m or DEFAULT_SIGMA_M)
+        demos, scene, spacing_m=args.resample_m or DEFAULT_SPACING_M, sigma_m=args.sigma_m or DEFAULT_SIGMA_M
+    )
     spacing = args.grid_m or 1e-3
     if (args.lower is None) != (args.upper is None):
         raise ValueError("give both --lower and --upper, or neither")
@@ -63,8 +71,10 @@ def _build(args) -> int:
         baked = bake_field(field, grid, progress=None if args.quiet else bar)
     save_field(args.out, baked)
     st = baked.stats
-    print(f"wrote {args.out}: {len(demos)} demonstrations, {field.n_points} points, grid {grid.shape} "
-          f"at {grid.spacing_m * 1e3:g} mm, {st.values_bytes / 1e6:.1f} MB, baked in {st.seconds:.1f} s")
+    print(
+        f"wrote {args.out}: {len(demos)} demonstrations, {field.n_points} points, grid {grid.shape} "
+        f"at {grid.spacing_m * 1e3:g} mm, {st.values_bytes / 1e6:.1f} MB, baked in {st.seconds:.1f} s"
+    )
     return 0
 
 
@@ -93,8 +103,18 @@ def _show(args) -> int:
         # Arrows show the in-plane direction (unit length 0.8 step); colour is |F|.
         inplane = np.hypot(f[:, a], f[:, b])
         unit = np.where(inplane > 1e-9, 1.0 / np.maximum(inplane, 1e-9), 0.0)
-        q = ax.quiver(x[:, a] * 1e3, x[:, b] * 1e3, f[:, a] * unit, f[:, b] * unit, mag, cmap="viridis",
-                      angles="xy", scale_units="xy", scale=1.0 / (0.8 * args.step_m * 1e3), width=0.003)
+        q = ax.quiver(
+            x[:, a] * 1e3,
+            x[:, b] * 1e3,
+            f[:, a] * unit,
+            f[:, b] * unit,
+            mag,
+            cmap="viridis",
+            angles="xy",
+            scale_units="xy",
+            scale=1.0 / (0.8 * args.step_m * 1e3),
+            width=0.003,
+        )
         near = np.abs(pts[:, fixed] - centre[fixed]) < 0.01
         ax.plot(pts[~near, a] * 1e3, pts[~near, b] * 1e3, ".", color="0.7", ms=1, label="demonstrations")
         ax.plot(pts[near, a] * 1e3, pts[near, b] * 1e3, ".", color="k", ms=2, label="within 10 mm of the slice")

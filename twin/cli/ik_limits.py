@@ -19,7 +19,9 @@ from ik.tracking import FIG5_ENTRY_M, fig5_experiment
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("out/ik-limits"), help="output directory (default out/ik-limits)")
-    p.add_argument("--entry", type=float, nargs=3, default=FIG5_ENTRY_M, metavar=("X", "Y", "Z"), help="entry point, metres")
+    p.add_argument(
+        "--entry", type=float, nargs=3, default=FIG5_ENTRY_M, metavar=("X", "Y", "Z"), help="entry point, metres"
+    )
     p.add_argument("--points", type=int, default=401, help="samples along the reference path")
     p.add_argument("--tool-length", type=float, default=0.150, help="tool length, metres")
 
@@ -29,7 +31,11 @@ def write_csv(path: Path, default_run, modified_run) -> None:
         w = csv.writer(f)
         head = ["i", "tip_x_m", "tip_y_m", "tip_z_m"]
         for tag in ("default", "modified"):
-            head += [f"{tag}_q{j + 1}_rad" for j in range(6)] + [f"{tag}_tip_error_m", f"{tag}_rcm_error_m", f"{tag}_converged"]
+            head += [f"{tag}_q{j + 1}_rad" for j in range(6)] + [
+                f"{tag}_tip_error_m",
+                f"{tag}_rcm_error_m",
+                f"{tag}_converged",
+            ]
         w.writerow(head)
         for i in range(len(default_run.path)):
             row = [i, *default_run.path[i]]

@@ -14,7 +14,9 @@ from pathlib import Path
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="where to write the key file")
-    p.add_argument("--force", action="store_true", help="replace an existing key file (every node then needs the new one)")
+    p.add_argument(
+        "--force", action="store_true", help="replace an existing key file (every node then needs the new one)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,13 +23,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from twin.console import VERBS
 
     p.add_argument("action", choices=["status", *VERBS], help="what to do")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint of a node, repeatable")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on, repeatable")
+    p.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint of a node, repeatable"
+    )
+    p.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on, repeatable"
+    )
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument("--name", default="operator", help="operator identity the nodes obey (default %(default)s)")
     p.add_argument("--timeout-s", type=float, default=10.0, help="how long to wait for the nodes (default %(default)s)")
-    p.add_argument("--listen-s", type=float, default=1.0, help="status: how long to gather events (default %(default)s)")
+    p.add_argument(
+        "--listen-s", type=float, default=1.0, help="status: how long to gather events (default %(default)s)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,7 +56,9 @@ def run(args: argparse.Namespace) -> int:
         console = OperatorConsole(bus, key, Keys(args.prefix), name=args.name)
         if args.action == "status":
             console.wait_for(lambda: console.robot is not None and console.twin is not None, args.timeout_s)
-            time.sleep(max(0.0, args.listen_s))  # gather what the nodes say for a moment (a display, not a synchronisation)
+            time.sleep(
+                max(0.0, args.listen_s)
+            )  # gather what the nodes say for a moment (a display, not a synchronisation)
             for line in console.status_lines():
                 print(line)
             return 0 if console.robot is not None else 1

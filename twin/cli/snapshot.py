@@ -17,7 +17,9 @@ from twin.scene import SceneError, load_scene
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", type=Path, default=None, help="scene file (default assets/scene.toml)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--q", type=float, nargs=6, metavar="Q", help="joint angles q1..q6, rad (default: the scene's home_q)")
+    g.add_argument(
+        "--q", type=float, nargs=6, metavar="Q", help="joint angles q1..q6, rad (default: the scene's home_q)"
+    )
     g.add_argument("--stone", help="pose the arm at the RCM access to this stone (constrained IK through the port)")
     p.add_argument("--out", type=Path, default=Path("out/snapshot.png"), help="PNG to write (default out/snapshot.png)")
     p.add_argument("--width", type=int, default=960, help="image width, pixels")
@@ -37,7 +39,10 @@ def run(args: argparse.Namespace) -> int:
         from twin.scene_check import check_stone_access
 
         if args.stone not in scene.stones:
-            print(f"pcnl-twin snapshot: unknown stone {args.stone!r}; the scene has {sorted(scene.stones)}", file=sys.stderr)
+            print(
+                f"pcnl-twin snapshot: unknown stone {args.stone!r}; the scene has {sorted(scene.stones)}",
+                file=sys.stderr,
+            )
             return 2
         access = {a.stone: a for a in check_stone_access(scene)}[args.stone]
         if not access.converged:

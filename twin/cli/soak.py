@@ -15,7 +15,9 @@ from pathlib import Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, default=10.0, help="how long to run (default %(default)s)")
     p.add_argument("--seed", type=int, default=1, help="seed of the fault schedule (default %(default)s)")
-    p.add_argument("--warmup-s", type=float, default=90.0, help="teleoperation before the memory baseline (default %(default)s)")
+    p.add_argument(
+        "--warmup-s", type=float, default=90.0, help="teleoperation before the memory baseline (default %(default)s)"
+    )
     p.add_argument("--out", type=Path, default=None, help="keep the nodes' logs and a summary.json here")
 
 
@@ -24,10 +26,26 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-    summary = run_soak(args.minutes * 60.0, seed=args.seed, log_dir=args.out, warmup_s=args.warmup_s, progress=lambda s: print(s, flush=True))
+    summary = run_soak(
+        args.minutes * 60.0,
+        seed=args.seed,
+        log_dir=args.out,
+        warmup_s=args.warmup_s,
+        progress=lambda s: print(s, flush=True),
+    )
     print(summary.line(), flush=True)
     if args.out is not None:
-        (args.out / "summary.json").write_text(json.dumps({"ok": summary.ok, "line": summary.line(), "faults": summary.faults,
-                                                           "failures": [f.fault + ": " + f.detail for f in summary.failures],
-                                                           "rss_growth": summary.rss_growth}, indent=2) + "\n")
+        (args.out / "summary.json").write_text(
+            json.dumps(
+                {
+                    "ok": summary.ok,
+                    "line": summary.line(),
+                    "faults": summary.faults,
+                    "failures": [f.fault + ": " + f.detail for f in summary.failures],
+                    "rss_growth": summary.rss_growth,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
     return 0 if summary.ok else 1

@@ -42,13 +42,29 @@ def write_figures(res: WorkspaceResult, scene, out: Path) -> tuple[Path, Path]:
     fig = plt.figure(figsize=(8, 6.5))
     ax = fig.add_subplot(111, projection="3d")
     k = scene.kidney.mesh
-    ax.plot_trisurf(k.vertices[:, 0] * mm, k.vertices[:, 1] * mm, k.vertices[:, 2] * mm, triangles=k.faces, color=(0.6, 0.6, 0.65, 0.08), linewidth=0)
+    ax.plot_trisurf(
+        k.vertices[:, 0] * mm,
+        k.vertices[:, 1] * mm,
+        k.vertices[:, 2] * mm,
+        triangles=k.faces,
+        color=(0.6, 0.6, 0.65, 0.08),
+        linewidth=0,
+    )
     edge = outline_mask(res)
     p = res.points_m[edge] * mm
     ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=2, c="red", depthshade=False, label="outline of the reachable workspace")
     X, Y = np.meshgrid(xs * mm, ys * mm, indexing="ij")
     if np.any(np.isfinite(top)):
-        ax.plot_surface(X, Y, np.where(np.isfinite(top), top * mm, np.nan), cmap="jet", alpha=0.7, linewidth=0, vmin=np.nanmin(top) * mm, vmax=np.nanmax(top) * mm)
+        ax.plot_surface(
+            X,
+            Y,
+            np.where(np.isfinite(top), top * mm, np.nan),
+            cmap="jet",
+            alpha=0.7,
+            linewidth=0,
+            vmin=np.nanmin(top) * mm,
+            vmax=np.nanmax(top) * mm,
+        )
     ax.scatter([port[0]], [port[1]], [port[2]], c="k", s=30, marker="v", label="entry point (rcm)")
     ax.set_xlabel("x-axis (mm)")
     ax.set_ylabel("y-axis (mm)")
@@ -65,7 +81,13 @@ def write_figures(res: WorkspaceResult, scene, out: Path) -> tuple[Path, Path]:
         cs = ax.contourf(X, Y, np.where(np.isfinite(top), top * mm, np.nan), levels=12, cmap="jet")
         fig.colorbar(cs, ax=ax, label="top surface z (mm)")
     kb = scene.kidney.mesh.bounds * mm
-    ax.plot([kb[0][0], kb[1][0], kb[1][0], kb[0][0], kb[0][0]], [kb[0][1], kb[0][1], kb[1][1], kb[1][1], kb[0][1]], "k:", lw=0.8, label="kidney bounds")
+    ax.plot(
+        [kb[0][0], kb[1][0], kb[1][0], kb[0][0], kb[0][0]],
+        [kb[0][1], kb[0][1], kb[1][1], kb[1][1], kb[0][1]],
+        "k:",
+        lw=0.8,
+        label="kidney bounds",
+    )
     ax.plot(port[0], port[1], "kv", label="entry point (rcm)")
     ax.set_xlabel("x-axis (mm)")
     ax.set_ylabel("y-axis (mm)")
@@ -82,9 +104,16 @@ def write_outputs(res: WorkspaceResult, scene, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(
         out / "workspace.npz",
-        points_m=res.points_m, index=res.index, in_collecting_system=res.in_collecting_system,
-        converged=res.converged, reachable=res.reachable, gate_ok=res.gate_ok, q=res.q,
-        surface_angle_deg=res.surface_angle_deg, codes=np.array(res.codes), step_m=res.step_m,
+        points_m=res.points_m,
+        index=res.index,
+        in_collecting_system=res.in_collecting_system,
+        converged=res.converged,
+        reachable=res.reachable,
+        gate_ok=res.gate_ok,
+        q=res.q,
+        surface_angle_deg=res.surface_angle_deg,
+        codes=np.array(res.codes),
+        step_m=res.step_m,
         port_m=np.asarray(scene.port.center_m),
     )
     p3, p2 = write_figures(res, scene, out)

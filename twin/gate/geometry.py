@@ -274,9 +274,7 @@ class CollarTube:
     axial_hi_m: float
 
     @classmethod
-    def from_mesh(
-        cls, mesh: trimesh.Trimesh, center_m, axis, bore_radius_m: float, tol_m: float = 1e-6
-    ) -> CollarTube:
+    def from_mesh(cls, mesh: trimesh.Trimesh, center_m, axis, bore_radius_m: float, tol_m: float = 1e-6) -> CollarTube:
         """The tube of a collar mesh (base frame) around the port axis. GeometryError if the mesh
         reaches into the nominal bore (closer than ``bore_radius_m - tol_m`` to the axis)."""
         c = np.asarray(center_m, float)

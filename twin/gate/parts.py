@@ -76,7 +76,17 @@ class RobotPart:
     its link frame is ``local_R`` (row-major) and ``local_p``."""
 
     __slots__ = (
-        "name", "link", "local_R", "local_p", "r_env", "r_self", "env", "self_obj", "seg", "seg_r_env", "seg_r_self",
+        "name",
+        "link",
+        "local_R",
+        "local_p",
+        "r_env",
+        "r_self",
+        "env",
+        "self_obj",
+        "seg",
+        "seg_r_env",
+        "seg_r_self",
     )
 
     def __init__(self, shape: rg.Shape, env_margin: float, self_margin_half: float):
@@ -124,7 +134,15 @@ class Placement:
     transform only when a check first asks for them (most parts are near nothing)."""
 
     __slots__ = (
-        "frames", "shaft_rotation", "axis", "root", "tip", "link_centres", "_centres", "_segments", "_transforms",
+        "frames",
+        "shaft_rotation",
+        "axis",
+        "root",
+        "tip",
+        "link_centres",
+        "_centres",
+        "_segments",
+        "_transforms",
     )
 
     def __init__(self, frames, shaft: RobotPart, tool_length_m: float, local_link_centres):

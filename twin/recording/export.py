@@ -118,9 +118,7 @@ def export_csv(recording_path: Path | str, out_dir: Path | str) -> CsvExport:
         truncated = bool(recording.truncated)
     except RecordingError as exc:
         raise ExportError(f"{path}: not a readable recording ({exc})") from None
-    incomplete = tuple(
-        name for name in trials if name not in ends or ends[name].get("samples") != len(rows[name])
-    )
+    incomplete = tuple(name for name in trials if name not in ends or ends[name].get("samples") != len(rows[name]))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = []

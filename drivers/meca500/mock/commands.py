@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Callable, Mapping
+from typing import TYPE_CHECKING
 
 from .motion import Motion
 from .pose import DEG_PER_RAD, N_JOINTS, pose_from_joints
@@ -136,34 +137,38 @@ def _require_motion_ok(m: MockMeca500) -> None:
 # ---------------------------------------------------------------------- tables
 
 #: Commands answered with one line built from the state; their arguments are not looked at.
-GETTERS: Mapping[str, Callable[[MockMeca500], str]] = MappingProxyType({
-    "GetRobotSerial": lambda m: f"[2083][{SERIAL}]",
-    "GetFwVersionFull": lambda m: f"[2082][{FIRMWARE}.1-mock]",
-    "GetFwVersion": lambda m: f"[2081][v{FIRMWARE}]",
-    "GetProductType": lambda m: "[2084][Meca500]",
-    "GetRealTimeMonitoring": _rt_codes_message,
-    "GetMonitoringInterval": lambda m: f"[2116][{m.monitoring_interval_s:.6f}]",
-    "GetStatusRobot": lambda m: status_message(m.arm.status_tuple()),
-    "GetRtTargetJointPos": lambda m: f"[2200][{robot_time_us()},{_degrees(m.arm.q)}]",
-    "GetRtJointPos": lambda m: f"[2210][{robot_time_us()},{_degrees(m.arm.q)}]",
-    "GetRtJointVel": lambda m: f"[2212][{robot_time_us()},{_degrees(m.arm.qd)}]",
-    "GetRtTargetJointVel": lambda m: f"[2202][{robot_time_us()},{_degrees(m.arm.qd)}]",
-    "GetRtTargetCartPos": lambda m: f"[2201][{robot_time_us()},{_pose(m)}]",
-    "GetRtCartPos": lambda m: f"[2211][{robot_time_us()},{_pose(m)}]",
-    "GetJoints": lambda m: f"[2026][{_degrees(m.arm.q)}]",
-    "GetPose": lambda m: f"[2027][{_pose(m)}]",
-    "GetJointVel": lambda m: f"[2152][{m.arm.joint_vel_pct:.6f}]",
-    "GetBlending": lambda m: f"[2150][{m.arm.blending_pct:.6f}]",
-    "GetVelTimeout": lambda m: f"[2159][{m.arm.vel_timeout_s:.6f}]",
-})
+GETTERS: Mapping[str, Callable[[MockMeca500], str]] = MappingProxyType(
+    {
+        "GetRobotSerial": lambda m: f"[2083][{SERIAL}]",
+        "GetFwVersionFull": lambda m: f"[2082][{FIRMWARE}.1-mock]",
+        "GetFwVersion": lambda m: f"[2081][v{FIRMWARE}]",
+        "GetProductType": lambda m: "[2084][Meca500]",
+        "GetRealTimeMonitoring": _rt_codes_message,
+        "GetMonitoringInterval": lambda m: f"[2116][{m.monitoring_interval_s:.6f}]",
+        "GetStatusRobot": lambda m: status_message(m.arm.status_tuple()),
+        "GetRtTargetJointPos": lambda m: f"[2200][{robot_time_us()},{_degrees(m.arm.q)}]",
+        "GetRtJointPos": lambda m: f"[2210][{robot_time_us()},{_degrees(m.arm.q)}]",
+        "GetRtJointVel": lambda m: f"[2212][{robot_time_us()},{_degrees(m.arm.qd)}]",
+        "GetRtTargetJointVel": lambda m: f"[2202][{robot_time_us()},{_degrees(m.arm.qd)}]",
+        "GetRtTargetCartPos": lambda m: f"[2201][{robot_time_us()},{_pose(m)}]",
+        "GetRtCartPos": lambda m: f"[2211][{robot_time_us()},{_pose(m)}]",
+        "GetJoints": lambda m: f"[2026][{_degrees(m.arm.q)}]",
+        "GetPose": lambda m: f"[2027][{_pose(m)}]",
+        "GetJointVel": lambda m: f"[2152][{m.arm.joint_vel_pct:.6f}]",
+        "GetBlending": lambda m: f"[2150][{m.arm.blending_pct:.6f}]",
+        "GetVelTimeout": lambda m: f"[2159][{m.arm.vel_timeout_s:.6f}]",
+    }
+)
 
 #: One-argument commands answered with one line built from that argument.
-ACKNOWLEDGED: Mapping[str, Callable[[float], str]] = MappingProxyType({
-    "SyncCmdQueue": lambda v: f"[2097][{int(v)}]",
-    "ConnectionWatchdog": lambda v: "[2177][1]",
-    "SetEob": lambda v: "[2054][End of block is enabled.]" if v else "[2055][End of block is disabled.]",
-    "SetEom": lambda v: "[2052][End of movement is enabled.]" if v else "[2053][End of movement is disabled.]",
-})
+ACKNOWLEDGED: Mapping[str, Callable[[float], str]] = MappingProxyType(
+    {
+        "SyncCmdQueue": lambda v: f"[2097][{int(v)}]",
+        "ConnectionWatchdog": lambda v: "[2177][1]",
+        "SetEob": lambda v: "[2054][End of block is enabled.]" if v else "[2055][End of block is disabled.]",
+        "SetEom": lambda v: "[2052][End of movement is enabled.]" if v else "[2053][End of movement is disabled.]",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -177,27 +182,31 @@ class QueuedSetting:
 
 
 #: Settings queued behind the motion while activated (applied at once otherwise); no reply.
-QUEUED_SETTINGS: Mapping[str, QueuedSetting] = MappingProxyType({
-    "SetJointVel": QueuedSetting("joint_vel_pct", 0.001, 100.0, "joint velocity %"),
-    "SetJointAcc": QueuedSetting("joint_acc_pct", 0.001, 150.0, "joint acceleration %"),
-    "SetBlending": QueuedSetting("blending_pct", 0.0, 100.0, "blending %"),
-    "SetVelTimeout": QueuedSetting("vel_timeout_s", 0.001, 1.0, "velocity timeout s"),
-})
+QUEUED_SETTINGS: Mapping[str, QueuedSetting] = MappingProxyType(
+    {
+        "SetJointVel": QueuedSetting("joint_vel_pct", 0.001, 100.0, "joint velocity %"),
+        "SetJointAcc": QueuedSetting("joint_acc_pct", 0.001, 150.0, "joint acceleration %"),
+        "SetBlending": QueuedSetting("blending_pct", 0.0, 100.0, "blending %"),
+        "SetVelTimeout": QueuedSetting("vel_timeout_s", 0.001, 1.0, "velocity timeout s"),
+    }
+)
 
 #: Settings the mock accepts (with this many arguments) and ignores; no reply.
-IGNORED_SETTINGS: Mapping[str, tuple[int, ...]] = MappingProxyType({
-    "SetRtc": (1,),
-    "SetCartLinVel": (1,),
-    "SetCartAngVel": (1,),
-    "SetCartAcc": (1,),
-    "SetAutoConf": (1,),
-    "SetAutoConfTurn": (1,),
-    "SetConf": (3,),
-    "SetConfTurn": (1,),
-    "SetTrf": (6,),
-    "SetWrf": (6,),
-    "SetJointVelLimit": (1,),
-})
+IGNORED_SETTINGS: Mapping[str, tuple[int, ...]] = MappingProxyType(
+    {
+        "SetRtc": (1,),
+        "SetCartLinVel": (1,),
+        "SetCartAngVel": (1,),
+        "SetCartAcc": (1,),
+        "SetAutoConf": (1,),
+        "SetAutoConfTurn": (1,),
+        "SetConf": (3,),
+        "SetConfTurn": (1,),
+        "SetTrf": (6,),
+        "SetWrf": (6,),
+        "SetJointVelLimit": (1,),
+    }
+)
 
 
 def _getter(build: Callable[[MockMeca500], str]) -> Handler:

@@ -74,7 +74,9 @@ class FaultServer:
             elif op == "motion_error":
                 m.inject_motion_error(int(rest[0]) if rest else 3005)
             elif op == "motion_error_status_first":
-                m.inject_motion_error_status_first(int(rest[0]) if rest else 3005, delay_s=float(rest[1]) if len(rest) > 1 else 0.02)
+                m.inject_motion_error_status_first(
+                    int(rest[0]) if rest else 3005, delay_s=float(rest[1]) if len(rest) > 1 else 0.02
+                )
             elif op == "safety_stop" and rest and rest[0] in ("on", "off"):
                 m.inject_safety_stop(rest[0] == "on")
             elif op == "record":
@@ -92,7 +94,7 @@ class FaultServer:
         while not self._stop.is_set():
             try:
                 conn, _ = self._srv.accept()
-            except (socket.timeout, OSError):
+            except (TimeoutError, OSError):
                 continue
             with conn:
                 conn.settimeout(2.0)

@@ -40,7 +40,13 @@ class SimulatedArm:
     ``("move", Motion)``, ``("rel", dq rad)``, ``("vel", qd rad/s)``, ``("pose", pose, linear)``.
     """
 
-    def __init__(self, limits: JointLimits = DEFAULT_LIMITS, activation_s: float = 0.05, homing_s: float = 0.05, record_len: int = 60000):
+    def __init__(
+        self,
+        limits: JointLimits = DEFAULT_LIMITS,
+        activation_s: float = 0.05,
+        homing_s: float = 0.05,
+        record_len: int = 60000,
+    ):
         self.limits = limits
         self.kin = Meca500()
         self.activation_s = activation_s

@@ -8,7 +8,7 @@ x, y, z in mm and mobile XYZ Euler angles in degrees. The kinematics are :class:
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -83,7 +83,9 @@ def solve_pose(kin: Meca500, target: np.ndarray, q0, iterations: int = 80, tol_m
     return None
 
 
-def plan_pose(kin: Meca500, q_rad, pose, linear: bool, limit_violation: Callable[[list[float]], str | None]) -> list | str:
+def plan_pose(
+    kin: Meca500, q_rad, pose, linear: bool, limit_violation: Callable[[list[float]], str | None]
+) -> list | str:
     """The joint targets of a move from ``q_rad`` to ``pose``: one for ``MovePose``, up to 50 along
     the straight line for ``MoveLin``; or the robot's error text when the pose or the line is out of
     reach (``limit_violation(q)`` names a joint limit that ``q`` breaks, None if none)."""

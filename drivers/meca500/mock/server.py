@@ -68,7 +68,7 @@ class MockMeca500:
 
     # ------------------------------------------------------------------ lifecycle
 
-    def start(self) -> "MockMeca500":
+    def start(self) -> MockMeca500:
         srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         srv.bind((self.host, self._req_port))
@@ -90,7 +90,7 @@ class MockMeca500:
         if self._server is not None:
             self._server.close()
 
-    def __enter__(self) -> "MockMeca500":
+    def __enter__(self) -> MockMeca500:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -138,7 +138,9 @@ class MockMeca500:
             self.arm.enter_error(code, text, out)
             self._send_locked(out)
 
-    def inject_motion_error_status_first(self, code: int = 3005, text: str = "Motion error (injected).", delay_s: float = 0.02) -> None:
+    def inject_motion_error_status_first(
+        self, code: int = 3005, text: str = "Motion error (injected).", delay_s: float = 0.02
+    ) -> None:
         """A motion error reported status first: the ``[2007]`` push with es=1 goes out at once, the
         ``[code][text]`` message ``delay_s`` later (unless the error was reset in between).
 
@@ -198,7 +200,7 @@ class MockMeca500:
         while not self._stop.is_set():
             try:
                 conn, _ = self._server.accept()
-            except (socket.timeout, OSError):
+            except (TimeoutError, OSError):
                 continue
             with self._lock:
                 busy = self._client is not None
@@ -227,7 +229,7 @@ class MockMeca500:
             while not self._stop.is_set():
                 try:
                     chunk = conn.recv(4096)
-                except socket.timeout:
+                except TimeoutError:
                     continue
                 if not chunk:
                     break
