@@ -4,15 +4,21 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: test rehearse bench soak unit hil clean
+.PHONY: test lint rehearse bench soak unit hil clean
 
 $(STAMP): pyproject.toml setup.py ik/_ckernel.c
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,lint]'
 	touch $(STAMP)
 
-test: $(STAMP)
+# ruff (lint rules and formatting) and mypy (files and strictness in pyproject.toml); part of make test
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+test: lint
 	$(PY) -m pytest unit_tests hil_tests -q
 	# the pure-Python IK fallback (used where no C compiler built ik._ckernel) gets the same ik tests
 	PCNL_IK_PURE_PYTHON=1 $(PY) -m pytest unit_tests/test_ik_kinematics.py unit_tests/test_ik_reparam.py unit_tests/test_ik_rcm.py unit_tests/test_ik_limits_experiment.py -q
@@ -34,4 +40,4 @@ soak: $(STAMP)
 	$(VENV)/bin/pcnl-twin soak --minutes 10 --out out/soak
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info
+	rm -rf $(VENV) .pytest_cache .hypothesis .mypy_cache .ruff_cache build *.egg-info

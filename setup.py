@@ -9,6 +9,9 @@ import sys
 from setuptools import Extension, setup
 
 # No floating-point contraction (FMA): the kernel must round like the Python reference loop.
-_FLAGS = [] if sys.platform == "win32" else ["-O2", "-std=c99", "-ffp-contract=off", "-fno-fast-math"]
+# -Wall -Wextra: it compiles clean (unit_tests/test_ik_ckernel.py adds -Werror, so a new warning fails).
+_FLAGS = (
+    [] if sys.platform == "win32" else ["-O2", "-std=c99", "-ffp-contract=off", "-fno-fast-math", "-Wall", "-Wextra"]
+)
 
 setup(ext_modules=[Extension("ik._ckernel", sources=["ik/_ckernel.c"], extra_compile_args=_FLAGS, optional=True)])

@@ -165,7 +165,8 @@ def main(argv=None) -> dict:
     )
     print(
         f"\ndriver compute per cycle (sum of medians: encode + decode + FK + force map): {driver_sum:.1f} us "
-        f"= {driver_sum / 10:.1f} % of the 1 ms cycle; {driver_sum / costs['peer: wire.encode FalconState']['median_us']:.1f} x one wire encode"
+        f"= {driver_sum / 10:.1f} % of the 1 ms cycle; "
+        f"{driver_sum / costs['peer: wire.encode FalconState']['median_us']:.1f} x one wire encode"
     )
     result = {
         "loop": loop,
@@ -178,7 +179,8 @@ def main(argv=None) -> dict:
         "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
     }
     print(
-        f"1-min load average before/after: {load_before:.2f} / {result['load_average_1min']['after']:.2f} on {os.cpu_count()} CPUs"
+        f"1-min load average before/after: {load_before:.2f} / {result['load_average_1min']['after']:.2f} "
+        f"on {os.cpu_count()} CPUs"
     )
     path = write_result("falcon", result)
     print(f"wrote {path}")

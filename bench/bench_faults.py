@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> None:
             for name in FaultMatrix.FAULTS:
                 try:
                     results[name].append(fm.run(name))
-                except Exception as exc:  # noqa: BLE001 - a row that could not run is reported as such
+                except Exception as exc:  # broad on purpose: a row that could not run is reported as such
                     print(f"  {name}: could not run: {type(exc).__name__}: {str(exc)[:200]}")
     finally:
         spurious, restarts = fm.spurious_stops, fm.rig_restarts
@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> None:
             extra = ""
             if ratios:
                 extra = (
-                    f"approval rate {min(ratios) * 100:.0f} % (min), tracking p95 {np.median([a for a, _ in trk]) * 1e3:.1f} -> "
+                    f"approval rate {min(ratios) * 100:.0f} % (min), "
+                    f"tracking p95 {np.median([a for a, _ in trk]) * 1e3:.1f} -> "
                     f"{np.median([b for _, b in trk]) * 1e3:.1f} mm"
                 )
             rows.append(
@@ -93,7 +94,8 @@ def main(argv: list[str] | None = None) -> None:
                 "tracking_p95_m": trk,
             }
     print_table(
-        f"fault matrix ({rounds} rounds, load {os.getloadavg()[0]:.1f}; spurious stops {spurious}; rig restarts {restarts})",
+        f"fault matrix ({rounds} rounds, load {os.getloadavg()[0]:.1f}; "
+        f"spurious stops {spurious}; rig restarts {restarts})",
         ["fault", "n", "rest median ms", "rest max ms", "check", "goal"],
         rows,
     )

@@ -31,11 +31,11 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import gc_paused, print_table, stats_us, write_result  # noqa: E402
-from haptics.bake import bake_field, truncated_terms  # noqa: E402
-from haptics.baked import GridSpec  # noqa: E402
-from haptics.field import PotentialField  # noqa: E402
-from haptics.profile import FieldGeometry  # noqa: E402
+from bench.common import gc_paused, print_table, stats_us, write_result
+from haptics.bake import bake_field, truncated_terms
+from haptics.baked import GridSpec
+from haptics.field import PotentialField
+from haptics.profile import FieldGeometry
 
 BOX_LO = np.array([-0.060, -0.060, -0.090])
 BOX_HI = np.array([0.060, 0.060, 0.060])

@@ -153,7 +153,7 @@ def main(argv=None) -> dict:
                     q = r.q if r.converged else q
             for name, peer in peers.items():
                 q = qref[0]
-                for t, qr in zip(pts[1:], qref[1:]):
+                for t, qr in zip(pts[1:], qref[1:], strict=True):
                     pos, orn = peer.pose(robot, qr)
                     t0 = time.perf_counter()
                     qs = peer.solve(pos, orn, q)
@@ -209,7 +209,8 @@ def main(argv=None) -> dict:
     print()
     if OURS_C in warm:
         print(
-            f"warm median ratio C kernel / pybullet(1e-3):   {results['warm_ratio_c_kernel_over_pybullet']:.3f}  (target <= 0.5)"
+            f"warm median ratio C kernel / pybullet(1e-3):   {results['warm_ratio_c_kernel_over_pybullet']:.3f}"
+            "  (target <= 0.5)"
         )
     print(f"warm median ratio pure Python / pybullet(1e-3): {results['warm_ratio_pure_python_over_pybullet']:.3f}")
     path = write_result("ik", results)

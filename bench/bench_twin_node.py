@@ -91,6 +91,8 @@ def run_bench() -> dict:
             "500",
             "--stats-json",
             str(stats_path),
+            "--sessions-dir",
+            str(tmp / "sessions"),
         ],
         cwd=REPO,
         env=env,
@@ -201,7 +203,7 @@ def run_bench() -> dict:
                 target["gen"] += 1
             gen = target["gen"]
 
-            def moved():
+            def moved(gen=gen, n0=n0, q_settled=q_settled):
                 with lock:
                     if target["stamped_gen"] != gen:
                         return None

@@ -130,7 +130,8 @@ def resolve_key_file(path: str | os.PathLike | None) -> AuthKey:
         env = os.environ.get(KEY_FILE_ENV)
         if not env:
             raise KeyFileError(
-                f"no deployment key: pass --key-file FILE or set {KEY_FILE_ENV} (make one with 'pcnl-twin keygen --out FILE'); "
+                f"no deployment key: pass --key-file FILE or set {KEY_FILE_ENV} "
+                "(make one with 'pcnl-twin keygen --out FILE'); "
                 "a node without a key trusts no one and does not run"
             )
         path = env

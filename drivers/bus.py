@@ -46,7 +46,9 @@ it unless it is called from a callback). After ``close()``, ``publish``, ``subsc
 twice.
 
 Zenoh configuration is loopback-only by default: multicast and gossip scouting off,
-listening and connecting on 127.0.0.1 endpoints given explicitly.
+listening and connecting on 127.0.0.1 endpoints given explicitly. A node deployed across a
+lab's machines gets its ``zenoh.Config`` from :mod:`drivers.bus_config` (TLS with mutual
+authentication, access control per certificate, a router) and passes it as ``config``.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ import threading
 import time
 from collections import defaultdict, deque
 from collections.abc import Callable, Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 Callback = Callable[[bytes], None]
 
@@ -333,7 +335,7 @@ class _RingMailbox:
     def drain(self) -> list[bytes]:
         if self._bus.closed:
             raise _closed_error(self._bus)
-        out = []
+        out: list[bytes] = []
         while True:
             sample = self._sub.try_recv()
             if sample is None:
@@ -342,14 +344,18 @@ class _RingMailbox:
 
 
 class ZenohBus:
-    """A Zenoh session (peer mode, loopback only) behind the :class:`Bus` interface."""
+    """A Zenoh session behind the :class:`Bus` interface: peer mode on loopback
+    (:func:`loopback_config` of ``listen`` and ``connect``), or the ready ``config``
+    that :func:`drivers.bus_config.bus_from_args` builds (then no ``listen``/``connect``)."""
 
-    def __init__(self, listen: Sequence[str] = (), connect: Sequence[str] = ()):
+    def __init__(self, listen: Sequence[str] = (), connect: Sequence[str] = (), *, config=None):
         import zenoh
 
+        if config is not None and (listen or connect):
+            raise ValueError("give ZenohBus either listen/connect endpoints or a config, not both")
         self._zenoh = zenoh
-        self.session = zenoh.open(loopback_config(listen, connect))
-        self._pubs: dict[str, object] = {}
+        self.session = zenoh.open(loopback_config(listen, connect) if config is None else config)
+        self._pubs: dict[str, Any] = {}  # zenoh publishers
         self._subs: list[_Subscription] = []
         self._lock = threading.Lock()
         self._closed = False

@@ -38,7 +38,7 @@ import time
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, TypeVar, cast, overload
 
 from drivers.auth import TAG_BYTES, AuthKey
 
@@ -188,7 +188,7 @@ class FalconHoming(IntFlag):
 # --------------------------------------------------------------------------- schemas
 
 
-def _check_finite(name: str, values) -> None:
+def _check_finite(name: str, values: object) -> None:
     for v in values if isinstance(values, tuple) else (values,):
         if isinstance(v, float) and not math.isfinite(v):
             raise WireError("non_finite", f"field {name!r} is not finite ({v})")
@@ -207,7 +207,7 @@ class Message:
     LAYOUT: ClassVar[tuple[tuple[str, str, int], ...]]
     _struct: ClassVar[struct.Struct]
 
-    def __init_subclass__(cls, **kw):
+    def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
         fmt = "<" + "".join(f"{n}{c}" if n > 1 or c == "s" else c for _, c, n in cls.LAYOUT)
         cls._struct = struct.Struct(fmt)
@@ -265,10 +265,6 @@ class Message:
         msg = cls(**kwargs)
         msg.validate()
         return msg
-
-
-def _f6(values) -> tuple[float, ...]:
-    return tuple(float(v) for v in values)
 
 
 @dataclass(frozen=True)
@@ -474,6 +470,23 @@ class RecordFlags(IntFlag):
     INSECURE_NETWORK = 1  # sent by a node running with --insecure-network
 
 
+_process_flags = 0
+
+
+def set_process_flags(flags: int) -> None:
+    """Flags that every :class:`Encoder` of this process sets in every record from now on.
+
+    A node started with ``--insecure-network`` sets :attr:`RecordFlags.INSECURE_NETWORK` here
+    (:func:`drivers.bus_config.bus_from_args`), so every record it sends says so."""
+    global _process_flags
+    _process_flags = int(RecordFlags(flags))
+
+
+def process_flags() -> int:
+    """The flags :func:`set_process_flags` set (0 by default)."""
+    return _process_flags
+
+
 @dataclass(frozen=True)
 class Header:
     """The header fields of a record, parsed but NOT verified (:func:`peek_header`)."""
@@ -487,8 +500,13 @@ class Header:
     t_mono_ns: int
 
 
+#: The message type of a :class:`Record` (a :class:`Decoder` of one schema gives records of that schema).
+M = TypeVar("M", bound=Message)
+M_co = TypeVar("M_co", bound=Message, covariant=True)
+
+
 @dataclass(frozen=True)
-class Record:
+class Record(Generic[M_co]):
     """A decoded, verified record: header fields plus the message."""
 
     schema_id: int
@@ -497,7 +515,7 @@ class Record:
     session_id: int
     seq: int
     t_mono_ns: int
-    message: Message
+    message: M_co
     flags: int = 0
 
     def age_s(self, now_ns: int | None = None) -> float:
@@ -559,13 +577,18 @@ def peek_header(data: bytes | bytearray | memoryview) -> Header | None:
     return Header(schema_id, version, flags, sender, session, seq, t_ns)
 
 
-def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Message] | None = None) -> Record:
+@overload
+def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: None = None) -> Record[Message]: ...
+@overload
+def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[M]) -> Record[M]: ...
+def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Message] | None = None) -> Record[Message]:
     """Verify and decode one record; raises :class:`WireError` naming what was wrong."""
     data = bytes(data)
     if len(data) >= 2 and struct.unpack_from("<H", data)[0] == MAGIC_V1:
         raise WireError(
             "old_wire_version",
-            "record is in wire format 1 (unauthenticated, pcnl-twin 0.1); this node speaks wire format 2 only: upgrade the sender",
+            "record is in wire format 1 (unauthenticated, pcnl-twin 0.1); "
+            "this node speaks wire format 2 only: upgrade the sender",
         )
     if len(data) < HEADER.size + TAG_BYTES:
         raise WireError("short", f"record of {len(data)} bytes is shorter than header + tag")
@@ -592,7 +615,10 @@ def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Mess
 
 
 class Encoder:
-    """Per-sender encoder: one random session per encoder, records numbered from 1 and tagged."""
+    """Per-sender encoder: one random session per encoder, records numbered from 1 and tagged.
+
+    Every record carries ``flags`` (:class:`RecordFlags`) and the process flags
+    (:func:`set_process_flags`)."""
 
     def __init__(self, sender: str | int, key: AuthKey, flags: int = 0):
         if not isinstance(key, AuthKey):
@@ -608,14 +634,14 @@ class Encoder:
         with self._lock:
             self._seq += 1
             seq = self._seq
-        return encode(message, self._key, self.sender_id, self.session_id, seq, t_mono_ns, self.flags)
+        return encode(message, self._key, self.sender_id, self.session_id, seq, t_mono_ns, self.flags | _process_flags)
 
     @property
     def last_seq(self) -> int:
         return self._seq
 
 
-class Decoder:
+class Decoder(Generic[M]):
     """Verifies and decodes records of one expected schema, counting rejects and sequence gaps.
 
     ``decode`` returns ``None`` for a rejected record (and counts it under its
@@ -624,7 +650,11 @@ class Decoder:
     and stamp rules are :class:`drivers.guard.StreamGuard`'s.
     """
 
-    def __init__(self, expect: type[Message] | None, key: AuthKey):
+    @overload
+    def __init__(self: Decoder[Message], expect: None, key: AuthKey) -> None: ...
+    @overload
+    def __init__(self: Decoder[M], expect: type[M], key: AuthKey) -> None: ...
+    def __init__(self, expect: type[M] | None, key: AuthKey) -> None:
         if not isinstance(key, AuthKey):
             raise WireError("no_key", "a Decoder needs the deployment key (drivers.auth.AuthKey)")
         self.expect = expect
@@ -645,7 +675,7 @@ class Decoder:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.last_error = text
 
-    def decode(self, data) -> Record | None:
+    def decode(self, data: bytes | bytearray | memoryview) -> Record[M] | None:
         try:
             rec = decode(data, self._key, self.expect)
         except WireError as exc:
@@ -660,4 +690,5 @@ class Decoder:
                 if prev is None and len(self._last_seq) >= 256:
                     self._last_seq.clear()  # bounded memory: many sessions only after many restarts
                 self._last_seq[rec.stream] = rec.seq
-        return rec
+        # decode() checked the schema: a Decoder[M] only returns records of M (of any Message when expect is None)
+        return cast("Record[M]", rec)

@@ -22,11 +22,16 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from .baked import BakedField, GridSpec
-from .field import FieldInputError, PotentialField, as_query_points, kernel_terms
+from .field import FieldInputError, FloatArray, PotentialField, as_query_points, kernel_terms
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 DEFAULT_TRUNCATION_RATIO = 1e-9
 #: Bumped whenever the baking algorithm changes what it writes, so old caches are rebuilt.
@@ -41,17 +46,20 @@ def truncation_log_cutoff(truncation_ratio: float) -> float:
     return -math.log(truncation_ratio)
 
 
-def _cutoff_t(t0: float, d0: np.ndarray | float, smin: float):
+def _cutoff_t(t0: float, d0: FloatArray | float, smin: float) -> FloatArray:
     """The log-weight cut-off T at nearest distance d0: ``T0 + ln(1 + d0 / smin)``.
 
     A dropped point n with log-weight ``Delta`` below the largest adds at most about
     ``S_n |r_n| (1 + Delta) exp(-Delta)`` to grad Phi, and ``|r_n| ~ d0``; the extra
     ``ln(1 + d0 / smin)`` keeps ``d0 exp(-T)`` at or below ``smin exp(-T0)``, so the
     truncation error does not grow with the distance from the demonstrations."""
-    return t0 + np.log1p(d0 / smin)
+    cutoff: FloatArray = t0 + np.log1p(d0 / smin)
+    return cutoff
 
 
-def _block_terms(field: PotentialField, tree, x: np.ndarray, centre: np.ndarray, rho: float, t0: float):
+def _block_terms(
+    field: PotentialField, tree: cKDTree, x: FloatArray, centre: FloatArray, rho: float, t0: float
+) -> tuple[FloatArray, FloatArray, FloatArray, int]:
     """Truncated eqs. 20-24 at the nodes ``x`` (M, 3) of one block (module docstring).
 
     ``centre`` is the block centre and ``rho`` bounds the distance of any node to it. The
@@ -85,7 +93,9 @@ def _block_terms(field: PotentialField, tree, x: np.ndarray, centre: np.ndarray,
     return phi, grad, dbar, int(idx.size)
 
 
-def truncated_terms(field: PotentialField, x, truncation_ratio: float = DEFAULT_TRUNCATION_RATIO):
+def truncated_terms(
+    field: PotentialField, x: npt.ArrayLike, truncation_ratio: float = DEFAULT_TRUNCATION_RATIO
+) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.int_]]:
     """The truncated evaluation of :func:`bake_field` at each point of ``x`` (M, 3) on its
     own (a block of one node: the tightest candidate set). Returns ``(Phi, grad, Dbar, n)``
     with ``n`` the candidate counts; for tests and diagnostics."""
@@ -126,7 +136,7 @@ def bake_field(
     progress: Callable[[int, int], None] | None = None,
     demo_names: tuple[str, ...] = (),
     demo_checksums: tuple[str, ...] = (),
-    params: dict | None = None,
+    params: dict[str, Any] | None = None,
 ) -> BakedField:
     """Evaluate ``-grad Phi`` (and ``Dbar`` if the gains differ) at every node of ``grid``.
 

@@ -31,11 +31,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
-from .field import FieldInputError, PotentialField, as_query_points, saturate, saturate_scalar
+from .field import FieldInputError, FloatArray, PotentialField, as_query_points, saturate, saturate_scalar
 
 if TYPE_CHECKING:
     from .bake import BakeStats
@@ -53,7 +54,7 @@ class GridSpec:
     shape: tuple[int, int, int]
 
     @staticmethod
-    def covering(lower_m, upper_m, spacing_m: float = DEFAULT_SPACING_M) -> GridSpec:
+    def covering(lower_m: npt.ArrayLike, upper_m: npt.ArrayLike, spacing_m: float = DEFAULT_SPACING_M) -> GridSpec:
         """The grid from ``lower_m`` with ``spacing_m`` whose last nodes reach ``upper_m``
         (rounded to the nearest whole number of steps)."""
         lo = np.asarray(lower_m, dtype=float)
@@ -65,7 +66,11 @@ class GridSpec:
         if np.any(hi <= lo):
             raise FieldInputError(f"grid upper bound {hi.tolist()} must exceed lower bound {lo.tolist()} on every axis")
         steps = np.maximum(1, np.round((hi - lo) / spacing_m).astype(int))
-        return GridSpec(tuple(float(v) for v in lo), float(spacing_m), tuple(int(s) + 1 for s in steps))
+        return GridSpec(
+            (float(lo[0]), float(lo[1]), float(lo[2])),
+            float(spacing_m),
+            (int(steps[0]) + 1, int(steps[1]) + 1, int(steps[2]) + 1),
+        )
 
     @property
     def n_nodes(self) -> int:
@@ -73,16 +78,20 @@ class GridSpec:
 
     @property
     def upper_m(self) -> tuple[float, float, float]:
-        return tuple(o + (n - 1) * self.spacing_m for o, n in zip(self.origin_m, self.shape))
+        (ox, oy, oz), (nx, ny, nz), h = self.origin_m, self.shape, self.spacing_m
+        return ox + (nx - 1) * h, oy + (ny - 1) * h, oz + (nz - 1) * h
 
-    def axes(self) -> list[np.ndarray]:
-        return [o + self.spacing_m * np.arange(n) for o, n in zip(self.origin_m, self.shape)]
+    def axes(self) -> list[FloatArray]:
+        return [
+            o + self.spacing_m * np.arange(n, dtype=np.float64) for o, n in zip(self.origin_m, self.shape, strict=True)
+        ]
 
-    def nodes(self, flat_lo: int, flat_hi: int) -> np.ndarray:
+    def nodes(self, flat_lo: int, flat_hi: int) -> FloatArray:
         """Coordinates (M, 3) of the nodes with C-order flat indices [flat_lo, flat_hi)."""
         i, j, k = np.unravel_index(np.arange(flat_lo, flat_hi), self.shape)
         o = np.asarray(self.origin_m)
-        return o + self.spacing_m * np.stack([i, j, k], axis=1)
+        out: FloatArray = o + self.spacing_m * np.stack([i, j, k], axis=1)
+        return out
 
 
 class BakedField:
@@ -97,7 +106,7 @@ class BakedField:
     def __init__(
         self,
         grid: GridSpec,
-        values: np.ndarray,
+        values: npt.ArrayLike,
         damping_uniform: float,
         max_force_n: float,
         *,
@@ -105,9 +114,9 @@ class BakedField:
         field: PotentialField | None = None,
         demo_names: tuple[str, ...] = (),
         demo_checksums: tuple[str, ...] = (),
-        params: dict | None = None,
+        params: dict[str, Any] | None = None,
         stats: BakeStats | None = None,
-    ):
+    ) -> None:
         values = np.ascontiguousarray(values, dtype=np.float32)
         nx, ny, nz = grid.shape
         if min(grid.shape) < 2:
@@ -136,7 +145,7 @@ class BakedField:
         self.cache_path: Path | None = None
         # Scalar constants for the real-time path.
         self._c = channels
-        self._mv = memoryview(self.values.reshape(-1))
+        self._mv = self.values.reshape(-1).data  # a memoryview of the float32 values
         self._o = tuple(float(v) for v in grid.origin_m)
         self._inv_h = 1.0 / grid.spacing_m
         self._top = (float(nx - 1), float(ny - 1), float(nz - 1))
@@ -249,7 +258,7 @@ class BakedField:
             )
         return saturate_scalar(fx - dd * vx, fy - dd * vy, fz - dd * vz, self.max_force_n)
 
-    def _interp(self, xs: np.ndarray) -> np.ndarray:
+    def _interp(self, xs: FloatArray) -> FloatArray:
         """Trilinear interpolation of all channels at clamped points (M, 3) -> (M, C)."""
         g = (xs - np.asarray(self._o)) * self._inv_h
         g = np.clip(g, 0.0, np.asarray(self._top))
@@ -266,7 +275,7 @@ class BakedField:
                     out += (wx * wy * wz)[:, None] * vals
         return out
 
-    def raw_force(self, x, v=None):
+    def raw_force(self, x: npt.ArrayLike, v: npt.ArrayLike | None = None) -> FloatArray:
         """The interpolated eq. 25 before the bound: (3,) or (M, 3)."""
         xs, single = as_query_points(x)
         vals = self._interp(xs)
@@ -279,6 +288,6 @@ class BakedField:
             f = f - dd * vs
         return f[0] if single else f
 
-    def force(self, x, v=None):
+    def force(self, x: npt.ArrayLike, v: npt.ArrayLike | None = None) -> FloatArray:
         """Vectorised :meth:`force_xyz`: the bounded force for (3,) or (M, 3) positions."""
         return saturate(self.raw_force(x, v), self.max_force_n)

@@ -18,23 +18,24 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 import assets
 
 from .bake import DEFAULT_TRUNCATION_RATIO, bake_field
 from .baked import DEFAULT_SPACING_M, BakedField, GridSpec
-from .demos import load_demonstrations
+from .demos import StrPath, load_demonstrations
 from .field import DEFAULT_SIGMA_M, PotentialField
 from .field import DEFAULT_SPACING_M as DEFAULT_RESAMPLE_M
 from .field_file import FieldFileError, content_hash, load_field, save_field
-from .profile import FieldGeometry, StiffnessProfile, geometry_from_scene
+from .profile import FieldGeometry, SceneLike, StiffnessProfile, geometry_from_scene
 
 DEFAULT_DEMOS_DIR = assets.path("demos")
 DEFAULT_MARGIN_M = 0.030
 
 
 def grid_around(
-    points: np.ndarray, margin_m: float = DEFAULT_MARGIN_M, spacing_m: float = DEFAULT_SPACING_M
+    points: npt.ArrayLike, margin_m: float = DEFAULT_MARGIN_M, spacing_m: float = DEFAULT_SPACING_M
 ) -> GridSpec:
     """The grid over the bounding box of ``points`` grown by ``margin_m`` on every side."""
     p = np.asarray(points, dtype=float)
@@ -42,10 +43,10 @@ def grid_around(
 
 
 def default_field(
-    scene,
+    scene: FieldGeometry | SceneLike,
     *,
-    demos_dir=None,
-    cache_dir=None,
+    demos_dir: StrPath | None = None,
+    cache_dir: StrPath | None = None,
     profile: StiffnessProfile | None = None,
     sigma_m: float = DEFAULT_SIGMA_M,
     resample_m: float = DEFAULT_RESAMPLE_M,

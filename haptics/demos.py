@@ -24,10 +24,17 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+#: A file or folder name.
+StrPath = str | os.PathLike[str]
 
 DEMO_FORMAT_VERSION = 1
 DEMO_MAGIC = "# pcnl-twin demonstration v"
@@ -101,16 +108,16 @@ def format_demonstration(demo: Demonstration) -> str:
         f"# tool_length_m: {demo.tool_length_m!r}",
         ",".join(COLUMNS),
     ]
-    for t, q in zip(demo.t_s, demo.q_rad):
+    for t, q in zip(demo.t_s, demo.q_rad, strict=True):
         lines.append(f"{t:.9f}," + ",".join(f"{v:.12f}" for v in q))
     return "\n".join(lines) + "\n"
 
 
-def save_demonstration(path, demo: Demonstration) -> Path:
+def save_demonstration(path: StrPath, demo: Demonstration) -> Path:
     """Write ``demo`` to ``path`` in the version-1 format."""
-    path = Path(path)
-    path.write_text(format_demonstration(demo), encoding="utf-8")
-    return path
+    out = Path(path)
+    out.write_text(format_demonstration(demo), encoding="utf-8")
+    return out
 
 
 def parse_demonstration(text: str, source: str = "<text>") -> Demonstration:
@@ -166,7 +173,7 @@ def parse_demonstration(text: str, source: str = "<text>") -> Demonstration:
     return Demonstration(meta["name"], arr[:, 0], arr[:, 1:], tool_length, source=source)
 
 
-def load_demonstration(path) -> Demonstration:
+def load_demonstration(path: StrPath) -> Demonstration:
     """Read one demonstration file (module docstring)."""
     path = Path(path)
     try:
@@ -178,7 +185,7 @@ def load_demonstration(path) -> Demonstration:
     return parse_demonstration(text, source=str(path))
 
 
-def load_demonstrations(paths) -> list[Demonstration]:
+def load_demonstrations(paths: str | Path | Iterable[StrPath]) -> list[Demonstration]:
     """Read demonstration files; a directory stands for its ``*.csv`` files (sorted)."""
     out: list[Demonstration] = []
     for p in [paths] if isinstance(paths, (str, Path)) else paths:
@@ -195,7 +202,7 @@ def load_demonstrations(paths) -> list[Demonstration]:
     return out
 
 
-def tip_path(demo: Demonstration) -> np.ndarray:
+def tip_path(demo: Demonstration) -> FloatArray:
     """The tool-tip positions (M, 3) of ``demo`` by forward kinematics (eqs. 2-3)."""
     from ik import Meca500
 
@@ -203,14 +210,14 @@ def tip_path(demo: Demonstration) -> np.ndarray:
     return np.array([robot.tip(q) for q in demo.q_rad])
 
 
-def arc_length(path: np.ndarray) -> np.ndarray:
+def arc_length(path: npt.ArrayLike) -> FloatArray:
     """Cumulative arc length (M,) of a polyline (M, 3), starting at 0."""
     p = np.asarray(path, dtype=float)
     seg = np.sqrt(np.sum(np.diff(p, axis=0) ** 2, axis=1))
     return np.concatenate([[0.0], np.cumsum(seg)])
 
 
-def resample_path(path, spacing_m: float) -> np.ndarray:
+def resample_path(path: npt.ArrayLike, spacing_m: float) -> FloatArray:
     """Points evenly spaced along a polyline (section 3.1: "re-sampled so that all of the
     points are evenly spread apart").
 

@@ -39,8 +39,17 @@ saturated force; :meth:`PotentialField.raw_force` is eq. 25 itself.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from .demos import Demonstration
+    from .profile import FieldGeometry, SceneLike, StiffnessProfile
+
+FloatArray = npt.NDArray[np.float64]
 
 #: Maximum force of the Novint Falcon, N (falcon-protocol.md); the default bound.
 FALCON_MAX_FORCE_N: float = 8.0
@@ -59,7 +68,7 @@ class FieldInputError(ValueError):
     """A field parameter or a query is invalid (the message says which and why)."""
 
 
-def _per_point(value, n: int, name: str, positive: bool, nonnegative: bool) -> np.ndarray:
+def _per_point(value: npt.ArrayLike, n: int, name: str, positive: bool, nonnegative: bool) -> FloatArray:
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
@@ -76,7 +85,7 @@ def _per_point(value, n: int, name: str, positive: bool, nonnegative: bool) -> n
     return arr
 
 
-def as_query_points(x, name: str = "x") -> tuple[np.ndarray, bool]:
+def as_query_points(x: npt.ArrayLike, name: str = "x") -> tuple[FloatArray, bool]:
     """``x`` as a finite (M, 3) float array and whether it was a single (3,) point."""
     arr = np.asarray(x, dtype=float)
     single = arr.ndim == 1
@@ -89,7 +98,7 @@ def as_query_points(x, name: str = "x") -> tuple[np.ndarray, bool]:
     return arr, single
 
 
-def saturate(force, max_force_n: float = FALCON_MAX_FORCE_N) -> np.ndarray:
+def saturate(force: npt.ArrayLike, max_force_n: float = FALCON_MAX_FORCE_N) -> FloatArray:
     """Smoothly bound forces: ``F / (1 + (|F|/Fmax)^4)^(1/4)`` for (3,) or (M, 3) input.
 
     The magnitude is below ``max_force_n`` (at most equal once rounded) and tends to it as ``|F|``
@@ -108,7 +117,8 @@ def saturate(force, max_force_n: float = FALCON_MAX_FORCE_N) -> np.ndarray:
     big = t > 1e18
     t_safe = np.where(big, 1.0, t)
     factor = np.where(big, max_force_n / np.where(big, mag, 1.0), (1.0 + (t_safe * t_safe) ** 2) ** -0.25)
-    return f * factor
+    out: FloatArray = f * factor
+    return out
 
 
 def saturate_scalar(fx: float, fy: float, fz: float, max_force_n: float) -> tuple[float, float, float]:
@@ -123,13 +133,13 @@ def saturate_scalar(fx: float, fy: float, fz: float, max_force_n: float) -> tupl
 
 
 def kernel_terms(
-    x: np.ndarray,
-    points: np.ndarray,
-    stiffness: np.ndarray,
-    inv_sigma2: np.ndarray,
-    phi0: np.ndarray,
-    damping: np.ndarray,
-):
+    x: FloatArray,
+    points: FloatArray,
+    stiffness: FloatArray,
+    inv_sigma2: FloatArray,
+    phi0: FloatArray,
+    damping: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Eqs. 20-24 at query points ``x`` (M, 3) over the points ``points`` (K, 3) with their
     per-point parameters (K,): the shared core of exact evaluation and baking.
 
@@ -175,7 +185,16 @@ class PotentialField:
     Invalid input raises :class:`FieldInputError` (a ``ValueError``).
     """
 
-    def __init__(self, points, stiffness, sigma, phi0=0.0, damping=0.0, *, max_force_n: float = FALCON_MAX_FORCE_N):
+    def __init__(
+        self,
+        points: npt.ArrayLike,
+        stiffness: npt.ArrayLike,
+        sigma: npt.ArrayLike,
+        phi0: npt.ArrayLike = 0.0,
+        damping: npt.ArrayLike = 0.0,
+        *,
+        max_force_n: float = FALCON_MAX_FORCE_N,
+    ) -> None:
         pts = np.asarray(points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise FieldInputError(f"points must have shape (N, 3), got {pts.shape}")
@@ -198,17 +217,17 @@ class PotentialField:
         self.inv_sigma2.setflags(write=False)
         #: Where the field came from (demonstration names and checksums, build parameters);
         #: filled by :meth:`from_demonstrations`, recorded in baked field files.
-        self.provenance: dict = {}
+        self.provenance: dict[str, Any] = {}
 
     @classmethod
     def from_demonstrations(
         cls,
-        demos,
-        scene,
+        demos: Iterable[Demonstration | npt.ArrayLike],
+        scene: FieldGeometry | SceneLike,
         *,
         spacing_m: float = DEFAULT_SPACING_M,
         sigma_m: float = DEFAULT_SIGMA_M,
-        profile=None,
+        profile: StiffnessProfile | None = None,
         max_force_n: float = FALCON_MAX_FORCE_N,
     ) -> PotentialField:
         """The field of the paper's section 3 from recorded demonstrations.
@@ -284,7 +303,7 @@ class PotentialField:
         )
 
     # -- exact evaluation ---------------------------------------------------------------
-    def _evaluate(self, x):
+    def _evaluate(self, x: npt.ArrayLike) -> tuple[FloatArray, bool, FloatArray, FloatArray, FloatArray]:
         xs, single = as_query_points(x)
         m = xs.shape[0]
         n = self.n_points
@@ -299,22 +318,22 @@ class PotentialField:
             )
         return xs, single, phi, grad, dbar
 
-    def potential(self, x):
+    def potential(self, x: npt.ArrayLike) -> float | FloatArray:
         """Phi(x), eq. 22 (J): a float for a (3,) point, an (M,) array for (M, 3)."""
         _, single, phi, _, _ = self._evaluate(x)
         return float(phi[0]) if single else phi
 
-    def gradient(self, x):
+    def gradient(self, x: npt.ArrayLike) -> FloatArray:
         """grad Phi(x) (N), analytic (module docstring): (3,) or (M, 3)."""
         _, single, _, grad, _ = self._evaluate(x)
         return grad[0] if single else grad
 
-    def damping_coefficient(self, x):
+    def damping_coefficient(self, x: npt.ArrayLike) -> float | FloatArray:
         """Dbar(x) = sum w_n D_n / sum w_n (N s/m), so that Psi = Dbar v (eq. 24)."""
         _, single, _, _, dbar = self._evaluate(x)
         return float(dbar[0]) if single else dbar
 
-    def raw_force(self, x, v=None):
+    def raw_force(self, x: npt.ArrayLike, v: npt.ArrayLike | None = None) -> FloatArray:
         """Eq. 25 unbounded: F = -grad Phi(x) - Psi(x, v); ``v`` (m/s) like ``x`` or None (= 0)."""
         xs, single, _, grad, dbar = self._evaluate(x)
         f = -grad
@@ -325,6 +344,6 @@ class PotentialField:
             f = f - dbar[:, None] * vs
         return f[0] if single else f
 
-    def force(self, x, v=None):
+    def force(self, x: npt.ArrayLike, v: npt.ArrayLike | None = None) -> FloatArray:
         """Eq. 25 bounded by :func:`saturate` to ``max_force_n``: (3,) or (M, 3), newtons."""
         return saturate(self.raw_force(x, v), self.max_force_n)

@@ -26,6 +26,7 @@ import numpy as np
 
 from .bake import BAKE_ALGORITHM_VERSION, truncation_log_cutoff
 from .baked import BakedField, GridSpec
+from .demos import StrPath
 from .field import FieldInputError, PotentialField
 
 FIELD_FORMAT_NAME = "pcnl-twin-field"
@@ -71,16 +72,16 @@ _REQUIRED = (
 )
 
 
-def save_field(path, baked: BakedField) -> Path:
+def save_field(path: StrPath, baked: BakedField) -> Path:
     """Write ``baked`` as one ``.npz`` (format in the module docstring); returns the path.
 
     The file is written to a temporary name and renamed, so a reader never sees half a file.
     """
-    path = Path(path)
+    out = Path(path)
     if baked.field is None:
         raise FieldInputError("only a field baked from a PotentialField (with its parameters) can be saved")
     f = baked.field
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
         np.savez(
             fh,
@@ -102,11 +103,11 @@ def save_field(path, baked: BakedField) -> Path:
             demo_checksums=np.asarray(baked.demo_checksums, dtype=str).reshape(-1),
             params_json=np.array(json.dumps(baked.params, sort_keys=True)),
         )
-    os.replace(tmp, path)
-    return path
+    os.replace(tmp, out)
+    return out
 
 
-def load_field(path) -> BakedField:
+def load_field(path: StrPath) -> BakedField:
     """Read a field file written by :func:`save_field`; :class:`FieldFileError` names the
     file and what is wrong (missing, not an npz, damaged, other format or version, bad
     contents). Nothing else escapes: a damaged file is never half-loaded."""
@@ -114,7 +115,8 @@ def load_field(path) -> BakedField:
     if not path.exists():
         raise FieldFileError(f"{path}: no such field file")
     try:
-        with np.load(path, allow_pickle=False) as data:
+        # our own file object: np.load leaks the one it opens when the zip is damaged
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
             files = list(data.files)
             if "format" in files and str(data["format"]) != FIELD_FORMAT_NAME:
                 raise FieldFileError(f"{path}: format is {str(data['format'])!r}, expected {FIELD_FORMAT_NAME!r}")
@@ -147,11 +149,12 @@ def load_field(path) -> BakedField:
         shape = tuple(int(v) for v in content["shape"])
         if len(shape) != 3:
             raise FieldInputError(f"shape must have 3 entries, got {shape}")
-        grid = GridSpec(tuple(float(v) for v in content["origin_m"]), float(content["spacing_m"]), shape)
-        if (
-            not (math.isfinite(grid.spacing_m) and grid.spacing_m > 0)
-            or not all(math.isfinite(v) for v in grid.origin_m)
-            or len(grid.origin_m) != 3
+        origin = tuple(float(v) for v in content["origin_m"])
+        if len(origin) != 3:
+            raise FieldInputError("grid origin and spacing must be finite, spacing > 0")
+        grid = GridSpec(origin, float(content["spacing_m"]), shape)
+        if not (math.isfinite(grid.spacing_m) and grid.spacing_m > 0) or not all(
+            math.isfinite(v) for v in grid.origin_m
         ):
             raise FieldInputError("grid origin and spacing must be finite, spacing > 0")
         ratio = float(content["truncation_ratio"])

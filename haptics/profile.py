@@ -26,8 +26,40 @@ import hashlib
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Protocol
 
 import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class _PortLike(Protocol):
+    @property
+    def center_m(self) -> npt.ArrayLike: ...
+    @property
+    def axis(self) -> npt.ArrayLike: ...
+
+
+class _MeshLike(Protocol):
+    @property
+    def vertices(self) -> npt.ArrayLike: ...
+    @property
+    def faces(self) -> npt.ArrayLike: ...
+
+
+class _SceneMeshLike(Protocol):
+    @property
+    def mesh(self) -> _MeshLike: ...
+
+
+class SceneLike(Protocol):
+    """What :func:`geometry_from_scene` reads of a ``twin.scene.Scene``: its port and its kidney mesh."""
+
+    @property
+    def port(self) -> _PortLike: ...
+    @property
+    def kidney(self) -> _SceneMeshLike: ...
 
 
 @dataclass(frozen=True)
@@ -59,7 +91,7 @@ class FieldGeometry:
 
     port_center_m: tuple[float, float, float]
     port_axis: tuple[float, float, float]
-    inside_kidney: Callable[[np.ndarray], np.ndarray]
+    inside_kidney: Callable[[FloatArray], npt.NDArray[np.bool_]]
     key: str = ""
 
     def __post_init__(self) -> None:
@@ -76,7 +108,7 @@ class FieldGeometry:
         object.__setattr__(self, "port_axis", tuple(float(v) for v in a))
 
 
-def winding_number(vertices, faces, points) -> np.ndarray:
+def winding_number(vertices: npt.ArrayLike, faces: npt.ArrayLike, points: npt.ArrayLike) -> FloatArray:
     """Generalised winding number (M,) of a closed triangle mesh at ``points`` (M, 3): the
     solid angle of every triangle (Van Oosterom and Strackee) summed over 4 pi. About 1
     inside a closed, outward-oriented mesh, 0 outside."""
@@ -102,7 +134,7 @@ def winding_number(vertices, faces, points) -> np.ndarray:
     return out
 
 
-def geometry_from_scene(scene) -> FieldGeometry:
+def geometry_from_scene(scene: SceneLike) -> FieldGeometry:
     """Adapter: a :class:`FieldGeometry` from a ``twin.scene.Scene`` (its ``port`` and the
     kidney mesh's vertices and faces, tested by :func:`winding_number`). The key hashes the
     port and the kidney mesh."""
@@ -114,10 +146,16 @@ def geometry_from_scene(scene) -> FieldGeometry:
     for arr in (port.center_m, port.axis, vertices, faces):
         h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
 
-    def inside_kidney(points: np.ndarray) -> np.ndarray:
-        return winding_number(vertices, faces, points) > 0.5
+    def inside_kidney(points: FloatArray) -> npt.NDArray[np.bool_]:
+        inside: npt.NDArray[np.bool_] = winding_number(vertices, faces, points) > 0.5
+        return inside
 
-    return FieldGeometry(tuple(port.center_m), tuple(port.axis), inside_kidney, key=h.hexdigest())
+    return FieldGeometry(_vec3(port.center_m), _vec3(port.axis), inside_kidney, key=h.hexdigest())
+
+
+def _vec3(value: npt.ArrayLike) -> tuple[float, float, float]:
+    x, y, z = np.asarray(value, dtype=float).tolist()
+    return float(x), float(y), float(z)
 
 
 def signed_arc_from_port(path: np.ndarray, geometry: FieldGeometry, name: str = "demonstration") -> np.ndarray:
@@ -143,7 +181,8 @@ def signed_arc_from_port(path: np.ndarray, geometry: FieldGeometry, name: str = 
     s = np.concatenate([[0.0], np.cumsum(seg)])
     frac = -h[i - 1] / (h[i] - h[i - 1])
     s_port = s[i - 1] + frac * (s[i] - s[i - 1])
-    return s - s_port
+    arc: FloatArray = s - s_port
+    return arc
 
 
 def point_parameters(

@@ -153,17 +153,18 @@ def test_mock_driver_homes_reports_a_button_press_and_stops_with_zero_torque(spa
     node = start_driver(spawn_node, zenoh_endpoint, keys.prefix, key_file, "--mock-press", "CENTER@3.5:0.3")
     lis = Listener(zenoh_endpoint, keys, key_file.key)
     try:
-        lis.wait(lambda l: any(s.homing == 7 for s in l.states), 20, "all three arms homed")
-        lis.wait(lambda l: any(e.kind == "HOMED" for e in l.events), 5, "the HOMED event")
+        lis.wait(lambda heard: any(s.homing == 7 for s in heard.states), 20, "all three arms homed")
+        lis.wait(lambda heard: any(e.kind == "HOMED" for e in heard.events), 5, "the HOMED event")
         lis.wait(
-            lambda l: (
-                any(s.pressed & Buttons.CENTER for s in l.states) or any(e.kind == "BUTTON_PRESSED" for e in l.events)
+            lambda heard: (
+                any(s.pressed & Buttons.CENTER for s in heard.states)
+                or any(e.kind == "BUTTON_PRESSED" for e in heard.events)
             ),
             10,
             "the CENTER press",
         )
         lis.wait(
-            lambda l: any(e.kind == "BUTTON_RELEASED" and e.code == Buttons.CENTER for e in l.events),
+            lambda heard: any(e.kind == "BUTTON_RELEASED" and e.code == Buttons.CENTER for e in heard.events),
             10,
             "the CENTER release",
         )
@@ -189,17 +190,19 @@ def test_streamed_guidance_force_moves_the_simulated_hand_and_stops_when_the_str
     lis = Listener(zenoh_endpoint, keys, key_file.key)
     pusher = None
     try:
-        lis.wait(lambda l: any(s.homing == 7 for s in l.states), 20, "all three arms homed")
+        lis.wait(lambda heard: any(s.homing == 7 for s in heard.states), 20, "all three arms homed")
         rest = lis.wait_at_rest()  # the homing gesture is over
         # 3 N up in the workspace is 3 N along device +y: about 20 mm on the 150 N/m hand, 30 mm after the 1.5 scale
         pusher = Pusher(lis, (0.0, 0.0, 3.0))
-        lis.wait(lambda l: l.states[-1].position_workspace_m[2] - rest[2] > 0.010, 5, "the hand moving up")
+        lis.wait(lambda heard: heard.states[-1].position_workspace_m[2] - rest[2] > 0.010, 5, "the hand moving up")
         pushed = lis.wait_at_rest()
         pusher.stop()
         assert pushed[2] - rest[2] > 0.015, (rest, pushed)
         assert abs(pushed[0] - rest[0]) < 0.005 and abs(pushed[1] - rest[1]) < 0.005
         # no more force records: the driver zeroes the torque once they are 100 ms old, the hand falls back
-        lis.wait(lambda l: abs(l.states[-1].position_workspace_m[2] - rest[2]) < 0.003, 5, "the hand back at rest")
+        lis.wait(
+            lambda heard: abs(heard.states[-1].position_workspace_m[2] - rest[2]) < 0.003, 5, "the hand back at rest"
+        )
         released = lis.wait_at_rest()
     finally:
         if pusher is not None:
@@ -217,7 +220,7 @@ def test_forces_without_the_key_from_another_identity_or_from_the_future_do_not_
     node = start_driver(spawn_node, zenoh_endpoint, keys.prefix, key_file, "--stale-force-ms", "100")
     lis = Listener(zenoh_endpoint, keys, key_file.key)
     try:
-        lis.wait(lambda l: any(s.homing == 7 for s in l.states), 20, "all three arms homed")
+        lis.wait(lambda heard: any(s.homing == 7 for s in heard.states), 20, "all three arms homed")
         rest = lis.wait_at_rest()
         since, n0 = lis.n_events(), lis.count()
         t0 = time.monotonic()
@@ -249,7 +252,7 @@ def test_forces_without_the_key_from_another_identity_or_from_the_future_do_not_
         # positive control: the twin's own fresh stream moves it
         pusher = Pusher(lis, up)
         try:
-            lis.wait(lambda l: l.states[-1].position_workspace_m[2] - rest[2] > 0.015, 5, "the hand pushed up")
+            lis.wait(lambda heard: heard.states[-1].position_workspace_m[2] - rest[2] > 0.015, 5, "the hand pushed up")
         finally:
             pusher.stop()
     finally:

@@ -12,6 +12,7 @@ from the published state. The mock stamps with CLOCK_MONOTONIC, which this proce
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 import socket
@@ -113,7 +114,8 @@ def retried_on_stall(test):
                 if run == 3 or not stalled:
                     raise
                 warnings.warn(
-                    f"{test.__name__}: run {run} saw MONITORING_STALE (a process froze for 30 ms); running it again"
+                    f"{test.__name__}: run {run} saw MONITORING_STALE (a process froze for 30 ms); running it again",
+                    stacklevel=2,
                 )
 
     return wrapper
@@ -451,11 +453,11 @@ class RawRobotClient:
 
 def moving_times(record) -> list[float]:
     """Times of the mock's motion ticks whose joints changed since the previous tick."""
-    return [b[0] for a, b in zip(record, record[1:]) if a[1] != b[1]]
+    return [b[0] for a, b in itertools.pairwise(record) if a[1] != b[1]]
 
 
 def max_deviation(record, q_ref) -> float:
-    return max((max(abs(a - b) for a, b in zip(q, q_ref)) for _, q in record), default=0.0)
+    return max((max(abs(a - b) for a, b in zip(q, q_ref, strict=True)) for _, q in record), default=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -714,7 +716,8 @@ def test_a_stop_approval_halts_a_moving_arm_at_once_and_latches_until_the_operat
             latencies.append(moves[-1] - t_stop)
     assert latencies, f"no run without a stalled process in {runs} runs"
     print(
-        f"arm at rest {1e3 * latencies[0]:.1f} ms after the STOP (a few ms plus the deceleration: {1e3 * bound_s:.1f} ms)"
+        f"arm at rest {1e3 * latencies[0]:.1f} ms after the STOP "
+        f"(a few ms plus the deceleration: {1e3 * bound_s:.1f} ms)"
     )
     q1 = rig.ready()
     rig.assert_follows(ramp(q1, 0.1))
@@ -1045,6 +1048,9 @@ def test_the_driver_runs_end_to_end_in_firmware_simulation(tmp_path, key_file):
 # ----------------------------------------------------------------------------- refusals at start
 
 
+# mecademicpy's connect loop (tools.socket_connect_loop) opens a new socket for every refused retry and
+# closes only the last one: the others are collected unclosed, in this test only (nothing else is refused)
+@pytest.mark.filterwarnings("ignore:Exception ignored in. <socket.socket:pytest.PytestUnraisableExceptionWarning")
 def test_the_driver_fails_closed_when_no_robot_answers(tcp_port):
     from drivers.bus import LocalBus
     from drivers.meca500.driver import DriverConfig, Meca500Driver, RobotSetupError

@@ -67,7 +67,7 @@ def connect(mock):
     for r in robots:
         try:
             r.Disconnect()
-        except Exception:  # noqa: BLE001 - already disconnected
+        except Exception:  # broad on purpose: already disconnected
             pass
 
 

@@ -254,7 +254,7 @@ def test_6_no_pose_the_arm_took_put_the_tool_into_a_nogo_structure_or_outside_th
     tips = np.array([robot.tip(q) for q in qs])
     under = inside_mesh(scene.tissue.mesh, tips + np.array([0.0, 0.0, SKIN_TOLERANCE_M]))
     assert under.any(), "the tool never went under the skin: the port leg proves nothing"
-    for q, tip in zip(np.array(qs)[under], tips[under]):
+    for q, tip in zip(np.array(qs)[under], tips[under], strict=True):
         crossings = segment_crossings(scene.tissue.mesh, robot.flange(q)[:3, 3], tip)
         assert crossings, "the tip is under the skin but the shaft does not cross it"
         entry = crossings[0].point
@@ -276,6 +276,7 @@ def test_the_twin_node_exits_cleanly_on_sigterm_and_at_its_duration(spawn_node, 
         "-m",
         "twin.cli",
         "twin-node",
+        "--no-record",
         "--no-haptics",
         "--prefix",
         "exittest",

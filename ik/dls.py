@@ -9,8 +9,13 @@ version the tests compare against.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
+from typing import cast
 
 N = 6
+
+#: ``dls_step(J, dd, e, mu, k) -> du``: J 6 rows of 6, dd and e 6 floats, du 6 floats.
+DlsStep = Callable[[Sequence[Sequence[float]], Sequence[float], Sequence[float], float, float], tuple[float, ...]]
 
 
 def _generate_source(n: int = N) -> str:
@@ -46,13 +51,15 @@ def _generate_source(n: int = N) -> str:
     return "\n".join(out) + "\n"
 
 
-_namespace: dict = {"_sqrt": math.sqrt}
-exec(compile(_generate_source(), "<ik.dls.dls_step>", "exec"), _namespace)  # noqa: S102 - generated above
-dls_step = _namespace["dls_step"]
+_namespace: dict[str, object] = {"_sqrt": math.sqrt}
+exec(compile(_generate_source(), "<ik.dls.dls_step>", "exec"), _namespace)  # the source is generated above
+dls_step = cast(DlsStep, _namespace["dls_step"])
 dls_step.__doc__ = "k * Jc^T (Jc Jc^T + mu I)^-1 e with Jc = J diag(dd) (eqs. 12-18); J is 6 rows of 6."
 
 
-def dls_step_reference(J, dd, e, mu, k):
+def dls_step_reference(
+    J: Sequence[Sequence[float]], dd: Sequence[float], e: Sequence[float], mu: float, k: float
+) -> tuple[float, ...]:
     """The same step with numpy, for tests."""
     import numpy as np
 

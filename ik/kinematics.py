@@ -16,10 +16,22 @@ accept and return numpy arrays.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from .params import DEFAULT_TOOL_LENGTH_M, MDH, N_JOINTS, TOOL_A_M, TOOL_ALPHA_RAD
+
+#: A point or direction as three floats.
+Vec3 = tuple[float, float, float]
+#: A rotation matrix, row-major, as nine floats.
+Rot9 = tuple[float, float, float, float, float, float, float, float, float]
+#: A frame's pose: (rotation, origin).
+Pose = tuple[Rot9, Vec3]
+FloatArray = npt.NDArray[np.float64]
+#: Three (or six) floats given as a sequence or a float array.
+PointLike = Sequence[float] | FloatArray
 
 # Per-joint constants of the MDH table, unpacked once.
 _CA = tuple(math.cos(r.alpha_rad) for r in MDH)
@@ -27,13 +39,19 @@ _SA = tuple(math.sin(r.alpha_rad) for r in MDH)
 _A = tuple(r.a_m for r in MDH)
 _DD = tuple(r.d_m for r in MDH)
 _OFF = tuple(r.theta_offset_rad for r in MDH)
+
+
 #: Unit direction of the tool in frame 6, from the tool row: d = -dist gives
 #: p = dist * (0, sin(alpha_6), -cos(alpha_6)) + (a_6, 0, 0) (eqs. 4-5); components below
 #: 1e-15 are exactly 0. The IK, the C kernel and the safety gate all use it.
-TOOL_DIR6 = tuple(0.0 if abs(c) < 1e-15 else c for c in (0.0, math.sin(TOOL_ALPHA_RAD), -math.cos(TOOL_ALPHA_RAD)))
+def _snap_tiny(c: float) -> float:
+    return 0.0 if abs(c) < 1e-15 else c
 
 
-def mdh_matrix(alpha: float, a: float, theta: float, d: float) -> np.ndarray:
+TOOL_DIR6: Vec3 = (_snap_tiny(0.0), _snap_tiny(math.sin(TOOL_ALPHA_RAD)), _snap_tiny(-math.cos(TOOL_ALPHA_RAD)))
+
+
+def mdh_matrix(alpha: float, a: float, theta: float, d: float) -> FloatArray:
     """The 4x4 modified-DH link transform RotX(alpha) TransX(a) RotZ(theta) TransZ(d) (eq. 1)."""
     ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
     return np.array(
@@ -46,7 +64,7 @@ def mdh_matrix(alpha: float, a: float, theta: float, d: float) -> np.ndarray:
     )
 
 
-def frame_poses(q) -> list[tuple[tuple[float, ...], tuple[float, float, float]]]:
+def frame_poses(q: Sequence[float]) -> list[Pose]:
     """Scalar FK (eq. 1): poses of frames 0..6 as (R row-major 9-tuple, origin 3-tuple).
 
     ``q`` is 6 floats (rad). This is the one implementation of the chain in
@@ -57,7 +75,7 @@ def frame_poses(q) -> list[tuple[tuple[float, ...], tuple[float, float, float]]]
     """
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
     px = py = pz = 0.0
-    out = [((r00, r01, r02, r10, r11, r12, r20, r21, r22), (px, py, pz))]
+    out: list[Pose] = [((r00, r01, r02, r10, r11, r12, r20, r21, r22), (px, py, pz))]
     cos, sin = math.cos, math.sin
     for i in range(6):
         th = q[i] + _OFF[i]
@@ -91,13 +109,13 @@ def frame_poses(q) -> list[tuple[tuple[float, ...], tuple[float, float, float]]]
     return out
 
 
-def joint_axes(q):
+def joint_axes(q: Sequence[float]) -> tuple[list[Vec3], list[Vec3], Rot9]:
     """Joint origins and z axes of frames 1..6 (index 0 = frame 1), and frame 6's rotation (9-tuple)."""
     poses = frame_poses(q)
     return [p for _, p in poses[1:]], [(R[2], R[5], R[8]) for R, _ in poses[1:]], poses[6][0]
 
 
-def tool_point(o6, R6, dist):
+def tool_point(o6: Sequence[float], R6: Rot9, dist: float) -> Vec3:
     """Point at distance ``dist`` along the tool from the frame-6 origin ``o6`` with frame 6's
     rotation ``R6`` (row-major 9-tuple) (eqs. 4-5)."""
     ux, uy, uz = TOOL_DIR6
@@ -110,14 +128,16 @@ def tool_point(o6, R6, dist):
     )
 
 
-def _task(q, tool_length, dc):
+def _task(q: Sequence[float], tool_length: float, dc: float) -> tuple[Vec3, Vec3, list[Vec3], list[Vec3]]:
     """(tip, constrained point, origins, zaxes) for scalar q."""
     origins, zaxes, R6 = joint_axes(q)
     o6 = origins[5]
     return tool_point(o6, R6, tool_length), tool_point(o6, R6, dc), origins, zaxes
 
 
-def task_jacobian_rows(tip, cpt, origins, zaxes):
+def task_jacobian_rows(
+    tip: Sequence[float], cpt: Sequence[float], origins: Sequence[Vec3], zaxes: Sequence[Vec3]
+) -> list[list[float]]:
     """6x6 Jacobian d[tip, cpt]/dq as a list of 6 rows (eq. 9): dp/dq_i = z_i x (p - o_i),
     from the joint origins and axes of :func:`joint_axes`."""
     rows = [[0.0] * 6 for _ in range(6)]
@@ -135,13 +155,14 @@ def task_jacobian_rows(tip, cpt, origins, zaxes):
     return rows
 
 
-def _as_q(q, name: str = "q") -> list[float]:
+def _as_q(q: npt.ArrayLike, name: str = "q") -> list[float]:
     arr = np.asarray(q, dtype=float)
     if arr.shape != (N_JOINTS,):
         raise ValueError(f"{name} must have shape ({N_JOINTS},), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {arr.tolist()}")
-    return arr.tolist()
+    out: list[float] = arr.tolist()
+    return out
 
 
 class Meca500:
@@ -151,7 +172,7 @@ class Meca500:
     base), metres; joint angles in radians.
     """
 
-    def __init__(self, tool_length: float = DEFAULT_TOOL_LENGTH_M):
+    def __init__(self, tool_length: float = DEFAULT_TOOL_LENGTH_M) -> None:
         tool_length = float(tool_length)
         if not math.isfinite(tool_length) or tool_length <= 0.0:
             raise ValueError(f"tool_length must be a positive finite length in metres, got {tool_length}")
@@ -163,10 +184,10 @@ class Meca500:
 
     # ------------------------------------------------------------------ FK
 
-    def frames(self, q) -> list[np.ndarray]:
+    def frames(self, q: npt.ArrayLike) -> list[FloatArray]:
         """4x4 transforms of the base (identity), frames 1..6 (:func:`frame_poses`) and the
         tool-tip frame (frame 6 times the tool row of the MDH table)."""
-        out = []
+        out: list[FloatArray] = []
         for R, o in frame_poses(_as_q(q)):
             T = np.empty((4, 4))
             T[:3, :3] = np.array(R).reshape(3, 3)
@@ -176,7 +197,7 @@ class Meca500:
         out.append(out[-1] @ self._tool_transform)
         return out
 
-    def flange(self, q) -> np.ndarray:
+    def flange(self, q: npt.ArrayLike) -> FloatArray:
         """4x4 transform of frame 6 (the flange) in the base frame."""
         origins, _, R6 = joint_axes(_as_q(q))
         T = np.eye(4)
@@ -184,26 +205,27 @@ class Meca500:
         T[:3, 3] = origins[5]
         return T
 
-    def point_on_tool(self, q, d: float) -> np.ndarray:
+    def point_on_tool(self, q: npt.ArrayLike, d: float) -> FloatArray:
         """The point at distance ``d`` (m) along the tool from the frame-6 origin (eqs. 4-5)."""
         origins, _, R6 = joint_axes(_as_q(q))
         return np.array(tool_point(origins[5], R6, float(d)))
 
-    def tip(self, q) -> np.ndarray:
+    def tip(self, q: npt.ArrayLike) -> FloatArray:
         """The tool tip (d = tool length)."""
         return self.point_on_tool(q, self.tool_length)
 
-    def tool_axis(self, q) -> np.ndarray:
+    def tool_axis(self, q: npt.ArrayLike) -> FloatArray:
         """Unit vector along the tool, from the frame-6 origin toward the tip."""
         _, _, R6 = joint_axes(_as_q(q))
-        return np.array(R6).reshape(3, 3) @ np.array(TOOL_DIR6)
+        axis: FloatArray = np.array(R6).reshape(3, 3) @ np.array(TOOL_DIR6)
+        return axis
 
-    def task(self, q, dc: float) -> np.ndarray:
+    def task(self, q: npt.ArrayLike, dc: float) -> FloatArray:
         """x = [tip, point_on_tool(dc)] (6,) (eqs. 2-3)."""
         tip, cpt, _, _ = _task(_as_q(q), self.tool_length, float(dc))
         return np.array(tip + cpt)
 
-    def task_jacobian(self, q, dc: float) -> np.ndarray:
+    def task_jacobian(self, q: npt.ArrayLike, dc: float) -> FloatArray:
         """Analytic 6x6 Jacobian d[tip, point_on_tool(dc)]/dq (eq. 9)."""
         tip, cpt, origins, zaxes = _task(_as_q(q), self.tool_length, float(dc))
         return np.array(task_jacobian_rows(tip, cpt, origins, zaxes))

@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,7 @@ class JointLimits:
     def __post_init__(self) -> None:
         if len(self.lower) != N_JOINTS or len(self.upper) != N_JOINTS:
             raise ValueError(f"joint limits need {N_JOINTS} lower and upper values")
-        for i, (lo, hi) in enumerate(zip(self.lower, self.upper)):
+        for i, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True)):
             if not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi:
                 raise ValueError(f"joint {i + 1} limits must be finite with lower < upper, got [{lo}, {hi}]")
 
@@ -94,7 +95,7 @@ class JointLimits:
         hi[joint_index] = float(upper)
         return JointLimits(tuple(lo), tuple(hi), name or f"{self.name}+j{joint_index + 1}")
 
-    def contains(self, q, strict: bool = True) -> bool:
+    def contains(self, q: npt.ArrayLike, strict: bool = True) -> bool:
         q = np.asarray(q, dtype=float)
         if strict:
             return bool(np.all(q > self.lower_array) and np.all(q < self.upper_array))

@@ -33,15 +33,22 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .dls import dls_step
-from .kinematics import TOOL_DIR6, Meca500, joint_axes, task_jacobian_rows, tool_point
+from .kinematics import TOOL_DIR6, FloatArray, Meca500, PointLike, Vec3, joint_axes, task_jacobian_rows, tool_point
 from .params import DEFAULT_LIMITS, MDH, N_JOINTS, TOOL_A_M, JointLimits
 from .reparam import UPS_MAX, clamp_inside, joint_to_ups
 
+if TYPE_CHECKING:
+    from ._ckernel import Kernel
+
+_compiled_kernel: ModuleType | None
 try:
     from . import _ckernel as _compiled_kernel
 except ImportError:  # not built (no C compiler at install time): the Python loop is used
@@ -53,7 +60,7 @@ BACKENDS = ("auto", "c", "python")
 _frombuffer = np.frombuffer
 
 
-def ckernel():
+def ckernel() -> ModuleType | None:
     """The compiled kernel module ``ik._ckernel``, or None when it is not built.
 
     :class:`RcmSolver` asks this when it picks its backend, so replacing it (e.g. with
@@ -65,7 +72,7 @@ def ckernel():
 class IkResult:
     """Outcome of one solve. Errors in metres; ``q`` is always strictly inside the limits."""
 
-    q: np.ndarray
+    q: FloatArray
     converged: bool
     iterations: int
     tip_error: float
@@ -75,7 +82,7 @@ class IkResult:
         self.q.setflags(write=False)
 
 
-def _new_result(q: np.ndarray, converged: bool, iterations: int, tip_error: float, rcm_error: float) -> IkResult:
+def _new_result(q: FloatArray, converged: bool, iterations: int, tip_error: float, rcm_error: float) -> IkResult:
     """The same IkResult as ``IkResult(...)`` at half the cost (the kernel path's hot spot).
 
     ``q`` must already be read-only (the kernel path's arrays view immutable bytes)."""
@@ -92,12 +99,12 @@ def _new_result(q: np.ndarray, converged: bool, iterations: int, tip_error: floa
 _object_new = object.__new__
 
 
-def _floats(value, n: int, name: str, what: str) -> list[float]:
+def _floats(value: Iterable[float], n: int, name: str, what: str) -> list[float]:
     """``value`` as a list of ``n`` finite floats, or ValueError naming ``name``."""
     if type(value) is np.ndarray and value.dtype.kind == "f":
         if value.shape != (n,):
             raise ValueError(f"{name} must be {what} of shape ({n},), got shape {value.shape}")
-        out = value.tolist()
+        out: list[float] = value.tolist()
         s = 0.0
         for v in out:
             s += v * 0.0  # 0.0 for finite v, nan for inf or nan
@@ -117,15 +124,15 @@ def _floats(value, n: int, name: str, what: str) -> list[float]:
     return out
 
 
-def _vec3(value, name: str) -> list[float]:
+def _vec3(value: Iterable[float], name: str) -> list[float]:
     return _floats(value, 3, name, "a 3-vector in metres")
 
 
-def _vec6(value, name: str) -> list[float]:
+def _vec6(value: Iterable[float], name: str) -> list[float]:
     return _floats(value, N_JOINTS, name, "joint angles in rad")
 
 
-def point_to_segment_distance(p, a, b) -> float:
+def point_to_segment_distance(p: PointLike, a: PointLike, b: PointLike) -> float:
     """Distance from point p to segment ab (3-sequences of floats), metres.
 
     Scalar ``math`` on purpose: the safety gate calls it many times per check, where numpy's
@@ -163,7 +170,7 @@ class RcmSolver:
         max_task_step_m: float = 0.05,
         free_height_m: float = 0.02,
         backend: str = "auto",
-    ):
+    ) -> None:
         self.robot = robot if robot is not None else Meca500()
         if not isinstance(limits, JointLimits):
             raise ValueError(f"limits must be a JointLimits, got {type(limits).__name__}")
@@ -191,10 +198,10 @@ class RcmSolver:
         self.free_height_m = float(free_height_m)
         self._lo = list(limits.lower)
         self._hi = list(limits.upper)
-        self._half_range = [(h - l) / math.pi for l, h in zip(self._lo, self._hi)]
-        self._mid = [0.5 * (h + l) for l, h in zip(self._lo, self._hi)]
+        self._half_range = [(hi - lo) / math.pi for lo, hi in zip(self._lo, self._hi, strict=True)]
+        self._mid = [0.5 * (hi + lo) for lo, hi in zip(self._lo, self._hi, strict=True)]
         # (q array, q list, ups) of the last answer: the warm start of eq. 11 without a tan/atan round trip.
-        self._warm: tuple[np.ndarray, list[float], list[float] | tuple[float, ...]] | None = None
+        self._warm: tuple[FloatArray, list[float], list[float] | tuple[float, ...]] | None = None
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         kernel_module = ckernel()
@@ -205,8 +212,8 @@ class RcmSolver:
                 "backend='c' needs the compiled ik._ckernel, which is not built (pip install -e . with a C compiler)"
             )
         self.backend = backend
-        self._kernel = None
-        if backend == "c":
+        self._kernel: Kernel | None = None
+        if backend == "c" and kernel_module is not None:  # (not None: checked above)
             self._kernel = kernel_module.Kernel(
                 alpha=[r.alpha_rad for r in MDH],
                 a=[r.a_m for r in MDH],
@@ -221,7 +228,13 @@ class RcmSolver:
 
     # ------------------------------------------------------------------ public
 
-    def solve(self, tip_target, rcm_point, q0, max_iterations: int | None = None) -> IkResult:
+    def solve(
+        self,
+        tip_target: Iterable[float],
+        rcm_point: Iterable[float],
+        q0: Iterable[float],
+        max_iterations: int | None = None,
+    ) -> IkResult:
         """Phase 3: the shaft passes through ``rcm_point`` while the tip goes to ``tip_target``.
 
         ``dc = L - |tip_target - rcm_point|``. An insertion deeper than the
@@ -238,7 +251,9 @@ class RcmSolver:
         dc = max(0.0, L - depth)
         return self._run(tip, rcm, dc, q, max_iterations, feasible)
 
-    def solve_free(self, tip_target, q0, max_iterations: int | None = None) -> IkResult:
+    def solve_free(
+        self, tip_target: Iterable[float], q0: Iterable[float], max_iterations: int | None = None
+    ) -> IkResult:
         """Phase 1: the tool is kept vertical (tip down), the constrained point
         ``free_height_m`` above the tip."""
         tip = _vec3(tip_target, "tip_target")
@@ -249,7 +264,15 @@ class RcmSolver:
 
     # ------------------------------------------------------------------ loop
 
-    def _run(self, tip_d, c_d, dc, q0, max_iterations, feasible) -> IkResult:
+    def _run(
+        self,
+        tip_d: list[float],
+        c_d: list[float] | Vec3,
+        dc: float,
+        q0: list[float],
+        max_iterations: int | None,
+        feasible: bool,
+    ) -> IkResult:
         if self._kernel is None:
             return self._run_python(tip_d, c_d, dc, q0, max_iterations, feasible)
         cached = self._warm
@@ -267,7 +290,15 @@ class RcmSolver:
         self._warm = (q_arr, q_arr.tolist(), ups_best)
         return _new_result(q_arr, converged and feasible, it, tip_err, rcm_err)
 
-    def _run_python(self, tip_d, c_d, dc, q0, max_iterations, feasible) -> IkResult:
+    def _run_python(
+        self,
+        tip_d: list[float],
+        c_d: list[float] | Vec3,
+        dc: float,
+        q0: list[float],
+        max_iterations: int | None,
+        feasible: bool,
+    ) -> IkResult:
         """The reference loop (eqs. 10-18) that ik/_ckernel.c transcribes."""
         lo, hi, hr, mid = self._lo, self._hi, self._half_range, self._mid
         L = self.robot.tool_length

@@ -12,11 +12,13 @@ and the other joints compensate, using the free roll about the tool axis.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
-from .kinematics import Meca500
+from .kinematics import FloatArray, Meca500
 from .params import DEFAULT_LIMITS, MODIFIED_LIMITS, JointLimits
 from .rcm import RcmSolver
 
@@ -29,7 +31,7 @@ FIG5_ENTRY_M = (0.18, 0.0, 0.14)
 UPRIGHT_GUESS_Q = (0.35, 0.16, -0.28, -1.5, 1.09, -0.13)
 
 
-def fig5_reference_path(entry=FIG5_ENTRY_M, n_points: int = 401) -> np.ndarray:
+def fig5_reference_path(entry: npt.ArrayLike = FIG5_ENTRY_M, n_points: int = 401) -> FloatArray:
     """(n, 3) tip path below the entry: 30 -> 50 mm deep while sweeping
     +-20 mm sideways in y and 10 mm in x.
 
@@ -39,7 +41,8 @@ def fig5_reference_path(entry=FIG5_ENTRY_M, n_points: int = 401) -> np.ndarray:
     """
     e = np.asarray(entry, dtype=float)
     t = np.linspace(0.0, 1.0, int(n_points))
-    return e + np.c_[-0.01 * np.sin(np.pi * t), 0.02 * np.sin(2 * np.pi * t), -(0.03 + 0.02 * t)]
+    path: FloatArray = e + np.c_[-0.01 * np.sin(np.pi * t), 0.02 * np.sin(2 * np.pi * t), -(0.03 + 0.02 * t)]
+    return path
 
 
 @dataclass(frozen=True)
@@ -47,20 +50,20 @@ class TrackingRun:
     """Joint trajectory and errors of one tracked path (errors in metres)."""
 
     limits: JointLimits
-    path: np.ndarray  # (n, 3) tip targets
-    q: np.ndarray  # (n, 6)
-    tip_error: np.ndarray  # (n,)
-    rcm_error: np.ndarray  # (n,)
-    iterations: np.ndarray  # (n,)
-    converged: np.ndarray  # (n,) bool
+    path: FloatArray  # (n, 3) tip targets
+    q: FloatArray  # (n, 6)
+    tip_error: FloatArray  # (n,)
+    rcm_error: FloatArray  # (n,)
+    iterations: npt.NDArray[np.int_]  # (n,)
+    converged: npt.NDArray[np.bool_]  # (n,) bool
 
 
 def track_path(
     robot: Meca500,
     limits: JointLimits,
-    path,
-    entry,
-    q_guess=UPRIGHT_GUESS_Q,
+    path: npt.ArrayLike,
+    entry: Iterable[float],
+    q_guess: Iterable[float] = UPRIGHT_GUESS_Q,
     max_iterations: int = 500,
 ) -> TrackingRun:
     """Put the tip at the entry (phase 1), then track ``path`` with the RCM at ``entry`` (phase 3)."""
@@ -79,7 +82,9 @@ def track_path(
     return TrackingRun(limits, path, qs, te, re, its, conv)
 
 
-def fig5_experiment(robot: Meca500 | None = None, entry=FIG5_ENTRY_M, n_points: int = 401):
+def fig5_experiment(
+    robot: Meca500 | None = None, entry: tuple[float, float, float] = FIG5_ENTRY_M, n_points: int = 401
+) -> tuple[TrackingRun, TrackingRun]:
     """Both runs of Fig. 5: (default, modified)."""
     robot = robot or Meca500()
     path = fig5_reference_path(entry, n_points)

@@ -10,12 +10,16 @@ tests and the fault suite use it as the operator.
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 from drivers.auth import AuthKey
+from drivers.bus import Bus
 from drivers.guard import Binding, StreamGuard
 from drivers.wire import (
     Decoder,
@@ -24,11 +28,14 @@ from drivers.wire import (
     Keys,
     OperatorCommand,
     OperatorOp,
+    Record,
     RobotFlags,
     RobotState,
     TwinStatus,
     sender_id_for,
 )
+
+T = TypeVar("T")
 
 OPERATOR = "operator"
 ROBOT_SENDER = "meca500-driver"
@@ -66,7 +73,7 @@ def _ack_kinds(op: OperatorOp) -> tuple[str, ...]:
 
 
 class OperatorConsole:
-    def __init__(self, bus, key: AuthKey, keys: Keys = Keys(), name: str = OPERATOR):
+    def __init__(self, bus: Bus, key: AuthKey, keys: Keys = Keys(), name: str = OPERATOR) -> None:
         self.bus = bus
         self.keys = keys
         self.name = name
@@ -82,12 +89,13 @@ class OperatorConsole:
         self.robot: RobotState | None = None
         self.twin: TwinStatus | None = None
         self.events: deque[tuple[float, str, Event]] = deque(maxlen=500)  # (receive time, key, event)
-        self.event_records: deque = deque(maxlen=500)  # the same events as verified records (their stamps)
+        # the same events as verified records (their stamps)
+        self.event_records: deque[Record[Event]] = deque(maxlen=500)
         self.last_sent: bytes | None = None  # the last operator record published (the fault suite replays it)
         bus.subscribe(keys.robot_state, self._on_robot)
         bus.subscribe(keys.twin_status, self._on_status)
         for k in (keys.robot_event, keys.twin_event, keys.falcon_event):
-            bus.subscribe(k, lambda b, k=k: self._on_event(k, b))
+            bus.subscribe(k, functools.partial(self._on_event, k))
 
     # ------------------------------------------------------------------ inputs
 
@@ -113,7 +121,7 @@ class OperatorConsole:
                 self.event_records.append(rec)
                 self._cond.notify_all()
 
-    def wait_for(self, predicate, timeout_s: float):
+    def wait_for(self, predicate: Callable[[], T | None], timeout_s: float) -> T | None:
         """Wait until ``predicate()`` (called under the console's lock) is truthy; its value, or None."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
@@ -130,11 +138,13 @@ class OperatorConsole:
 
     def wait_for_robot(self, timeout_s: float) -> RobotState:
         """Wait until the robot driver is heard (the link to it is up); raises ConsoleError if not."""
-        if self.wait_for(lambda: self.robot, timeout_s) is None:
+        robot = self.wait_for(lambda: self.robot, timeout_s)
+        if robot is None:
             raise ConsoleError(
-                f"no robot state heard within {timeout_s:g} s: is the Meca500 driver running and linked to this console?"
+                f"no robot state heard within {timeout_s:g} s: "
+                "is the Meca500 driver running and linked to this console?"
             )
-        return self.robot
+        return robot
 
     def send(self, op: OperatorOp, timeout_s: float = 10.0, attempts: int = 3) -> CommandResult:
         """Send ``op`` and wait for the driver's answer (done, failed or refused)."""
@@ -147,7 +157,7 @@ class OperatorConsole:
             self.last_sent = self.encoder.encode(OperatorCommand(int(op), self.name))
             self.bus.publish(self.keys.robot_operator, self.last_sent)
 
-            def answer():
+            def answer(sent: float = sent) -> Event | None:
                 for t, key, ev in reversed(self.events):
                     if t < sent:
                         break
@@ -164,7 +174,7 @@ class OperatorConsole:
 
     def status_lines(self) -> list[str]:
         """The system's state as lines for people."""
-        lines = []
+        lines: list[str] = []
         with self._lock:
             robot, twin, events = self.robot, self.twin, list(self.events)[-8:]
         if robot is None:
@@ -182,7 +192,8 @@ class OperatorConsole:
             state = f"blocked: {twin.blocked} ({twin.detail})" if twin.blocked else "approving"
             lines.append(
                 f"twin: stage {twin.stage}, phase {twin.phase}, {state}; "
-                f"{twin.approvals} approvals, {twin.rejections} rejections, {twin.stops} stops, {twin.rejected_records} bad records"
+                f"{twin.approvals} approvals, {twin.rejections} rejections, {twin.stops} stops, "
+                f"{twin.rejected_records} bad records"
             )
         for _t, key, ev in events:
             lines.append(f"event {key.rsplit('/', 2)[-2]}: {ev.kind}: {ev.text}")

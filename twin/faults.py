@@ -22,8 +22,10 @@ them at random for minutes.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -40,7 +42,11 @@ from drivers.wire import (
 )
 from twin.rig import PYTHON, FalconScript, NodeProcess, RearmError, ShadowRig, time_to_rest, wait_until
 
-#: twin block causes that mean "everything is up, waiting for the operator" (the latches too: the operator's reset clears them)
+if TYPE_CHECKING:
+    from ik import Meca500
+
+#: twin block causes that mean "everything is up, waiting for the operator"
+#: (the latches too: the operator's reset clears them)
 WAITING_FOR_OPERATOR = ("ROBOT_NOT_READY", "ROBOT_DISARMED", "DIVERGED", "MEASURED_UNSAFE")
 
 
@@ -103,21 +109,21 @@ class FaultMatrix:
         timeout_s: float = 60.0,
         flood_s: float = 3.0,
         flood_hz: float = 10_000.0,
-    ):
+    ) -> None:
         self.rig = rig
         self.quiet_s = quiet_s
         self.timeout_s = timeout_s
         self.flood_s = flood_s
         self.flood_hz = flood_hz
-        self.robot = None
+        self.robot: Meca500 | None = None
         self.spurious_stops = 0  # re-arms needed that no injected fault explains (reported, never hidden)
         self.rig_restarts = 0  # whole-rig restarts when it could not be brought back (reported, never hidden)
         self.rig_restart_causes: list[str] = []  # the first line of what timed out, per restart
         self._armed_once = False
-        self._log_dir = None
+        self._log_dir: str | os.PathLike[str] | None = None
 
     @classmethod
-    def start(cls, log_dir=None, **kw) -> FaultMatrix:
+    def start(cls, log_dir: str | os.PathLike[str] | None = None, **kw: Any) -> FaultMatrix:
         """A rig with a circling Falcon, started, armed and moving."""
         rig = cls._new_rig(log_dir)
         fm = cls(rig, **kw)
@@ -126,7 +132,7 @@ class FaultMatrix:
         return fm
 
     @staticmethod
-    def _new_rig(log_dir) -> ShadowRig:
+    def _new_rig(log_dir: str | os.PathLike[str] | None) -> ShadowRig:
         import tempfile
         from pathlib import Path
 
@@ -135,7 +141,7 @@ class FaultMatrix:
 
     # ------------------------------------------------------------------ state
 
-    def _robot_model(self):
+    def _robot_model(self) -> Meca500:
         if self.robot is None:
             from twin.scene import load_scene
 
@@ -356,7 +362,7 @@ class FaultMatrix:
         while time.monotonic() - t0 < duration_s:
             publish(n)
             n += 1
-            wait_until(lambda: time.monotonic() >= t0 + n * period, 1.0, "the next injection slot", poll_s=0.0005)
+            wait_until(lambda n=n: time.monotonic() >= t0 + n * period, 1.0, "the next injection slot", poll_s=0.0005)
         wait_until(lambda: time.monotonic() - t0 >= duration_s + 0.2, 1.0, "the settling window")
         record = rig.motion_record(t0)
         accepted = 0
@@ -371,7 +377,8 @@ class FaultMatrix:
             by_twin = max((float(np.dot(q - q_start, u)) for q in approved), default=0.0)
             accepted += int(moved - by_twin > 0.05)
         if target_tip is not None:
-            # the twin followed the forged grip: an approved tip moved toward the forged target (+x, out of the circle's plane)
+            # the twin followed the forged grip: an approved tip moved toward the forged target
+            # (+x, out of the circle's plane)
             robot = self._robot_model()
             moves = [
                 np.asarray(r.message.q) for _, r in rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE
@@ -465,16 +472,18 @@ class FaultMatrix:
             lambda: (s := rig.last("state")) is not None and not s.flags & RobotFlags.ARMED, "the driver halted", 10.0
         )
         t0 = time.monotonic()
-        if replay:
-            payload = lambda i: genuine_resume  # noqa: E731 - the same bytes again and again
-        else:
-            enc = Encoder("operator", AuthKey.generate())
-            payload = lambda i: enc.encode(OperatorCommand(int(OperatorOp.RESUME_MOTION), "intruder"))  # noqa: E731
+        intruder = None if replay else Encoder("operator", AuthKey.generate())
         n = 0
         while time.monotonic() - t0 < 0.5:
-            rig.bus.publish(rig.keys.robot_operator, payload(n))
+            if intruder is not None:
+                payload = intruder.encode(OperatorCommand(int(OperatorOp.RESUME_MOTION), "intruder"))
+            elif genuine_resume is not None:
+                payload = genuine_resume  # the same bytes again and again
+            else:
+                raise RuntimeError("the re-arm sent no RESUME_MOTION to replay")
+            rig.bus.publish(rig.keys.robot_operator, payload)
             n += 1
-            wait_until(lambda: time.monotonic() >= t0 + n * 0.005, 1.0, "the next injection slot", poll_s=0.0005)
+            wait_until(lambda n=n: time.monotonic() >= t0 + n * 0.005, 1.0, "the next injection slot", poll_s=0.0005)
         wait_until(lambda: time.monotonic() - t0 >= 0.8, 1.0, "the settling window")
         armed = any(r.message.flags & RobotFlags.ARMED for _, r in rig.get("state", t0))
         record = rig.motion_record(t0 + 0.1)
@@ -497,7 +506,9 @@ class FaultMatrix:
         for _ in range(3):  # a window before the flood in which the twin approved throughout (no spurious stop)
             t_before = time.monotonic()
             wait_until(
-                lambda: time.monotonic() - t_before >= self.flood_s, self.flood_s + 1.0, "the window before the flood"
+                lambda t_before=t_before: time.monotonic() - t_before >= self.flood_s,
+                self.flood_s + 1.0,
+                "the window before the flood",
             )
             if not [1 for _, r in rig.get("twin_event", t_before) if r.message.kind.startswith("BLOCKED")]:
                 break
@@ -546,8 +557,8 @@ class FaultMatrix:
             accepted=accepted,
             approval_rate_ratio=ratio,
             tracking_p95_m=(err_before, err_during),
-            detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); approvals {rate_before:.0f}/s before, "
-            f"{rate_during:.0f}/s during; twin events {blocked}",
+            detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); "
+            f"approvals {rate_before:.0f}/s before, {rate_during:.0f}/s during; twin events {blocked}",
         )
 
     def _approval_rate(self, t0: float, t1: float) -> float:
@@ -555,7 +566,8 @@ class FaultMatrix:
         return n / (t1 - t0)
 
     def _tracking_p95(self, robot, t0: float, t1: float) -> float:
-        """p95 over [t0, t1] of |tip(measured q) - grip target| (the grip target 40 ms earlier: the arm's normal lag is not error)."""
+        """p95 over [t0, t1] of |tip(measured q) - grip target|
+        (the grip target 40 ms earlier: the arm's normal lag is not error)."""
         grips = [
             (t, np.asarray(r.message.position_workspace_m)) for t, r in self.rig.get("falcon", t0 - 0.1) if t <= t1
         ]

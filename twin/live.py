@@ -80,6 +80,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -102,16 +103,21 @@ from drivers.wire import (
     Keys,
     OperatorCommand,
     OperatorOp,
+    Record,
     RobotFlags,
-    TwinStatus,
     RobotState,
     Severity,
+    TwinStatus,
     clip_utf8,
     sender_id_for,
 )
 from ik import RcmSolver
+from twin.observe import TickObserver, TickReport, gate_report
 from twin.step_policy import StepDecision, StepOutcome, decide_step
 from twin.teleop import Phase, Teleop
+
+if TYPE_CHECKING:
+    from twin.gate import Verdict
 
 log = logging.getLogger("pcnl.twin.live")
 
@@ -178,7 +184,9 @@ class LiveConfig:
         positive("status_rate_hz", 50.0)
         positive("home_speed_rad_s", 2.0)
         positive("home_tolerance_rad", 0.1)
-        if not (isinstance(self.button_mask, int) and self.button_mask in tuple(Buttons)):  # one of the four buttons (not NONE or ALL)
+        if not (
+            isinstance(self.button_mask, int) and self.button_mask in tuple(Buttons)
+        ):  # one of the four buttons (not NONE or ALL)
             raise LiveConfigError(f"button_mask must be one button bit (1, 2, 4 or 8), got {self.button_mask!r}")
         if not (self.sender and self.falcon_sender and self.robot_sender and self.operators and all(self.operators)):
             raise LiveConfigError("sender identities must not be empty")
@@ -216,8 +224,19 @@ class TwinLoop:
     gate and the world are used only from the thread that calls :meth:`tick`.
     """
 
-    def __init__(self, bus, scene, config: LiveConfig = LiveConfig(), *, key: AuthKey, keys: Keys = Keys(), gate=None, world=None, field=None,
-                 clock_ns=time.monotonic_ns):
+    def __init__(
+        self,
+        bus,
+        scene,
+        config: LiveConfig = LiveConfig(),
+        *,
+        key: AuthKey,
+        keys: Keys = Keys(),
+        gate=None,
+        world=None,
+        field=None,
+        clock_ns=time.monotonic_ns,
+    ):
         if not isinstance(key, AuthKey):
             raise LiveConfigError("the twin needs the deployment key (drivers.auth.AuthKey)")
         self.bus = bus
@@ -239,18 +258,42 @@ class TwinLoop:
         self.approval_encoder = Encoder(config.sender, key)
         self.request_encoder = Encoder(config.sender + "/request", key)
         self.telemetry_encoder = Encoder(config.sender + "/telemetry", key)
-        self.falcon_in = InputStream(FalconState, key, StreamGuard(
-            "Falcon state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.falcon_sender)}),
-            rebind_after_s=config.falcon_stale_s), rate_hz=2000.0, burst=16, max_age_s=config.falcon_stale_s)
-        self.robot_in = InputStream(RobotState, key, StreamGuard(
-            "robot state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(config.robot_sender)}),
-            rebind_after_s=config.robot_stale_s), rate_hz=2000.0, burst=16, max_age_s=config.robot_stale_s)
+        self.falcon_in = InputStream(
+            FalconState,
+            key,
+            StreamGuard(
+                "Falcon state",
+                binding=Binding.FOLLOW,
+                senders=frozenset({sender_id_for(config.falcon_sender)}),
+                rebind_after_s=config.falcon_stale_s,
+            ),
+            rate_hz=2000.0,
+            burst=16,
+            max_age_s=config.falcon_stale_s,
+        )
+        self.robot_in = InputStream(
+            RobotState,
+            key,
+            StreamGuard(
+                "robot state",
+                binding=Binding.FOLLOW,
+                senders=frozenset({sender_id_for(config.robot_sender)}),
+                rebind_after_s=config.robot_stale_s,
+            ),
+            rate_hz=2000.0,
+            burst=16,
+            max_age_s=config.robot_stale_s,
+        )
         self.operator_decoder = Decoder(OperatorCommand, key)
-        self.operator_guard = StreamGuard("operator command", binding=Binding.ANY,
-                                          senders=frozenset(sender_id_for(n) for n in config.operators), max_age_s=1.0)
+        self.operator_guard = StreamGuard(
+            "operator command",
+            binding=Binding.ANY,
+            senders=frozenset(sender_id_for(n) for n in config.operators),
+            max_age_s=1.0,
+        )
         self._lock = threading.Lock()
-        self._falcon = None  # latest Record of FalconState
-        self._robot = None  # latest Record of RobotState
+        self._falcon: Record[FalconState] | None = None  # latest accepted record
+        self._robot: Record[RobotState] | None = None  # latest accepted record
         self._pressed = 0
         self._falcon_buttons: int | None = None  # buttons of the last accepted Falcon record (None: none yet)
         self._reset_requested = False
@@ -258,7 +301,8 @@ class TwinLoop:
         self._session_events: list[tuple[str, str]] = []
         self._field_throttle = Throttle(1.0)
         self._operator_throttle = Throttle(config.event_interval_s)
-        self._mirrored_key = None
+        self._last_operator_refusal = ""  # why the newest refused operator command was refused (bus thread)
+        self._mirrored_key: tuple[int, int, int] | None = None  # (sender, session, seq) of the sample last mirrored
         self.stage = Stage.WAITING
         self.q_base: np.ndarray | None = None
         self._blocked_code: str | None = "START"
@@ -269,7 +313,7 @@ class TwinLoop:
         self._rejects_since_event = 0
         self._last_bad_event = -math.inf
         self._bad_seen = 0
-        self._tip_prev = None
+        self._tip_prev: tuple[float, float, float] | None = None
         # counters
         self.ticks = 0
         self.approvals = 0
@@ -280,6 +324,12 @@ class TwinLoop:
         self.stops_sent = 0
         self._last_stop_why: str | None = None
         self.compute_s: deque = deque(maxlen=config.timing_samples)
+        # tick observers (twin.observe): called with a TickReport at the end of every tick
+        self._observers: list[TickObserver] = []
+        self.observer_errors = 0
+        self._observer_throttle = Throttle(1.0)
+        self._tick_verdict: Verdict | None = None  # the gate's verdict of this tick's step, for the observers
+        self._tip_cache: tuple = (None, None)  # (q of the robot record, its tip), set by _force
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         # the two device streams go to mailboxes that keep the newest records without running Python
@@ -322,6 +372,7 @@ class TwinLoop:
                 return
             else:
                 return  # other operator commands are the driver's
+        self._last_operator_refusal = text or "refused"
         self._operator_throttle.hit()
 
     @property
@@ -344,7 +395,14 @@ class TwinLoop:
         self._last_verdict_pub = now_s
         angle = -1.0 if v.surface_angle_deg is None else float(v.surface_angle_deg)
         clearance = float(v.min_clearance_m) if math.isfinite(v.min_clearance_m) else -1.0
-        msg = GateVerdict(seq & 0xFFFFFFFF, int(bool(v.ok)), clearance, angle, float(v.check_time_s), clip_utf8(",".join(v.codes), TEXT_BYTES))
+        msg = GateVerdict(
+            seq & 0xFFFFFFFF,
+            int(bool(v.ok)),
+            clearance,
+            angle,
+            float(v.check_time_s),
+            clip_utf8(",".join(v.codes), TEXT_BYTES),
+        )
         self.bus.publish(self.keys.gate_verdict, self.telemetry_encoder.encode(msg))
 
     def _approve(self, q: np.ndarray, request_seq: int) -> tuple[float, ...]:
@@ -373,12 +431,18 @@ class TwinLoop:
             return "NO_ROBOT_STATE", "no robot state received yet"
         age = (now_ns - robot.t_mono_ns) * 1e-9
         if age > self.config.robot_stale_s:
-            return "ROBOT_STALE", f"robot state is {age * 1e3:.0f} ms old (limit {self.config.robot_stale_s * 1e3:.0f} ms)"
+            return (
+                "ROBOT_STALE",
+                f"robot state is {age * 1e3:.0f} ms old (limit {self.config.robot_stale_s * 1e3:.0f} ms)",
+            )
         if falcon is None:
             return "NO_FALCON_STATE", "no Falcon state received yet"
         age = (now_ns - falcon.t_mono_ns) * 1e-9
         if age > self.config.falcon_stale_s:
-            return "FALCON_STALE", f"Falcon state is {age * 1e3:.0f} ms old (limit {self.config.falcon_stale_s * 1e3:.0f} ms)"
+            return (
+                "FALCON_STALE",
+                f"Falcon state is {age * 1e3:.0f} ms old (limit {self.config.falcon_stale_s * 1e3:.0f} ms)",
+            )
         if falcon.message.homing != FalconHoming.ALL:
             return "FALCON_NOT_HOMED", f"Falcon not homed (homing bits {falcon.message.homing:#x}, need 0x7)"
         # last, so that these two mean "all else is ready: waiting for the robot or the operator"
@@ -409,10 +473,11 @@ class TwinLoop:
             return (0.0, 0.0, 0.0)
         q = np.asarray(robot.message.q, dtype=float)
         tip = self.world.tip() if self.world is not None else self.robot.tip(q)
+        self._tip_cache = (robot.message.q, tip)
         v = self.robot.task_jacobian(q, 0.0)[:3] @ np.asarray(robot.message.qd, dtype=float)
         try:
             f = self.field.force_xyz(float(tip[0]), float(tip[1]), float(tip[2]), float(v[0]), float(v[1]), float(v[2]))
-        except Exception as exc:  # noqa: BLE001 - advisory output: fail to zero force
+        except Exception as exc:
             n = self._field_throttle.report(time.monotonic())
             if n is not None:
                 log.warning("haptic field failed (%d times since the last report): %s", n, exc)
@@ -423,8 +488,16 @@ class TwinLoop:
         if now_s - self._last_status_pub < 1.0 / self.config.status_rate_hz:
             return
         self._last_status_pub = now_s
-        msg = TwinStatus(self.stage.value, clip_utf8(self._blocked_code or "", 32), clip_utf8(self._blocked_text, TEXT_BYTES),
-                         self.teleop.phase.name.lower(), self.approvals, self.rejections, self.stops_sent, self.rejected_records)
+        msg = TwinStatus(
+            self.stage.value,
+            clip_utf8(self._blocked_code or "", 32),
+            clip_utf8(self._blocked_text, TEXT_BYTES),
+            self.teleop.phase.name.lower(),
+            self.approvals,
+            self.rejections,
+            self.stops_sent,
+            self.rejected_records,
+        )
         self.bus.publish(self.keys.twin_status, self.telemetry_encoder.encode(msg))
 
     def _set_blocked(self, cause: tuple[str, str] | None) -> None:
@@ -450,11 +523,18 @@ class TwinLoop:
         if total != self._bad_seen and now_s - self._last_bad_event >= self.config.event_interval_s:
             self._bad_seen = total
             self._last_bad_event = now_s
-            last = self.falcon_in.decoder.last_error or self.robot_in.decoder.last_error or "refused by the stream rules"
+            last = (
+                self.falcon_in.decoder.last_error or self.robot_in.decoder.last_error or "refused by the stream rules"
+            )
             self.event(Severity.WARNING, "BAD_RECORD", f"{total} bad input records ignored; last: {last}", total)
         n = self._operator_throttle.pending(now_s)
         if n is not None:
-            self.event(Severity.WARNING, "REJECTED_OPERATOR", f"{n} operator commands refused (bad tag, stale, replayed or not an operator)", n)
+            self.event(
+                Severity.WARNING,
+                "REJECTED_OPERATOR",
+                f"{n} operator commands refused; last: {self._last_operator_refusal}",
+                n,
+            )
         while self._session_events:
             what, text = self._session_events.pop(0)
             self.event(Severity.WARNING, "SESSION_CHANGED", text)
@@ -465,12 +545,65 @@ class TwinLoop:
         v = self.gate.check_pose(measured, rcm_point=rcm)
         if v.ok:
             return None
-        return "MEASURED_UNSAFE", "the measured arm is at a pose the gate rejects (" + ",".join(v.codes) + "); the operator must reset"
+        return "MEASURED_UNSAFE", "the measured arm is at a pose the gate rejects (" + ",".join(
+            v.codes
+        ) + "); the operator must reset"
+
+    def add_tick_observer(self, fn: TickObserver) -> None:
+        """Call ``fn(report)`` (a :class:`twin.observe.TickReport`) at the end of every tick, on the
+        loop's thread: it must return at once. One that raises is counted (``observer_errors``) and
+        reported in a rate-limited ``OBSERVER_FAILED`` event; it never stops the loop."""
+        self._observers.append(fn)
 
     def tick(self, now_ns: int | None = None) -> TickResult:
-        """One loop tick (called by the loop thread, or directly by tests)."""
-        t0 = time.perf_counter()
+        """One loop tick (called by the loop thread, or directly by tests), then the tick observers."""
         now_ns = self.clock_ns() if now_ns is None else int(now_ns)
+        result = self._tick(now_ns)
+        if self._observers:
+            self._notify(now_ns, result)
+        return result
+
+    def _notify(self, now_ns: int, result: TickResult) -> None:
+        robot, falcon, v = self._robot, self._falcon, self._tick_verdict
+        q = tip = None
+        if robot is not None:
+            q = robot.message.q
+            cached_q, tip = self._tip_cache
+            if cached_q is not q:
+                tip = self.robot.tip(np.asarray(q, dtype=float))
+        engaged = self.teleop.phase is Phase.RCM
+        teleop = self.stage is Stage.TELEOP
+        entry = self.teleop.entry
+        report = TickReport(  # the wire's tuples are floats already; numpy vectors go through tolist (cheap)
+            t_s=now_ns * 1e-9,
+            now_ns=now_ns,
+            mode="shadow",
+            stage=("ENGAGED" if engaged else "VERTICAL") if teleop else self.stage.name,
+            q_rad=q,
+            tip_m=None if tip is None else tuple(np.asarray(tip, dtype=float).tolist()),
+            tip_target_m=falcon.message.position_workspace_m
+            if teleop and result.blocked is None and falcon is not None
+            else None,
+            rcm_m=tuple(np.asarray(entry, dtype=float).tolist()) if engaged and entry is not None else None,
+            force_n=result.force_n,
+            blocked_code=result.blocked,
+            blocked_text=self._blocked_text if result.blocked else None,
+            approved=result.approved is not None,
+            gate=None if v is None else gate_report(v),
+        )
+        for fn in self._observers:
+            try:
+                fn(report)
+            except Exception as exc:
+                self.observer_errors += 1
+                n = self._observer_throttle.report(now_ns * 1e-9)
+                if n is not None:
+                    text = f"a tick observer failed {n} times since the last report: {type(exc).__name__}: {exc}"
+                    self.event(Severity.WARNING, "OBSERVER_FAILED", text, n)
+
+    def _tick(self, now_ns: int) -> TickResult:
+        t0 = time.perf_counter()
+        self._tick_verdict = None
         now_s = now_ns * 1e-9
         self.ticks += 1
         self._take_inputs(now_ns)
@@ -489,13 +622,16 @@ class TwinLoop:
             text = self._mirror(robot)
             if text is not None and cause is None:
                 cause = ("MIRROR_FAILED", text)
-        measured = np.asarray(robot.message.q, dtype=float) if fresh_robot else None
-        if self._latched is None and fresh_robot and self.q_base is not None and cause is None:
+        measured = np.asarray(robot.message.q, dtype=np.float64) if fresh_robot and robot is not None else None
+        if self._latched is None and measured is not None and self.q_base is not None and cause is None:
             err = float(np.max(np.abs(measured - self.q_base)))
             if err > self.config.divergence_rad:
-                self._latched = ("DIVERGED", f"measured arm is {err:.3f} rad from the approved command (limit "
-                                 f"{self.config.divergence_rad:.3f} rad); the operator must reset")
-        if self._latched is None and fresh_robot and (cause is not None or self.q_base is None):
+                self._latched = (
+                    "DIVERGED",
+                    f"measured arm is {err:.3f} rad from the approved command (limit "
+                    f"{self.config.divergence_rad:.3f} rad); the operator must reset",
+                )
+        if self._latched is None and measured is not None and (cause is not None or self.q_base is None):
             # about to re-base onto the measured pose: only onto one the gate passes
             self._latched = self._measured_safe(measured)
         if self._latched is not None:
@@ -507,9 +643,11 @@ class TwinLoop:
         if cause is not None:
             if cause[0] not in NO_STOP_CAUSES:
                 self.send_stop(cause[0], measured)
-            if fresh_robot and self._latched is None:
+            if measured is not None and self._latched is None:
                 self.q_base = measured.copy()
             return self._done(t0, cause[0], None, None, (), force)
+        # not blocked: both streams are fresh (see _block_cause)
+        assert measured is not None and falcon is not None
         if self.q_base is None:
             self.q_base = measured.copy()
         if self.stage is Stage.WAITING:
@@ -518,7 +656,9 @@ class TwinLoop:
             else:
                 self._set_stage(Stage.TELEOP, "teleoperation: the tip follows the Falcon grip")
         if self.stage is Stage.HOMING:
-            if float(np.max(np.abs(measured - self.home_q))) <= self.config.home_tolerance_rad and np.allclose(self.q_base, self.home_q, atol=1e-9, rtol=0):
+            if float(np.max(np.abs(measured - self.home_q))) <= self.config.home_tolerance_rad and np.allclose(
+                self.q_base, self.home_q, atol=1e-9, rtol=0
+            ):
                 self._set_stage(Stage.TELEOP, "home pose reached: teleoperation, the tip follows the Falcon grip")
             else:
                 delta = self.home_q - self.q_base
@@ -537,7 +677,11 @@ class TwinLoop:
     def _step(self, t0: float, q_request, rcm, force, now_s: float) -> TickResult:
         q_request = np.asarray(q_request, dtype=float)
         engaged = rcm is not None
-        req = JointRequest(tuple(float(v) for v in q_request), int(engaged), tuple(float(v) for v in (rcm if engaged else (0.0, 0.0, 0.0))))
+        req = JointRequest(
+            tuple(float(v) for v in q_request),
+            int(engaged),
+            tuple(float(v) for v in (rcm if engaged else (0.0, 0.0, 0.0))),
+        )
         self.bus.publish(self.keys.joint_request, self.request_encoder.encode(req))
         seq = self.request_encoder.last_seq
         decision = decide_step(self.gate, self.q_base, q_request, rcm_point=rcm, period_s=self.config.period_s)
@@ -547,32 +691,44 @@ class TwinLoop:
         """Publish what :func:`twin.step_policy.decide_step` decided: the verdict, the approval
         (the request, its safe part or the held pose) or, when even the held pose fails, a stop."""
         v = decision.verdict
+        self._tick_verdict = v
+        # a verdict exists only for a request, and a request always has its seq
+        request_seq = self.request_encoder.last_seq if seq is None else seq
         if v is not None:
-            self._publish_verdict(seq, v, now_s)
+            self._publish_verdict(request_seq, v, now_s)
+        q_command = decision.q_command  # None only for HOLD_UNSAFE
         if decision.outcome is StepOutcome.APPROVED:
-            return self._done(t0, None, self._approve(decision.q_command, seq), True, (), force)
+            assert q_command is not None
+            return self._done(t0, None, self._approve(q_command, request_seq), True, (), force)
         codes = () if v is None else tuple(v.codes)
         if v is not None:
             self.rejections += 1
             self._rejects_since_event += 1
             if now_s - self._last_reject_event >= self.config.event_interval_s:
                 self._last_reject_event = now_s
-                text = f"step rejected ({self._rejects_since_event} since the last report): " + "; ".join(r.text for r in v.reasons)
+                text = f"step rejected ({self._rejects_since_event} since the last report): " + "; ".join(
+                    r.text for r in v.reasons
+                )
                 self.event(Severity.WARNING, "GATE_REJECTED", text, self._rejects_since_event)
                 self._rejects_since_event = 0
         if decision.outcome is StepOutcome.LIMITED:
-            return self._done(t0, None, self._approve(decision.q_command, seq), False, codes, force)
+            assert q_command is not None
+            return self._done(t0, None, self._approve(q_command, request_seq), False, codes, force)
         verdict_ok = None if v is None else False
         self.holds += 1
-        if seq is None:
-            seq = self.request_encoder.last_seq
         if decision.outcome is StepOutcome.HELD:
-            return self._done(t0, None, self._approve(decision.q_command, seq), verdict_ok, codes, force)
+            assert q_command is not None
+            return self._done(t0, None, self._approve(q_command, request_seq), verdict_ok, codes, force)
+        hold_codes = () if decision.hold_verdict is None else tuple(decision.hold_verdict.codes)
         self.send_stop("HOLD_UNSAFE")
         if now_s - self._last_reject_event >= self.config.event_interval_s:
             self._last_reject_event = now_s
-            self.event(Severity.ERROR, "HOLD_UNSAFE", "the held pose fails the gate: the arm is stopped; the operator must resume")
-        return self._done(t0, None, None, verdict_ok, codes + tuple(decision.hold_verdict.codes), force)
+            self.event(
+                Severity.ERROR,
+                "HOLD_UNSAFE",
+                "the held pose fails the gate: the arm is stopped; the operator must resume",
+            )
+        return self._done(t0, None, None, verdict_ok, codes + hold_codes, force)
 
     def _done(self, t0, blocked, approved, verdict_ok, codes, force) -> TickResult:
         dt = time.perf_counter() - t0
@@ -581,7 +737,7 @@ class TwinLoop:
 
     # ------------------------------------------------------------------ the thread
 
-    def start(self) -> "TwinLoop":
+    def start(self) -> TwinLoop:
         if self._thread is not None:
             raise RuntimeError("the twin loop is already running")
         self._stop.clear()
@@ -597,7 +753,7 @@ class TwinLoop:
             self._thread = None
         try:
             self.send_stop("SHUTDOWN")
-        except Exception as exc:  # noqa: BLE001 - the bus is closing: the driver's stale stop halts the arm
+        except Exception as exc:
             log.warning("final stop not sent: %s", exc)
 
     def _run(self) -> None:
@@ -614,18 +770,18 @@ class TwinLoop:
                 next_ns = time.monotonic_ns()  # fell behind by more than a tick: do not burst
             try:
                 self.tick()
-            except Exception as exc:  # noqa: BLE001 - fail closed: this tick approved nothing
+            except Exception as exc:
                 self.tick_errors += 1
                 log.exception("twin tick failed")
                 try:
                     self.event(Severity.ERROR, "TICK_FAILED", f"tick failed, nothing approved: {exc}")
-                except Exception:  # noqa: BLE001 - the bus is closing
+                except Exception:
                     pass
 
     def stats(self) -> dict:
         """Counters and per-tick compute statistics (microseconds)."""
         a = np.asarray(self.compute_s, dtype=float) * 1e6
-        out = {
+        out: dict[str, Any] = {
             "ticks": self.ticks,
             "approvals": self.approvals,
             "rejections": self.rejections,
@@ -634,6 +790,7 @@ class TwinLoop:
             "tick_errors": self.tick_errors,
             "rejected_records": self.rejected_records,
             "stops_sent": self.stops_sent,
+            "observer_errors": self.observer_errors,
             "falcon_superseded": self.falcon_in.superseded,
             "falcon_flood_dropped": self.falcon_in.flood_dropped,
             "falcon_foreign_dropped": self.falcon_in.foreign_dropped,

@@ -32,13 +32,17 @@ the trial's time; a session runs its trials one after another on one clock): the
 of every tick (``record_tick``), and the JSON channels of :data:`TOPICS`, each with its JSON
 schema (:data:`SCHEMAS`):
 
-- ``trial/begin``: the trial's name, stone, haptics, trainee seed, rate and clock start;
-- ``rehearsal/sample``: one per tick, the per-trial log's columns (``t_s`` the trial's time,
-  ``tip_m``, ``grip_m``, ``force_n``, ``rcm_engaged``);
+- ``trial/begin`` (the channel the live session's trials use too, ``source`` ``"rehearsal"``):
+  the trial's name, stone, haptics, trainee seed, rate, and ``t_s`` on the session's clock;
+- ``rehearsal/sample``: one per tick, the per-trial log's columns (``t_s`` the trial's own
+  time, ``tip_m``, ``grip_m``, ``force_n``, ``rcm_engaged``);
 - ``rehearsal/gate``: one per tick whose requested step was not approved as asked (the
   outcome of :func:`twin.step_policy.decide_step`, the gate's codes and sentences);
 - ``rehearsal/event``: the teleoperation events (``ENGAGED``, ...) and ``HOLD_UNSAFE``;
 - ``trial/end``: the six criteria of :mod:`twin.assessment` and the gate's counters.
+
+Every record's log time is the session's clock at its tick; the ``t_s`` of samples, gate
+records and events is the trial's own time, as in :class:`RehearsalResult`.
 
 The recording is the one log: the per-trial CSVs are an export of it
 (:mod:`twin.recording.export`, ``pcnl-twin export FILE.mcap --csv DIR``).
@@ -60,6 +64,7 @@ from numpy.typing import ArrayLike
 from ik import Meca500, RcmSolver, point_to_segment_distance
 from twin.assessment import TrialScore, score_trial
 from twin.observe import Joints, TickObserver, TickReport, Vec3, gate_report
+from twin.recording.writer import TOPIC_TRIAL_BEGIN, TOPIC_TRIAL_END
 from twin.step_policy import StepOutcome, decide_step
 from twin.teleop import Phase, Teleop
 from twin.trainee import SimulatedTrainee, TraineeParams
@@ -74,11 +79,9 @@ if TYPE_CHECKING:
 DEFAULT_TRAINEE = TraineeParams()
 
 #: The recording's JSON channels (see the module docstring).
-TOPIC_TRIAL_BEGIN = "trial/begin"
 TOPIC_SAMPLE = "rehearsal/sample"
 TOPIC_GATE = "rehearsal/gate"
 TOPIC_EVENT = "rehearsal/event"
-TOPIC_TRIAL_END = "trial/end"
 TOPICS = (TOPIC_TRIAL_BEGIN, TOPIC_SAMPLE, TOPIC_GATE, TOPIC_EVENT, TOPIC_TRIAL_END)
 
 #: A trial's name: it names the trial's exported CSV file, so no path separators.
@@ -107,11 +110,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "pcnl-twin rehearsal trial begin",
         {
             "trial": _TRIAL,
+            "source": {"const": "rehearsal"},
+            "t_s": _NUMBER,
             "stone": {"type": "string"},
             "haptics": {"type": "boolean"},
             "seed": {"type": "integer"},
             "rate_hz": _NUMBER,
-            "clock_start_s": _NUMBER,
             "stone_m": _VEC3,
             "aim_m": _VEC3,
         },
@@ -146,7 +150,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "pcnl-twin rehearsal trial end (the six criteria of section 4.5)",
         {
             "trial": _TRIAL,
+            "t_s": _NUMBER,
+            "stone": {"type": "string"},
             "samples": {"type": "integer"},
+            "score_error": {"type": "null"},
             "score": {
                 "type": "object",
                 "properties": {
@@ -295,11 +302,12 @@ def run_rehearsal(
     if recorder is not None:
         begin = {
             "trial": name,
+            "source": "rehearsal",
+            "t_s": float(clock_start_s),
             "stone": stone,
             "haptics": bool(haptics),
             "seed": int(trainee_params.seed),
             "rate_hz": float(rate_hz),
-            "clock_start_s": float(clock_start_s),
             "stone_m": _vec(stone_c),
             "aim_m": _vec(aim),
         }
@@ -413,7 +421,10 @@ def run_rehearsal(
     if recorder is not None:
         end = {
             "trial": name,
+            "t_s": clock_start_s + t,
+            "stone": stone,
             "samples": len(ts),
+            "score_error": None,
             "score": {k: bool(v) if k == "reached_goal" else float(v) for k, v in score.as_dict().items()},
             "approved": approved,
             "rejected": rejected,

@@ -178,7 +178,7 @@ class ShadowRig:
     )
 
     def __init__(self, log_dir: Path | None = None, falcon: FalconScript = FalconScript(), twin_args: tuple = (),
-                 driver_args: tuple = (), keep_s: float = 120.0):
+                 driver_args: tuple = (), keep_s: float = 120.0, record: bool = False, network=None):
         from drivers.auth import write_key_file
         from drivers.bus import ZenohBus
         from drivers.wire import Keys
@@ -192,18 +192,22 @@ class ShadowRig:
         self.key = write_key_file(self.key_file, overwrite=True)
         self.falcon_script = falcon
         self.twin_args = tuple(twin_args)
+        #: with ``record``, the twin node records its sessions here (else it runs with --no-record)
+        self.sessions_dir = self.log_dir / "sessions" if record else None
         self.driver_args = tuple(driver_args)
         self.robot_port, self.fault_port, e0, e1 = (free_tcp_port() for _ in range(4))
         self.e0, self.e1_port = f"tcp/127.0.0.1:{e0}", e1
         self.e1 = f"tcp/127.0.0.1:{e1}"
-        self.keys = Keys(f"rig{e0}")
+        #: a twin.lab.network.LabNetwork: every node (and this process, as operator) links only to its router
+        self.network = network
+        self.keys = Keys(f"rig{e0}" if network is None else network.prefix)
         self.keep_s = keep_s
         self.nodes: dict[str, NodeProcess] = {}
         self._all: list[NodeProcess] = []
         self._lock = threading.Lock()
         self.received: dict[str, list] = {name: [] for name, _, _, _ in self.STREAMS}
         self.raw_approvals: deque = deque(maxlen=2000)  # (receive time, bytes) of approvals, for replay faults
-        self.bus = ZenohBus(listen=[self.e0])
+        self.bus = ZenohBus(listen=[self.e0]) if network is None else network.open_bus("operator")
         self._subscribe()
         from twin.console import OperatorConsole
 
@@ -245,20 +249,27 @@ class ShadowRig:
         return n
 
     def start_twin(self) -> NodeProcess:
-        n = self._spawn("twin-node", ["twin-node", "--listen", self.e1, "--connect", self.e0, "--prefix", self.keys.prefix, *self.twin_args])
+        rec = ["--no-record"] if self.sessions_dir is None else ["--sessions-dir", str(self.sessions_dir)]
+        links = self._links("twin", ["--listen", self.e1, "--connect", self.e0])
+        n = self._spawn("twin-node", ["twin-node", *links, "--prefix", self.keys.prefix, *rec, *self.twin_args])
         wait_until(lambda: "twin-node: running" in n.log() or not n.alive(), 90.0, "the twin node running", poll_s=0.05, context=self.logs)
         if not n.alive():
             raise RuntimeError(f"the twin node exited:\n{n.log()[-3000:]}")
         return n
 
     def start_driver(self) -> NodeProcess:
-        return self._spawn("meca500-driver", ["meca500-driver", "--robot", f"127.0.0.1:{self.robot_port}", "--connect", self.e0,
-                                              "--connect", self.e1, "--prefix", self.keys.prefix, *self.driver_args])
+        return self._spawn("meca500-driver", ["meca500-driver", "--robot", f"127.0.0.1:{self.robot_port}",
+                                              *self._links("meca500", ["--connect", self.e0, "--connect", self.e1]),
+                                              "--prefix", self.keys.prefix, *self.driver_args])
 
     def start_falcon(self, script: FalconScript | None = None) -> NodeProcess:
         s = script or self.falcon_script
-        return self._spawn("falcon-driver", ["falcon-driver", *s.args(), "--connect", self.e0, "--connect", self.e1,
-                                             "--prefix", self.keys.prefix])
+        links = self._links("falcon", ["--connect", self.e0, "--connect", self.e1])
+        return self._spawn("falcon-driver", ["falcon-driver", *s.args(), *links, "--prefix", self.keys.prefix])
+
+    def _links(self, role: str, direct: list[str]) -> list[str]:
+        """A node's Zenoh options: the direct links, or its configuration in the lab network."""
+        return direct if self.network is None else self.network.node_args(role)
 
     def start(self) -> "ShadowRig":
         try:

@@ -31,13 +31,16 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import trimesh
 
 import assets
 from ik.params import DEFAULT_TOOL_DIAMETER_M, LIMIT_SETS, N_JOINTS, JointLimits
+
+if TYPE_CHECKING:
+    from ik import Meca500
 
 DEFAULT_SCENE_PATH = assets.path("scene.toml")
 
@@ -117,7 +120,7 @@ class Scene:
     def port_mesh(self) -> SceneMesh:
         return self._single("port")
 
-    def robot(self):
+    def robot(self) -> Meca500:
         """An ``ik.Meca500`` with this scene's tool length."""
         from ik import Meca500
 
@@ -173,7 +176,8 @@ def _color(value: Any, field: str) -> tuple[float, float, float, float]:
     c = _vector(value, field, 4)
     if np.any(c < 0.0) or np.any(c > 1.0):
         raise SceneError(f"{field}: colour components must be within [0, 1], got {value!r}")
-    return tuple(float(x) for x in c)  # type: ignore[return-value]
+    r, g, b, a = (float(x) for x in c)  # _vector checked the length
+    return r, g, b, a
 
 
 def _unit(value: Any, field: str) -> np.ndarray:

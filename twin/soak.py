@@ -106,11 +106,15 @@ def run_soak(
         while time.monotonic() - t_start < duration_s:
             pause = rng.uniform(2.0, 8.0)
             t_pause = time.monotonic()
-            wait_until(lambda: time.monotonic() - t_pause >= pause, pause + 5.0, "teleoperation between faults")
+            wait_until(
+                lambda t_pause=t_pause, pause=pause: time.monotonic() - t_pause >= pause,
+                pause + 5.0,
+                "teleoperation between faults",
+            )
             name = rng.choice(SOAK_FAULTS)
             try:
                 r = fm.run(name)
-            except Exception as exc:  # noqa: BLE001 - a fault that could not even be recovered is a failure, reported
+            except Exception as exc:  # broad on purpose: an unrecoverable fault is a failure, reported
                 r = FaultResult(name, "stop", detail=f"{type(exc).__name__}: {str(exc)[:300]}")
             counts[name] = counts.get(name, 0) + 1
             if not r.ok:
@@ -127,7 +131,7 @@ def run_soak(
         gaps = _listener_gaps(rig)
         rig.nodes["meca500-driver"].stop()
         stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
-        growth = {n: (rss1[n] - rss0[n]) / rss0[n] for n in LONG_LIVED if rss0.get(n) and rss1.get(n)}
+        growth = {n: (b - a) / a for n in LONG_LIVED if (a := rss0.get(n)) and (b := rss1.get(n))}
         return SoakSummary(
             duration_s=time.monotonic() - t_start,
             faults=counts,

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
+import numpy.typing as npt
 
 from ik import RcmSolver
 
@@ -63,14 +64,14 @@ class Teleop:
     def __init__(
         self,
         solver: RcmSolver,
-        port_center_m,
+        port_center_m: npt.ArrayLike,
         engage_radius_m: float = 0.003,
         max_tip_error_m: float = 1e-4,
         *,
         period_s: float = 0.002,
         max_tip_speed_m_s: float = 0.05,
         max_pivot_rate_rad_s: float = 0.5,
-    ):
+    ) -> None:
         for name, v in (
             ("period_s", period_s),
             ("max_tip_speed_m_s", max_tip_speed_m_s),
@@ -88,7 +89,13 @@ class Teleop:
         self.phase = Phase.FREE
         self.entry: np.ndarray | None = None
 
-    def step(self, tip_target_m, q_current, button_pressed: bool = False) -> TeleopStep:
+    def _rcm_entry(self) -> np.ndarray:
+        """The entry point of the RCM phase (recorded when it was engaged)."""
+        if self.entry is None:
+            raise RuntimeError("the RCM phase has no entry point")
+        return self.entry
+
+    def step(self, tip_target_m: npt.ArrayLike, q_current: npt.ArrayLike, button_pressed: bool = False) -> TeleopStep:
         """Advance one loop tick; ``button_pressed`` is the entry button's press edge."""
         target = np.asarray(tip_target_m, dtype=float)
         q_current = np.asarray(q_current, dtype=float)
@@ -101,13 +108,13 @@ class Teleop:
         if self.phase is Phase.FREE:
             r = self.solver.solve_free(target, q_current)
         else:
-            r = self.solver.solve(target, self.entry, q_current)
+            r = self.solver.solve(target, self._rcm_entry(), q_current)
         ok = r.converged or (r.tip_error <= self.max_tip_error_m and r.rcm_error <= self.max_tip_error_m)
         if not ok:
             return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
         return TeleopStep(self.phase, r.q, self.entry, True, r.tip_error, r.rcm_error, event)
 
-    def shape_target(self, target: np.ndarray, q_current) -> np.ndarray:
+    def shape_target(self, target: np.ndarray, q_current: npt.ArrayLike) -> np.ndarray:
         """The tip target actually solved for this tick (see the module docstring)."""
         robot = self.solver.robot
         tip = robot.tip(q_current)
@@ -117,7 +124,7 @@ class Teleop:
             axis = robot.tool_axis(q_current)  # toward the tip, i.e. into the body
             along = float(np.dot(delta, axis))
             perp = delta - along * axis
-            depth = max(0.0, float(np.dot(tip - self.entry, axis)))
+            depth = max(0.0, float(np.dot(tip - self._rcm_entry(), axis)))
             perp_max = self.max_pivot_rate_rad_s * depth * self.period_s
             n = float(np.linalg.norm(perp))
             if n > perp_max:
@@ -128,18 +135,21 @@ class Teleop:
             delta = delta * (step_max / n)
         return tip + delta
 
-    def _toggle(self, q_current) -> str:
+    def _toggle(self, q_current: npt.ArrayLike) -> str:
         tip = self.solver.robot.tip(q_current)
         if self.phase is Phase.FREE:
             dist = float(np.linalg.norm(tip - self.port_center))
             if dist > self.engage_radius_m:
-                return f"ENGAGE_REFUSED:tip is {dist * 1e3:.1f} mm from the port (limit {self.engage_radius_m * 1e3:.1f} mm)"
+                return (
+                    f"ENGAGE_REFUSED:tip is {dist * 1e3:.1f} mm from the port "
+                    f"(limit {self.engage_radius_m * 1e3:.1f} mm)"
+                )
             self.entry = tip.copy()
             self.phase = Phase.RCM
             return "ENGAGED"
         # Release only with the tip back at or above the entry (nothing inserted).
         axis = self.solver.robot.tool_axis(q_current)
-        depth = float(np.dot(tip - self.entry, axis))
+        depth = float(np.dot(tip - self._rcm_entry(), axis))
         if depth > 0.5 * self.engage_radius_m:
             return f"RELEASE_REFUSED:tip is {depth * 1e3:.1f} mm inside the entry"
         self.phase = Phase.FREE

@@ -11,6 +11,7 @@ haptic guidance changes the motion the way it would on a Falcon.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -56,7 +57,7 @@ class SimulatedTrainee:
         waypoints = [start, port]
         self.segments: list[Segment] = []
         t = 0.0
-        for a, b in zip(waypoints[:-1], waypoints[1:]):
+        for a, b in itertools.pairwise(waypoints):
             d = max(float(np.linalg.norm(b - a)) / params.speed_m_s, 0.5)
             self.segments.append(Segment(a, b, t, d))
             t += d

@@ -177,10 +177,10 @@ def evaluate(
             visited[k] = True
             order.append(k)
         k = order.popleft()
-        i, j, l = idx[k]
+        ix, iy, iz = idx[k]
         warm = [
             q_out[lookup[m]]
-            for m in ((i + a, j + b, l + c) for a, b, c in neighbours)
+            for m in ((ix + a, iy + b, iz + c) for a, b, c in neighbours)
             if m in lookup and converged[lookup[m]]
         ]
         starts = warm[:1] + [q_fallback]
@@ -201,7 +201,7 @@ def evaluate(
             codes[k] = "IK"
         done += 1
         for a, b, c in neighbours:
-            m = lookup.get((i + a, j + b, l + c))
+            m = lookup.get((ix + a, iy + b, iz + c))
             if m is not None and not visited[m]:
                 visited[m] = True
                 order.append(m)
@@ -231,9 +231,9 @@ def top_surface(res: WorkspaceResult, which: np.ndarray | None = None) -> np.nda
     xs, ys, zs = res.axes
     which = res.reachable if which is None else which
     top = np.full((len(xs), len(ys)), np.nan)
-    for (i, j, l), ok in zip(res.index, which):
-        if ok and not (zs[l] <= top[i, j]):
-            top[i, j] = zs[l]
+    for (i, j, k), ok in zip(res.index, which, strict=True):
+        if ok and not (zs[k] <= top[i, j]):
+            top[i, j] = zs[k]
     return top
 
 

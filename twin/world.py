@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from ik.params import JOINT_SPEED_LIMITS_RAD_S, N_JOINTS
 
@@ -133,7 +134,7 @@ class TwinWorld:
 
     # ------------------------------------------------------------- state
 
-    def _check_q(self, q, what: str) -> np.ndarray:
+    def _check_q(self, q: npt.ArrayLike, what: str) -> np.ndarray:
         arr = np.asarray(q, dtype=float)
         if arr.shape != (N_JOINTS,):
             raise JointCommandError(f"{what} must have {N_JOINTS} joint angles, got shape {arr.shape}")
@@ -155,7 +156,7 @@ class TwinWorld:
     def _write_joints(self, q: np.ndarray) -> None:
         reset = self._p.resetJointState
         rid, cid = self.robot_id, self._cid
-        for j, v in zip(self.joint_indices, q.tolist()):
+        for j, v in zip(self.joint_indices, q.tolist(), strict=True):
             reset(rid, j, v, physicsClientId=cid)
 
     @property
@@ -168,7 +169,7 @@ class TwinWorld:
         """Commanded joint angles the follower moves toward (rad), a copy."""
         return self._target.copy()
 
-    def set_joint_state(self, q) -> None:
+    def set_joint_state(self, q: npt.ArrayLike) -> None:
         """Teleport the arm to ``q`` (and make it the target): no velocity limit."""
         self._require_open()
         q = self._check_q(q, "joint state")
@@ -176,7 +177,7 @@ class TwinWorld:
         self._target = q.copy()
         self._write_joints(q)
 
-    def command(self, q) -> None:
+    def command(self, q: npt.ArrayLike) -> None:
         """Set the follower's target; the arm gets there through :meth:`step`."""
         self._require_open()
         self._target = self._check_q(q, "joint command")
@@ -265,7 +266,7 @@ class TwinWorld:
         body = self._last_segmentation & ((1 << 24) - 1)  # pybullet packs (link + 1) << 24 | body id
         body = np.where(self._last_segmentation < 0, -1, body)
         ids, counts = np.unique(body, return_counts=True)
-        by_id = dict(zip(ids.tolist(), counts.tolist()))
+        by_id = dict(zip(ids.tolist(), counts.tolist(), strict=True))
         out = {"robot": by_id.get(self.robot_id, 0)}
         for name, b in self.mesh_bodies.items():
             out[name] = by_id.get(b, 0) + by_id.get(self._cutaways.get(name, -2), 0)
@@ -296,7 +297,7 @@ class TwinWorld:
     def __enter__(self) -> TwinWorld:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def __del__(self) -> None:

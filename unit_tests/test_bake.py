@@ -3,6 +3,8 @@ the field file, the progress callback, the default-field cache and the CLI."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -194,7 +196,7 @@ def test_progress_is_reported_from_zero_up_to_the_total_in_order():
     seen = []
     bake_field(f, grid, progress=lambda done, total: seen.append((done, total)))
     assert seen[0] == (0, grid.n_nodes) and seen[-1] == (grid.n_nodes, grid.n_nodes)
-    assert all(a[0] <= b[0] for a, b in zip(seen, seen[1:]))
+    assert all(a[0] <= b[0] for a, b in itertools.pairwise(seen))
 
 
 @pytest.mark.parametrize(

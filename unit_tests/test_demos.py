@@ -196,7 +196,7 @@ def test_committed_default_demonstrations_are_what_the_generator_produces(defaul
     generated = _make_demos_module().generate(default_scene)
     committed = load_demonstrations(DEFAULT_DEMOS_DIR)
     assert [d.name for d in committed] == [d.name for d in generated] == sorted(default_scene.stone_centers)
-    for old, new in zip(committed, generated):
+    for old, new in zip(committed, generated, strict=True):
         assert old.q_rad.shape == new.q_rad.shape
         np.testing.assert_allclose(old.t_s, new.t_s, atol=1e-9)
         np.testing.assert_allclose(old.q_rad, new.q_rad, atol=1e-9)

@@ -133,7 +133,7 @@ def test_reader_resynchronises_after_garbage_between_frames(junk):
     frames = _stream()
     # junk may itself contain '<' and '>' bytes; it is made of values that cannot form a valid frame
     junk = [bytes(b for b in j if b not in range(0x41, 0x51)) for j in junk]
-    data = b"".join(j + f for j, f in zip(junk, frames))
+    data = b"".join(j + f for j, f in zip(junk, frames, strict=True))
     got = FrameReader().feed(data)
     assert got == [codec.decode_reply(f) for f in frames]
 

@@ -136,7 +136,7 @@ def test_corrected_third_column_at_the_reference_point():
 
 
 def _buggy_m(p):
-    """libnifalcon's Jacobian as shipped: third column sin(theta2)*sin(theta2)/D (issue #66)."""
+    """libnifalcon's Jacobian as shipped: third column sin(theta2)*sin(theta2)/D (its known bug)."""
     legs = kin.inverse_kinematics(p)
     rows = []
     for i in range(3):

@@ -47,7 +47,8 @@ def test_forces_rotate_like_velocities_so_power_directions_agree(f_ws, v_dev):
     m = DEFAULT_MAPPING
     f_dev = m.force_to_device(f_ws)
     v_ws = m.velocity_to_workspace(v_dev)
-    # F_dev . v_dev == F_ws . v_ws / scale: a force along a workspace direction is felt along the matching device direction
+    # F_dev . v_dev == F_ws . v_ws / scale:
+    # a force along a workspace direction is felt along the matching device direction
     assert np.dot(f_dev, v_dev) == pytest.approx(np.dot(f_ws, v_ws) / m.scale, abs=1e-12)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -44,7 +46,7 @@ def test_accepted_records_of_a_session_are_strictly_increasing_in_seq_and_never_
     for seq, t in script:
         if g.check(rec(seq=seq, t_ns=t * MS), 100 * MS).ok:
             accepted.append((seq, t))
-    assert all(a[0] < b[0] and a[1] <= b[1] for a, b in zip(accepted, accepted[1:]))
+    assert all(a[0] < b[0] and a[1] <= b[1] for a, b in itertools.pairwise(accepted))
     assert len(accepted) + g.rejected_total == len(script)
 
 

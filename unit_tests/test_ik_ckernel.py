@@ -10,10 +10,14 @@ exists; with a compiler and no kernel they fail (build it with
 
 from __future__ import annotations
 
+import ast
 import math
 import os
 import shutil
+import subprocess
+import sys
 import sysconfig
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,7 +45,8 @@ def needs_kernel():
     if rcm.ckernel() is None:
         if _c_compiler_available():
             pytest.fail(
-                "ik._ckernel is not built although a C compiler exists: run `python -m pip install -e . --no-deps --no-build-isolation`"
+                "ik._ckernel is not built although a C compiler exists: "
+                "run `python -m pip install -e . --no-deps --no-build-isolation`"
             )
         pytest.skip("ik._ckernel is not built and no C compiler exists: only the pure-Python loop is available")
 
@@ -269,3 +274,40 @@ def test_array_inputs_are_validated_like_lists(backend, kwargs, name):
 def test_integer_arrays_are_accepted_as_joint_angles(needs_kernel):
     sc, sp = pair()
     assert_same(sc.solve_free(ENTRY, np.zeros(6, dtype=int)), sp.solve_free(ENTRY, np.zeros(6, dtype=int)))
+
+
+def _setup_py_flags() -> list[str]:
+    """The C flags setup.py builds the kernel with on this platform (its ``_FLAGS`` list)."""
+    tree = ast.parse((Path(__file__).resolve().parents[1] / "setup.py").read_text(encoding="utf-8"))
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "_FLAGS" for t in node.targets):
+            value = node.value
+            if isinstance(value, ast.IfExp):  # [] if sys.platform == "win32" else [...]
+                value = value.body if sys.platform == "win32" else value.orelse
+            return list(ast.literal_eval(value))
+    raise AssertionError("setup.py has no _FLAGS list")
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="the gcc/clang warning flags")
+def test_the_kernel_compiles_without_a_warning(tmp_path):
+    """ik/_ckernel.c with setup.py's flags plus -Werror: a new compiler warning fails the suite."""
+    if not _c_compiler_available():
+        pytest.skip("no C compiler")
+    flags = _setup_py_flags()
+    assert "-Wall" in flags and "-Wextra" in flags
+    cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()
+    source = Path(__file__).resolve().parents[1] / "ik" / "_ckernel.c"
+    cmd = [
+        *cc,
+        *flags,
+        "-Werror",
+        "-fPIC",
+        f"-I{sysconfig.get_paths()['include']}",
+        "-c",
+        str(source),
+        "-o",
+        str(tmp_path / "_ckernel.o"),
+    ]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, f"{' '.join(cmd)}\n{done.stdout}{done.stderr}"
+    assert (tmp_path / "_ckernel.o").stat().st_size > 0

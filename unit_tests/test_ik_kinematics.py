@@ -85,7 +85,8 @@ def test_fk_matches_an_independent_product_of_mdh_matrices(q):
 def test_frames_are_the_one_scalar_fk_chain_and_every_frame_matches_the_independent_product(q):
     robot = Meca500(tool_length=0.150)
     frames = robot.frames(q)
-    for T, (R, o) in zip(frames, frame_poses(q.tolist())):  # bit for bit the chain the IK and the gate use
+    # bit for bit the chain the IK and the gate use (frames 0..6; the tool-tip frame is checked below)
+    for T, (R, o) in zip(frames[:7], frame_poses(q.tolist()), strict=True):
         assert T[:3, :3].ravel().tolist() == list(R) and T[:3, 3].tolist() == list(o)
         assert T[3].tolist() == [0.0, 0.0, 0.0, 1.0]
     T = np.eye(4)

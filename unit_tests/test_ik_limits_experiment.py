@@ -40,7 +40,8 @@ def test_the_other_joints_compensate(runs):
 
 def test_ik_limits_command_writes_the_csv_and_the_figure(tmp_path):
     assert main(["ik-limits", "--out", str(tmp_path), "--points", "101"]) == 0
-    rows = list(csv.DictReader((tmp_path / "ik_limits.csv").open()))
+    with (tmp_path / "ik_limits.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
     assert len(rows) == 101
     q1 = np.array([float(r["modified_q1_rad"]) for r in rows])
     assert q1.max() < 0.40

@@ -65,4 +65,9 @@ def test_the_unrolled_damped_step_equals_the_numpy_formula_of_eqs_16_to_18(J, dd
 
     fast = np.array(dls_step(J, dd, e, mu, 0.7))
     ref = np.array(dls_step_reference(J, dd, e, mu, 0.7))
-    np.testing.assert_allclose(fast, ref, rtol=1e-6, atol=1e-9 * max(1.0, float(np.abs(ref).max())))
+    # Two correct solvers of A x = e differ by up to about eps * cond(A) relative; with a rank-deficient
+    # J and mu = 1e-6, cond(A) reaches 1e7, so the allowance grows with it (and stays 1e-9 when A is tame).
+    Jc = np.asarray(J) * np.asarray(dd)[None, :]
+    cond = float(np.linalg.cond(Jc @ Jc.T + mu * np.eye(6)))
+    scale = max(1.0, float(np.abs(ref).max()))
+    np.testing.assert_allclose(fast, ref, rtol=1e-6, atol=max(1e-9, 100 * np.finfo(float).eps * cond) * scale)

@@ -72,8 +72,8 @@ def test_small_errors_get_the_plain_proportional_law():
 def test_velocity_command_respects_speed_limits_and_keeps_direction(q, target, scale, kp):
     cfg = ControllerConfig(kp_per_s=kp, speed_scale=scale)
     qd = velocity_command(q, target, cfg)
-    err = [t - m for m, t in zip(q, target)]
-    for v, e, lim in zip(qd, err, JOINT_SPEED_LIMITS_RAD_S):
+    err = [t - m for m, t in zip(q, target, strict=True)]
+    for v, e, lim in zip(qd, err, JOINT_SPEED_LIMITS_RAD_S, strict=True):
         assert abs(v) <= lim * scale * (1 + 1e-12)
         assert v == 0.0 or math.copysign(1, v) == math.copysign(1, e)
     # uniform scaling: qd is parallel to the error

@@ -46,11 +46,23 @@ def test_haptic_guidance_pulls_the_trainee_toward_the_expert_path(trials):
 
 
 @pytest.mark.parametrize("structure", ["renal_artery", "renal_vein", "colon", "pleura"])
-def test_a_trainee_heading_for_a_no_go_structure_never_gets_the_tool_into_it(default_scene, safety_gate, world, structure):
+def test_a_trainee_heading_for_a_no_go_structure_never_gets_the_tool_into_it(
+    default_scene, safety_gate, world, structure
+):
     from twin.meshtools import inside, segment_crossings
 
     mesh = default_scene.nogo[structure].mesh
-    r = run_rehearsal(default_scene, safety_gate, world, None, "stone_lower", haptics=False, rate_hz=250.0, aim_m=mesh.centroid, max_time_s=40.0)
+    r = run_rehearsal(
+        default_scene,
+        safety_gate,
+        world,
+        None,
+        "stone_lower",
+        haptics=False,
+        rate_hz=250.0,
+        aim_m=mesh.centroid,
+        max_time_s=40.0,
+    )
     assert r.rejected > 0, "the gate never had to step in: the test does not exercise it"
     assert not inside(mesh, r.tip_m).any()
     # The whole shaft (frame-6 origin to tip) of the twin arm never crosses the structure's surface.
@@ -64,23 +76,26 @@ def test_an_unknown_stone_is_refused(default_scene, safety_gate, world):
         run_rehearsal(default_scene, safety_gate, world, None, "stone_nowhere")
 
 
-def test_rehearse_command_writes_logs_summary_and_figure(tmp_path, capsys):
+def test_rehearse_command_writes_summary_and_figure(tmp_path, capsys):
+    """Its recording and the per-trial logs exported from it: unit_tests/test_rehearsal_recording.py."""
     import json
 
     from twin.cli import main
 
-    assert main(["rehearse", "--stone", "stone_lower", "--mode", "haptics", "--rate-hz", "250", "--out", str(tmp_path)]) == 0
+    argv = ["rehearse", "--stone", "stone_lower", "--mode", "haptics", "--rate-hz", "250", "--no-record"]
+    assert main([*argv, "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert [(s["stone"], s["haptics"]) for s in summary] == [("stone_lower", True)]
     assert summary[0]["reached_goal"] and summary[0]["rejected"] == 0
-    assert (tmp_path / "stone_lower-haptics.csv").read_text().count("\n") > 1000
     assert (tmp_path / "rehearsal.png").read_bytes().startswith(b"\x89PNG")
     assert "targeting accuracy (mm)" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("argv, match", [(["--stone", "stone_nowhere"], "unknown stone"), (["--trainees", "0"], "--trainees")])
+@pytest.mark.parametrize(
+    "argv, match", [(["--stone", "stone_nowhere"], "unknown stone"), (["--trainees", "0"], "--trainees")]
+)
 def test_rehearse_command_refuses_bad_arguments(tmp_path, capsys, argv, match):
     from twin.cli import main
 
-    assert main(["rehearse", "--out", str(tmp_path), *argv]) == 2
+    assert main(["rehearse", "--out", str(tmp_path), "--sessions-dir", str(tmp_path / "sessions"), *argv]) == 2
     assert match in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""The shared Zenoh wire: every record round-trips, and every damaged, foreign or untagged record is refused and counted."""
+"""The shared Zenoh wire: every record round-trips, and every damaged, foreign or untagged record
+is refused and counted."""
 
 from __future__ import annotations
 

@@ -12,6 +12,12 @@ from twin.meshtools import inside
 from twin.workspace import FIG6_CODES, evaluate, grid_axes, grid_inside
 
 
+def _load_npz(path) -> dict[str, np.ndarray]:
+    """Every array of an .npz file (read at once; the file is closed)."""
+    with np.load(path) as npz:
+        return {k: npz[k] for k in npz.files}
+
+
 @pytest.fixture(scope="module")
 def run_8mm(tmp_path_factory):
     out = tmp_path_factory.mktemp("ws")
@@ -31,7 +37,7 @@ def test_workspace_command_writes_the_set_the_fractions_and_two_figures(run_8mm)
 def test_summary_fractions_agree_with_the_written_set(run_8mm):
     _, out = run_8mm
     s = json.loads((out / "summary.json").read_text())
-    d = np.load(out / "workspace.npz")
+    d = _load_npz(out / "workspace.npz")
     n = len(d["points_m"])
     assert s["kidney_points"] == n > 100
     assert s["kidney_reachable_fraction"] == pytest.approx(d["reachable"].sum() / n)
@@ -50,7 +56,7 @@ def test_summary_fractions_agree_with_the_written_set(run_8mm):
 
 def test_every_reachable_point_is_reached_and_passes_the_fig6_checks(run_8mm, default_scene, safety_gate):
     _, out = run_8mm
-    d = np.load(out / "workspace.npz")
+    d = _load_npz(out / "workspace.npz")
     port = d["port_m"]
     robot = default_scene.robot()
     for k in np.nonzero(d["reachable"])[0]:

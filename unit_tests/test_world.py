@@ -141,7 +141,8 @@ def test_closed_world_refuses_use(default_scene):
 def test_snapshot_is_a_non_trivial_png_with_the_scene_colours(world, default_scene, tmp_path):
     world.set_joint_state(default_scene.home_q)
     out = world.snapshot(tmp_path / "s.png", 320, 240)
-    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    with Image.open(out) as png:
+        img = np.asarray(png.convert("RGB")).astype(int)
     assert img.shape == (240, 320, 3)
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 200  # shaded geometry, not a blank frame
     assert img.std() > 20
@@ -163,7 +164,8 @@ def test_snapshot_cli_writes_a_png(tmp_path, default_scene):
         )
         == 0
     )
-    assert Image.open(out).size == (160, 120)
+    with Image.open(out) as png:
+        assert png.size == (160, 120)
     assert main(["snapshot", "--q", "0", "0", "9", "0", "0", "0", "--out", str(tmp_path / "bad.png")]) == 2
     assert not (tmp_path / "bad.png").exists()
     assert main(["snapshot", "--scene", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "m.png")]) == 2

@@ -57,7 +57,7 @@ def demonstration_for(scene, stone: str, solver, gate):
     n_pause = int(round(PAUSE_S * SAMPLE_RATE_HZ))
     tips_p = np.repeat(port[None, :], n_pause, axis=0)
     ctrl = port + BEZIER_CONTROL_FRACTION * np.linalg.norm(stone_c - port) * axis
-    chord = np.linalg.norm(stone_c - port)
+    chord = float(np.linalg.norm(stone_c - port))
     tau_b = _min_jerk(_samples(1.2 * chord / INSERTION_SPEED_M_S))[1:]
     b = tau_b[:, None]
     tips_b = (1 - b) ** 2 * port + 2 * (1 - b) * b * ctrl + b**2 * stone_c
@@ -77,9 +77,9 @@ def demonstration_for(scene, stone: str, solver, gate):
             if not verdict.ok:
                 problems.append(f"{stone} at tip {np.round(tip, 5).tolist()}: {verdict.codes}")
             qs.append(q.copy())
-    qs = np.array(qs)
-    t = np.arange(qs.shape[0]) / SAMPLE_RATE_HZ
-    demo = Demonstration(stone, t, qs, float(scene.tool_length_m), source=f"generated:{stone}")
+    q_path = np.array(qs)
+    t = np.arange(q_path.shape[0]) / SAMPLE_RATE_HZ
+    demo = Demonstration(stone, t, q_path, float(scene.tool_length_m), source=f"generated:{stone}")
     return demo, problems
 
 

@@ -6,7 +6,7 @@ twin share one model. The model is libnifalcon's ``FalconKinematicStamper``
 with two deliberate differences:
 
 * the third column of the Jacobian is ``sin(theta2) * sin(theta3) / D``
-  (libnifalcon has ``sin(theta2) * sin(theta2) / D``, issue #66; section 4.5);
+  (libnifalcon has ``sin(theta2) * sin(theta2) / D``, a known bug there; section 4.5);
 * forward kinematics is an undamped, warm-started Newton iteration with a
   backtracking line search, converged to 1e-9 rad instead of 0.01 rad.
 
@@ -159,7 +159,7 @@ def _ik_tuple(x: float, y: float, z: float):
 def inverse_kinematics(position_m) -> LegAngles:
     """Position (m, device frame) -> the three legs' angles. Raises :class:`OutOfWorkspace`."""
     legs = _ik_tuple(*_xyz(position_m))
-    return LegAngles(tuple(l[0] for l in legs), tuple(l[1] for l in legs), tuple(l[2] for l in legs))
+    return LegAngles(tuple(leg[0] for leg in legs), tuple(leg[1] for leg in legs), tuple(leg[2] for leg in legs))
 
 
 def arm_angles(position_m) -> np.ndarray:
@@ -189,7 +189,7 @@ def _m_rows(legs):
 
 def angle_jacobian(position_m) -> np.ndarray:
     """M = d theta1 / d(x, y, z) (rad/m), with the corrected third column
-    sin(theta2) sin(theta3) / D (libnifalcon issue #66)."""
+    sin(theta2) sin(theta3) / D (libnifalcon repeats sin(theta2) there)."""
     return np.array(_m_rows(_ik_tuple(*_xyz(position_m))))
 
 
@@ -352,8 +352,8 @@ def motor_commands(
     command_limited = peak > max_command
     if command_limited:
         raw = [v * (max_command / peak) for v in raw]
-    cmds = tuple(max(-max_command, min(max_command, int(v))) for v in raw)
-    return MotorCommand(cmds, np.array((fx, fy, fz)), np.array(tau), force_limited, command_limited)
+    c1, c2, c3 = (max(-max_command, min(max_command, int(v))) for v in raw)
+    return MotorCommand((c1, c2, c3), np.array((fx, fy, fz)), np.array(tau), force_limited, command_limited)
 
 
 def force_from_commands(position_m, commands, counts_per_nm: float = COUNTS_PER_NM) -> np.ndarray:

@@ -86,7 +86,7 @@ class WorkspaceMapping:
     def rotation(self) -> np.ndarray:
         """The signed permutation P (3x3): v_ws = scale * P v_dev."""
         p = np.zeros((3, 3))
-        for i, (a, s) in enumerate(zip(self.axes, self.signs)):
+        for i, (a, s) in enumerate(zip(self.axes, self.signs, strict=True)):
             p[i, a] = s
         return p
 
@@ -128,5 +128,6 @@ def parse_axes(spec: str) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
             raise MappingError(f"axis {p!r} in {spec!r} is not one of +x, -x, +y, -y, +z, -z")
         axes.append("xyz".index(name))
         signs.append(sign)
-    m = WorkspaceMapping(axes=tuple(axes), signs=tuple(signs))  # validates the permutation
+    # the mapping validates the permutation
+    m = WorkspaceMapping(axes=(axes[0], axes[1], axes[2]), signs=(signs[0], signs[1], signs[2]))
     return m.axes, m.signs

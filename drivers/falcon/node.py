@@ -24,12 +24,14 @@ import signal
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from drivers import wire
 from drivers.auth import AuthKey, KeyFileError, resolve_key_file
 from drivers.bus import Bus
+from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.guard import Binding, StreamGuard
 from drivers.throttle import Throttle
 
@@ -37,6 +39,10 @@ from . import firmware as fw
 from .codec import Buttons
 from .device import DeviceConfig, FalconDevice, ForceCommandError, GripSample
 from .mapping import DEFAULT_MAPPING, MappingError, WorkspaceMapping, parse_axes
+
+if TYPE_CHECKING:
+    from .mock import MockFalcon
+    from .transport import Transport
 
 log = logging.getLogger("pcnl.falcon.node")
 
@@ -54,7 +60,7 @@ class FalconNode:
         keys: wire.Keys = wire.Keys(),
         name: str = NODE_NAME,
         force_sender: str = "twin-node/telemetry",
-    ):
+    ) -> None:
         self.bus = bus
         self.device = device
         self.keys = keys
@@ -135,7 +141,8 @@ class FalconNode:
 
 # --------------------------------------------------------------------------- CLI
 
-_BUTTONS = {b.name: b for b in Buttons}  # the four buttons (iterating a flag skips NONE and ALL)
+# the four buttons (iterating a flag skips NONE and ALL)
+_BUTTONS: dict[str, Buttons] = {str(b.name): b for b in Buttons}
 
 
 def _press_spec(spec: str) -> tuple[int, float, float]:
@@ -145,10 +152,10 @@ def _press_spec(spec: str) -> tuple[int, float, float]:
         t, _, dur = rest.partition(":")
         mask = _BUTTONS[name.strip().upper()]
         return mask, float(t), float(dur) if dur else 0.3
-    except (ValueError, KeyError):
+    except (ValueError, KeyError) as exc:
         raise argparse.ArgumentTypeError(
             f"button press {spec!r} must look like CENTER@2.0 or PLUS@1.5:0.2 (buttons: {', '.join(_BUTTONS)})"
-        )
+        ) from exc
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -205,16 +212,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="mock: hold a button at T s (mock time) for DUR s (default 0.3)",
     )
     net = p.add_argument_group("bus")
-    net.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="loopback Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447",
-    )
-    net.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT", help="loopback Zenoh endpoint to connect to"
-    )
+    add_bus_arguments(net)
     net.add_argument("--prefix", default=wire.DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     m = p.add_argument_group("workspace mapping (device frame -> robot base frame)")
     d = DEFAULT_MAPPING
@@ -259,7 +257,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_mapping(args) -> WorkspaceMapping:
+def build_mapping(args: argparse.Namespace) -> WorkspaceMapping:
     axes, signs = parse_axes(args.axes)
     return WorkspaceMapping(
         scale=args.scale,
@@ -271,7 +269,7 @@ def build_mapping(args) -> WorkspaceMapping:
     )
 
 
-def build_mock(args):
+def build_mock(args: argparse.Namespace) -> MockFalcon:
     from . import grips, mock
 
     if args.hand_path == "circle":
@@ -304,10 +302,8 @@ def build_mock(args):
     return mock.MockFalcon(grip=grip)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from drivers.bus import ZenohBus
-
     try:
         key = resolve_key_file(args.key_file)
         mapping = build_mapping(args)
@@ -316,8 +312,10 @@ def run(args) -> int:
         )
         keys = wire.Keys(args.prefix)
         image = fw.read_firmware_file(args.firmware)[0] if args.firmware else None
+        transport: Transport
+        mock_falcon: MockFalcon | None = None  # set with --mock
         if args.mock:
-            transport = build_mock(args)
+            transport = mock_falcon = build_mock(args)
             if image is None:
                 image = fw.synthetic_image()
         else:
@@ -328,7 +326,7 @@ def run(args) -> int:
         log.info(
             "firmware: %s", "already running" if report.already_running else f"loaded in {report.attempts} attempt(s)"
         )
-        bus = ZenohBus(listen=args.listen, connect=args.connect)
+        bus = bus_from_args(args, "falcon")
     except (fw.FirmwareError, MappingError, KeyFileError, ValueError, OSError) as exc:
         print(f"falcon-driver: error: {exc}", file=sys.stderr)
         return 2
@@ -337,11 +335,11 @@ def run(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if args.mock:
-        transport.restart_clock()  # scripted gestures count from the loop's start
+    if mock_falcon is not None:
+        mock_falcon.restart_clock()  # scripted gestures count from the loop's start
     device.start()
-    if args.mock and args.mock_unplug_after_s is not None:
-        unplug = threading.Timer(max(0.0, args.mock_unplug_after_s), transport.unplug)
+    if mock_falcon is not None and args.mock_unplug_after_s is not None:
+        unplug = threading.Timer(max(0.0, args.mock_unplug_after_s), mock_falcon.unplug)
         unplug.daemon = True
         unplug.start()
     log.info("falcon-driver running (%s), publishing on %s", "mock" if args.mock else "device", keys.falcon_state)
@@ -351,7 +349,8 @@ def run(args) -> int:
     failed = device.failed
     device.close()
     log.info(
-        "falcon-driver stopped: zero torque sent, transport closed (%d cycles, %d missed replies, %d rejected force records)",
+        "falcon-driver stopped: zero torque sent, transport closed "
+        "(%d cycles, %d missed replies, %d rejected force records)",
         device.stats.cycles,
         device.stats.missed_replies,
         node.rejected_forces,

@@ -69,11 +69,11 @@ def velocity_command(q_measured, q_target, config: ControllerConfig = Controller
     """Joint velocities (rad/s) of the P law toward ``q_target``, scaled uniformly under the speed limits."""
     if len(q_measured) != N_JOINTS or len(q_target) != N_JOINTS:
         raise ValueError(f"velocity_command needs {N_JOINTS} measured and {N_JOINTS} target joints")
-    raw = [config.kp_per_s * (t - m) for m, t in zip(q_measured, q_target)]
+    raw = [config.kp_per_s * (t - m) for m, t in zip(q_measured, q_target, strict=True)]
     if not all(math.isfinite(v) for v in raw):
         raise ValueError("velocity_command got a non-finite joint value")
     scale = 1.0
-    for v, lim in zip(raw, config.speed_limits_rad_s):
+    for v, lim in zip(raw, config.speed_limits_rad_s, strict=True):
         bound = lim * config.speed_scale
         if abs(v) > bound:
             scale = min(scale, bound / abs(v))
@@ -223,7 +223,8 @@ class MotionSupervisor:
             return self.halt(
                 "STALE_COMMAND",
                 0,
-                f"approved-command stream stale (no fresh approval; {age_ms:.1f} ms past the last one's validity); motion stopped",
+                f"approved-command stream stale (no fresh approval; {age_ms:.1f} ms past the last one's validity); "
+                "motion stopped",
             )
         return Step("move", velocity_command(q_measured, self.target, self.controller))
 

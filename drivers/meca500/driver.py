@@ -33,9 +33,12 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from drivers.auth import AuthKey
+from drivers.bus import Bus
 from drivers.guard import Binding, StreamGuard
 from drivers.meca500.controller import ControllerConfig, ErrorReport, EventSpec, Mode, MotionSupervisor, Step
 from drivers.throttle import Throttle
@@ -132,7 +135,7 @@ class Meca500Driver:
     """Runs the driver against ``bus`` (a :class:`drivers.bus.Bus`). ``robot_factory`` makes the
     ``mecademicpy.robot.Robot`` (replaceable in tests)."""
 
-    def __init__(self, config: DriverConfig, bus, robot_factory=None):
+    def __init__(self, config: DriverConfig, bus: Bus, robot_factory: Callable[[], Any] | None = None) -> None:
         self.config = config
         self.bus = bus
         self.keys = Keys(config.prefix)
@@ -141,8 +144,10 @@ class Meca500Driver:
 
             robot_factory = mdr.Robot
         self._robot_factory = robot_factory
-        self.robot = None
+        self.robot: Any = None  # a mecademicpy.robot.Robot (untyped) once connected
         key = config.key
+        if key is None:  # DriverConfig refuses to be made without one
+            raise DriverConfigError("no deployment key")
         self.encoder = Encoder(SENDER, key)
         self.approved_decoder = Decoder(ApprovedCommand, key)
         self.operator_decoder = Decoder(OperatorCommand, key)
@@ -163,18 +168,18 @@ class Meca500Driver:
         self._operator_throttle = Throttle(0.2)
         self._lock = threading.RLock()
         self._stop = threading.Event()
-        self._ops: queue.Queue = queue.Queue()
+        self._ops: queue.Queue[tuple[OperatorOp, str] | None] = queue.Queue()  # None: stop the worker
         self._threads: list[threading.Thread] = []
-        self._robot_errors: queue.Queue = queue.Queue()
+        self._robot_errors: queue.Queue[tuple[int, str]] = queue.Queue()  # (code, text)
         self._last_error_code = 0
         self._connected = False
         self._disconnected_flag = threading.Event()
-        self._last_rt_ts = None
+        self._last_rt_ts: int | None = None  # robot timestamps (us)
         self._last_rt_change = time.monotonic()
-        self._last_flags = None
-        self._published_ts = None
+        self._last_flags: int | None = None
+        self._published_ts: int | None = None
         self._last_publish_s = 0.0
-        self._last_sample = (0.0, (0.0,) * 6, (0.0,) * 6)
+        self._last_sample: tuple[float, tuple[float, ...], tuple[float, ...]] = (0.0, (0.0,) * 6, (0.0,) * 6)
         self._operator_pause = False
         self.ticks = 0
         self.commands_sent = 0
@@ -206,10 +211,10 @@ class Meca500Driver:
                     robot.MoveJointsVel(*([0.0] * 6))
                     robot.PauseMotion()
                 robot.Disconnect()
-            except Exception as exc:  # noqa: BLE001 - shutting down: log and go on
+            except Exception as exc:  # broad on purpose: shutting down: log and go on
                 log.warning("while stopping the Meca500 driver: %s", exc)
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         """Counters for people and soak tests: approvals accepted, refused (by reason), lost on the way
         (sequence gaps within a session), accepted out of order; operator commands refused."""
         sup = self.supervisor
@@ -370,7 +375,7 @@ class Meca500Driver:
             op, who = item
             try:
                 self._do_op(op)
-            except Exception as exc:  # noqa: BLE001 - every failure is published, the worker goes on
+            except Exception as exc:  # broad on purpose: every failure is published, the worker goes on
                 self._publish_event(EventSpec(Severity.ERROR, 0, "OPERATOR_FAILED", f"{op.name} failed: {exc}"))
                 continue
             self._publish_event(
@@ -383,7 +388,7 @@ class Meca500Driver:
         if self.robot is not None:
             try:
                 self.robot.Disconnect()
-            except Exception:  # noqa: BLE001 - already broken
+            except Exception:  # broad on purpose: already broken
                 pass
         self._connect_and_setup(initial=False)
         self._publish_event(EventSpec(Severity.INFO, 0, "RECONNECTED", f"reconnected to {self.config.robot_address}"))
@@ -454,7 +459,7 @@ class Meca500Driver:
             try:
                 self.robot.MoveJointsVel(*([0.0] * 6))
                 self.robot.PauseMotion()
-            except Exception as exc:  # noqa: BLE001 - the robot is gone: it pauses by itself
+            except Exception as exc:  # broad on purpose: the robot is gone: it pauses by itself
                 log.warning("stop command not delivered: %s", exc)
         self._publish_events(step)
 
@@ -466,7 +471,7 @@ class Meca500Driver:
         msg = Event(int(ev.severity), int(ev.code), clip_utf8(ev.kind, 32), clip_utf8(ev.text, TEXT_BYTES))
         try:
             self.bus.publish(self.keys.robot_event, self.encoder.encode(msg))
-        except Exception as exc:  # noqa: BLE001 - the bus is closing
+        except Exception as exc:  # broad on purpose: the bus is closing
             log.warning("event not published: %s", exc)
 
     def _fault(self, kind: str, code: int, text: str) -> None:
@@ -485,7 +490,7 @@ class Meca500Driver:
                 time.sleep((next_ns - now_ns) * 1e-9)
             try:
                 self._tick()
-            except Exception as exc:  # noqa: BLE001 - a robot call failed: that is a lost connection
+            except Exception as exc:  # broad on purpose: a robot call failed: that is a lost connection
                 self._connected = False
                 self._fault("CONNECTION_LOST", 0, f"robot I/O failed: {exc}")
 
@@ -593,5 +598,5 @@ class Meca500Driver:
         )
         try:
             self.bus.publish(self.keys.robot_state, self.encoder.encode(msg))
-        except Exception as exc:  # noqa: BLE001 - the bus is closing
+        except Exception as exc:  # broad on purpose: the bus is closing
             log.warning("state not published: %s", exc)

@@ -16,13 +16,13 @@ import sys
 import threading
 from pathlib import Path
 
+from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.wire import DEFAULT_PREFIX
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", required=True, help="robot address: ip or ip:port (an IP literal; no default)")
-    p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (loopback), repeatable")
-    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (loopback), repeatable")
+    add_bus_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix")
     p.add_argument("--sim", action="store_true", help="firmware simulation (ActivateSim): commands run, motors off")
     p.add_argument("--no-activate", action="store_true", help="do not activate and home at start")
@@ -58,7 +58,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from drivers.auth import KeyFileError, resolve_key_file
-    from drivers.bus import ZenohBus
     from drivers.meca500.driver import DriverConfig, DriverConfigError, Meca500Driver, RobotSetupError
 
     try:
@@ -84,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
     try:
-        bus = ZenohBus(listen=args.listen, connect=args.connect)
+        bus = bus_from_args(args, "meca500")
     except ValueError as exc:
         print(f"meca500-driver: {exc}", file=sys.stderr)
         return 2

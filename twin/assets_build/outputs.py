@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -19,7 +20,7 @@ URDF_PATH = ASSETS_DIR / "meca500" / "meca500.urdf"
 def phantom_files(scene_path=None) -> dict[Path, bytes]:
     """Binary STL bytes of every phantom mesh (the collar from the scene's port), by output path."""
     return {
-        PHANTOM_DIR / f"{name}.stl": mesh.export(file_type="stl")
+        PHANTOM_DIR / f"{name}.stl": cast(bytes, mesh.export(file_type="stl"))  # binary STL: bytes
         for name, mesh in phantom.build_phantom(scene_path).items()
     }
 

@@ -25,9 +25,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "meca500-driver": ("drivers.meca500.node", "Meca500 driver node: mecademicpy <-> Zenoh, motion only from approved commands"),
     "falcon-driver": ("drivers.falcon.node", "Novint Falcon driver node: 1 kHz device loop <-> Zenoh (real device, or --mock)"),
     "twin-node": ("twin.cli.twin_node", "the twin's shadow-mode live loop: Falcon -> teleop -> safety gate -> approved commands, haptic force"),
+    "view": ("twin.cli.view", "watch a running system live in a browser (read-only viewer on 127.0.0.1)"),
     "operator": ("twin.cli.operator", "operator console: status, reset, resume, stop, home (authenticated operator commands)"),
     "keygen": ("twin.cli.keygen", "make the deployment key that the twin, the drivers and the console share"),
     "soak": ("twin.cli.soak", "soak test: shadow-mode teleoperation on a loopback rig with faults injected at random"),
+    "certs": ("twin.cli.certs", "make a lab CA and one certificate per node (mutual TLS for a lab deployment)"),
+    "zenoh-config": ("twin.cli.zenoh_config", "write a ready, commented Zenoh configuration for one node's role (TLS, ACL, router)"),
+    "router": ("twin.cli.router", "run the lab's Zenoh router (star layout; it enforces the access control on every link)"),
+    "record": ("twin.cli.record", "record a running system from outside into an MCAP file (read-only)"),
+    "replay": ("twin.cli.replay", "replay a recorded session through a fresh twin loop and gate; criteria, plots"),
 }
 
 

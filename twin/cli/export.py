@@ -24,7 +24,9 @@ def run(args: argparse.Namespace) -> int:
     except ExportError as exc:
         print(f"pcnl-twin export: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {len(done.files)} CSV log(s), {done.rows} rows, to {args.csv}: " + ", ".join(f.name for f in done.files))
+    print(
+        f"wrote {len(done.files)} CSV log(s), {done.rows} rows, to {args.csv}: " + ", ".join(f.name for f in done.files)
+    )
     if done.incomplete:
         print(
             f"pcnl-twin export: {args.recording}: the recording ends inside trial(s) {', '.join(done.incomplete)}"

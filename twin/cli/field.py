@@ -71,6 +71,8 @@ def _build(args) -> int:
         baked = bake_field(field, grid, progress=None if args.quiet else bar)
     save_field(args.out, baked)
     st = baked.stats
+    if st is None:
+        raise RuntimeError("bake_field returned a field without its statistics")
     print(
         f"wrote {args.out}: {len(demos)} demonstrations, {field.n_points} points, grid {grid.shape} "
         f"at {grid.spacing_m * 1e3:g} mm, {st.values_bytes / 1e6:.1f} MB, baked in {st.seconds:.1f} s"
@@ -87,12 +89,14 @@ def _show(args) -> int:
     from haptics import load_field
 
     baked = load_field(args.field)
+    if baked.field is None:
+        raise RuntimeError(f"{args.field}: the field file holds no field parameters")
     pts = baked.field.points
     lo = np.asarray(baked.grid.origin_m)
     hi = np.asarray(baked.grid.upper_m)
     centre = pts[np.argmax(baked.field.stiffness)] if pts.size else (lo + hi) / 2
     fig, axes = plt.subplots(1, 2, figsize=(12, 6))
-    for ax, (a, b, fixed, label) in zip(axes, ((0, 2, 1, "y"), (1, 2, 0, "x"))):
+    for ax, (a, b, fixed, label) in zip(axes, ((0, 2, 1, "y"), (1, 2, 0, "x")), strict=True):
         ua = np.arange(lo[a], hi[a] + 1e-12, args.step_m)
         ub = np.arange(lo[b], hi[b] + 1e-12, args.step_m)
         A, B = np.meshgrid(ua, ub, indexing="ij")

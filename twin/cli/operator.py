@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.wire import DEFAULT_PREFIX
 
 
@@ -23,12 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from twin.console import VERBS
 
     p.add_argument("action", choices=["status", *VERBS], help="what to do")
-    p.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint of a node, repeatable"
-    )
-    p.add_argument(
-        "--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on, repeatable"
-    )
+    add_bus_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument("--name", default="operator", help="operator identity the nodes obey (default %(default)s)")
@@ -42,13 +38,12 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from drivers.auth import KeyFileError, resolve_key_file
-    from drivers.bus import ZenohBus
     from drivers.wire import Keys
     from twin.console import VERBS, ConsoleError, OperatorConsole
 
     try:
         key = resolve_key_file(args.key_file)
-        bus = ZenohBus(listen=args.listen, connect=args.connect)
+        bus = bus_from_args(args, "operator")
     except (KeyFileError, ValueError) as exc:
         print(f"operator: {exc}", file=sys.stderr)
         return 2

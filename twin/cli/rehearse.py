@@ -16,18 +16,33 @@ import contextlib
 import json
 import math
 import sys
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from haptics.baked import BakedField
+    from twin.recording.writer import SessionRecorder
+    from twin.rehearsal import RehearsalResult
+    from twin.scene import Scene
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", type=Path, default=None, help="scene file (default assets/scene.toml)")
     p.add_argument("--stone", action="append", default=None, help="stone to reach (repeatable; default: every stone)")
-    p.add_argument("--mode", choices=("both", "haptics", "none"), default="both", help="trials with haptic guidance, without, or both")
+    p.add_argument(
+        "--mode",
+        choices=("both", "haptics", "none"),
+        default="both",
+        help="trials with haptic guidance, without, or both",
+    )
     p.add_argument("--rate-hz", type=float, default=500.0, help="loop rate on simulated time")
     p.add_argument("--seed", type=int, default=1, help="the first simulated trainee's seed")
-    p.add_argument("--trainees", type=int, default=1, help="simulated trainees (seeds seed, seed+1, ...); each does every trial")
+    p.add_argument(
+        "--trainees", type=int, default=1, help="simulated trainees (seeds seed, seed+1, ...); each does every trial"
+    )
     p.add_argument("--out", type=Path, default=Path("out/rehearsal"), help="output directory (summary and figure)")
     p.add_argument(
         "--sessions-dir",
@@ -35,10 +50,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=Path("sessions"),
         help="record the session into DIR/<UTC date-time>-rehearsal/ (default sessions)",
     )
-    p.add_argument("--no-record", action="store_true", help="do not record the session (then there is nothing to export)")
+    p.add_argument(
+        "--no-record", action="store_true", help="do not record the session (then there is nothing to export)"
+    )
+    from twin.cli.view import add_view_arguments  # --view, --view-port, --gui
+
+    add_view_arguments(p)
 
 
-def _plot(path: Path, scene, results) -> None:
+def _plot(path: Path, scene: Scene, results: Sequence[RehearsalResult]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -46,15 +66,23 @@ def _plot(path: Path, scene, results) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
     kid = scene.kidney.mesh.vertices
-    for ax, (i, j, names) in zip(axes, ((0, 2, ("x (mm)", "z (mm)")), (1, 2, ("y (mm)", "z (mm)")))):
+    for ax, (i, j, names) in zip(axes, ((0, 2, ("x (mm)", "z (mm)")), (1, 2, ("y (mm)", "z (mm)"))), strict=True):
         ax.scatter(kid[:, i] * 1e3, kid[:, j] * 1e3, s=1, c="0.85", label="kidney (vertices)")
         for k, nogo in enumerate(scene.nogo.values()):
             v = nogo.mesh.vertices
-            ax.scatter(v[:, i] * 1e3, v[:, j] * 1e3, s=1, c="tab:red", alpha=0.25, label="no-go structures" if k == 0 else None)
+            ax.scatter(
+                v[:, i] * 1e3, v[:, j] * 1e3, s=1, c="tab:red", alpha=0.25, label="no-go structures" if k == 0 else None
+            )
         for r in results:
             style = "-" if r.haptics else "--"
-            ax.plot(r.tip_m[:, i] * 1e3, r.tip_m[:, j] * 1e3, style, linewidth=1.2, label=f"{r.stone} {'haptics' if r.haptics else 'no haptics'}")
-        for name, c in scene.stone_centers.items():
+            ax.plot(
+                r.tip_m[:, i] * 1e3,
+                r.tip_m[:, j] * 1e3,
+                style,
+                linewidth=1.2,
+                label=f"{r.stone} {'haptics' if r.haptics else 'no haptics'}",
+            )
+        for c in scene.stone_centers.values():
             ax.plot(c[i] * 1e3, c[j] * 1e3, "g*", markersize=12)
         pc = scene.port.center_m
         ax.plot(pc[i] * 1e3, pc[j] * 1e3, "ks", markersize=8)
@@ -80,7 +108,7 @@ _TABLE3 = (
 )
 
 
-def print_table3(results) -> None:
+def print_table3(results: Sequence[RehearsalResult]) -> None:
     """Mean +- std of each criterion over the trials, without and with haptics (cf. Table 3)."""
     groups = [(name, [r for r in results if r.haptics is h]) for name, h in (("no haptics", False), ("haptics", True))]
     groups = [(name, rs) for name, rs in groups if rs]
@@ -96,11 +124,35 @@ def print_table3(results) -> None:
         print(f"{name}: {reached}/{len(rs)} trials reached the stone (within 2 mm)")
 
 
-def run(args) -> int:
+def _print_trial(tag: str, r: RehearsalResult) -> None:
+    print(f"\n{tag}: {r.score.table_mm()}")
+    angle = f"{r.min_surface_angle_deg:.1f} deg" if r.min_surface_angle_deg is not None else "n/a"
+    print(
+        f"  gate: {r.approved} approved, {r.rejected} rejected {r.reject_codes or ''}, "
+        f"median check {r.gate_median_us:.0f} us; max rcm drift {r.max_rcm_drift_m * 1e3:.4f} mm; "
+        f"min surface angle {angle}; max force {np.linalg.norm(r.force_n, axis=1).max():.2f} N; "
+        f"{r.t_s[-1]:.1f} s simulated in {r.wall_time_s:.1f} s"
+    )
+    if r.observer_errors:
+        print(f"  {r.observer_errors} tick observer error(s); the first: {r.observer_error}", file=sys.stderr)
+
+
+def _field_id(baked_fields: Mapping[str, BakedField]) -> str | None:
+    """The fields that guided the trials, as ``stone=<field file>`` pairs (None without haptics)."""
+    if not baked_fields:
+        return None
+    return ";".join(
+        f"{stone}={Path(getattr(b, 'cache_path', '') or 'in-memory').name}" for stone, b in baked_fields.items()
+    )
+
+
+def run(args: argparse.Namespace) -> int:
     from haptics.defaults import default_field
     from twin.cli.progress import ProgressBar
     from twin.gate import SafetyGate
-    from twin.rehearsal import run_rehearsal
+    from twin.observe import TickObserver
+    from twin.recording.writer import RecordingError, SessionRecorder
+    from twin.rehearsal import run_rehearsal, trial_name
     from twin.scene import SceneError, load_scene
     from twin.trainee import TraineeParams
     from twin.world import TwinWorld
@@ -113,7 +165,10 @@ def run(args) -> int:
     stones = args.stone or sorted(scene.stone_centers)
     unknown = [s for s in stones if s not in scene.stone_centers]
     if unknown:
-        print(f"pcnl-twin rehearse: unknown stone(s) {unknown}; the scene has {sorted(scene.stone_centers)}", file=sys.stderr)
+        print(
+            f"pcnl-twin rehearse: unknown stone(s) {unknown}; the scene has {sorted(scene.stone_centers)}",
+            file=sys.stderr,
+        )
         return 2
     if args.trainees < 1:
         print(f"pcnl-twin rehearse: --trainees must be at least 1, got {args.trainees}", file=sys.stderr)
@@ -122,27 +177,76 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
+    from twin.cli.view import gui_problem, hold_viewer, open_viewer
+    from twin.viewer import ViewerError
+
+    try:
+        if gui_problem(args):
+            raise ViewerError(gui_problem(args))
+        viewer = open_viewer(args, scene, "rehearsal", stone=stones[0])
+    except ViewerError as exc:
+        print(f"pcnl-twin rehearse: {exc}", file=sys.stderr)
+        return 2
     print(f"scene {scene.name}: port at {np.round(scene.port.center_m * 1e3, 1)} mm, stones {stones}")
     gate = SafetyGate(scene)
-    results = []
-    with TwinWorld(scene) as world:
-        for stone in stones:
-            baked = None
-            if True in modes:
+    observers: list[TickObserver] = [] if viewer is None else [viewer.observe]
+    results: list[RehearsalResult] = []
+    stats = None
+    with TwinWorld(scene, gui=args.gui) as world:
+        baked_fields: dict[str, BakedField] = {}
+        if True in modes:
+            for stone in stones:
                 with ProgressBar("baking the haptic field for " + stone, unit="node") as bar:
-                    baked = default_field(scene, target=stone, progress=bar)
-            for seed, haptics in ((sd, h) for sd in range(args.seed, args.seed + args.trainees) for h in modes):
-                r = run_rehearsal(scene, gate, world, baked, stone, haptics=haptics, rate_hz=args.rate_hz, trainee_params=TraineeParams(seed=seed))
-                results.append(r)
-                tag = f"{stone}-{'haptics' if haptics else 'nohaptics'}" + (f"-trainee{seed}" if args.trainees > 1 else "")
-                _write_log(out / f"{tag}.csv", r)
-                print(f"\n{tag}: {r.score.table_mm()}")
-                print(
-                    f"  gate: {r.approved} approved, {r.rejected} rejected {r.reject_codes or ''}, median check {r.gate_median_us:.0f} us; "
-                    f"max rcm drift {r.max_rcm_drift_m * 1e3:.4f} mm; min surface angle "
-                    + (f"{r.min_surface_angle_deg:.1f} deg" if r.min_surface_angle_deg is not None else "n/a")
-                    + f"; max force {np.linalg.norm(r.force_n, axis=1).max():.2f} N; {r.t_s[-1]:.1f} s simulated in {r.wall_time_s:.1f} s"
+                    baked_fields[stone] = default_field(scene, target=stone, progress=bar)
+        session: contextlib.AbstractContextManager[SessionRecorder | None]
+        if args.no_record:
+            session = contextlib.nullcontext(None)
+        else:
+            try:
+                session = SessionRecorder.open_session(
+                    args.sessions_dir,
+                    "rehearsal",
+                    scene_path=scene.path,
+                    urdf_path=world.urdf_path,
+                    field_id=_field_id(baked_fields),
+                    extra_metadata={
+                        "stones": ",".join(stones),
+                        "trials": args.mode,
+                        "trainees": str(args.trainees),
+                        "first_seed": str(args.seed),
+                        "rate_hz": repr(float(args.rate_hz)),
+                    },
                 )
+            except RecordingError as exc:
+                print(f"pcnl-twin rehearse: cannot record the session: {exc}", file=sys.stderr)
+                return 2
+        with session as recorder:
+            clock_s = 0.0  # the session's simulated clock: the trials run one after another on it
+            for stone in stones:
+                for seed, haptics in ((sd, h) for sd in range(args.seed, args.seed + args.trainees) for h in modes):
+                    tag = trial_name(stone, haptics, seed if args.trainees > 1 else None)
+                    if viewer is not None:
+                        viewer.start_trial(tag, stone)
+                    r = run_rehearsal(
+                        scene,
+                        gate,
+                        world,
+                        baked_fields.get(stone),
+                        stone,
+                        haptics=haptics,
+                        rate_hz=args.rate_hz,
+                        trainee_params=TraineeParams(seed=seed),
+                        observers=observers,
+                        recorder=recorder,
+                        trial=tag,
+                        clock_start_s=clock_s,
+                    )
+                    clock_s = math.ceil(clock_s + float(r.t_s[-1])) + 1.0
+                    results.append(r)
+                    _print_trial(tag, r)
+                    if viewer is not None:
+                        viewer.end_trial(tag, r.score)
+        stats = None if recorder is None else recorder.close()
     summary = [
         {
             "stone": r.stone,
@@ -160,5 +264,18 @@ def run(args) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print_table3(results)
     _plot(out / "rehearsal.png", scene, results)
-    print(f"\nwrote {out}/summary.json, {out}/rehearsal.png and one CSV log per trial")
+    print(f"\nwrote {out}/summary.json and {out}/rehearsal.png")
+    hold_viewer(viewer, "the rehearsal")  # with --view: serve until Ctrl-C
+    if stats is None:
+        print("not recorded (--no-record): no session file, so no per-trial CSV logs to export")
+        return 0
+    recording = stats.path
+    if stats.error is not None or stats.lost:
+        problem = stats.error or f"{stats.lost} records were lost (the recorder's queue was full)"
+        print(f"pcnl-twin rehearse: the recording {recording} is incomplete: {problem}", file=sys.stderr)
+        return 1
+    print(f"recorded the session to {recording}")
+    print(f"  view it:              pcnl-twin replay {recording} --view  (or open it in Foxglove or Lichtblick)")
+    print(f"  replay it:            pcnl-twin replay {recording}")
+    print(f"  export its CSV logs:  pcnl-twin export {recording} --csv {out / 'csv'}")
     return 0

@@ -1,7 +1,8 @@
 """``pcnl-twin twin-node``: the twin's shadow-mode live loop as a Zenoh node (thin shell).
 
     pcnl-twin twin-node --scene assets/scene.toml --listen tcp/127.0.0.1:7447 --key-file lab.key \\
-        [--rate-hz 500] [--no-haptics] [--falcon-stale-ms 20] [--robot-stale-ms 25] [--duration-s T]
+        [--rate-hz 500] [--no-haptics] [--falcon-stale-ms 20] [--robot-stale-ms 25] [--duration-s T] \\
+        [--sessions-dir sessions] [--no-record]
 
 Loads the scene, the safety gate, the pybullet twin (DIRECT, headless) and the baked
 haptic field, then runs :class:`twin.live.TwinLoop` on a :class:`drivers.bus.ZenohBus`
@@ -9,6 +10,13 @@ until SIGTERM/SIGINT or ``--duration-s``. It needs the deployment key (``--key-f
 ``$PCNL_KEY_FILE``). On exit it sends a STOP approval (the driver halts at once; a killed
 twin is caught by the driver's stale-stream stop instead) and, with ``--stats-json``, writes
 the loop's counters and per-tick compute statistics.
+
+Every session is recorded (:mod:`twin.recording`) into ``--sessions-dir``/<UTC date-time>-shadow/
+``session.mcap`` unless ``--no-record``: every bus record the node received or sent, its tick
+reports, events, verdicts and trials, with the scene, the URDF and the settings the replay
+(``pcnl-twin replay``) needs. A folder that cannot be written or a full disk stops the node at
+start; a write error during the session is reported on the twin's event key (``RECORDING_FAILED``)
+and the loop goes on.
 """
 
 from __future__ import annotations
@@ -23,14 +31,14 @@ import threading
 import time
 from pathlib import Path
 
+from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.falcon.codec import Buttons
 from drivers.wire import DEFAULT_PREFIX, Severity
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", type=Path, default=None, help="scene file (default assets/scene.toml)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="loopback zenoh endpoint to listen on, repeatable")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="loopback zenoh endpoint to connect to, repeatable")
+    add_bus_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     p.add_argument("--rate-hz", type=float, default=500.0, help="loop rate (default %(default)s)")
     p.add_argument("--falcon-stale-ms", type=float, default=30.0, help="a Falcon stream older than this stops the arm (default %(default)s)")
@@ -52,13 +60,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--home-speed-rad-s", type=float, default=0.5, help="joint speed of the gate-checked move to the home pose (default %(default)s)")
     p.add_argument("--duration-s", type=float, default=0.0, help="stop after this many seconds (0: until SIGTERM/SIGINT)")
     p.add_argument("--stats-json", type=Path, default=None, help="write the loop's counters and compute statistics here at exit")
+    p.add_argument("--sessions-dir", type=Path, default=Path("sessions"),
+                   help="record the session into a new folder <UTC date-time>-shadow/ here "
+                   "(default %(default)s/ in the working directory)")
+    p.add_argument("--no-record", action="store_true", help="do not record the session")
+    from twin.cli.view import add_view_arguments  # --view, --view-port, --gui
+
+    add_view_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from drivers.auth import KeyFileError, resolve_key_file
+    from twin.cli.view import gui_problem, open_viewer
     from twin.live import LiveConfig, LiveConfigError, TwinLoop
     from twin.scene import SceneError, load_scene
+    from twin.viewer import ViewerError
 
     try:
         key = resolve_key_file(args.key_file)
@@ -79,14 +96,16 @@ def run(args: argparse.Namespace) -> int:
         scene = load_scene(args.scene)
         if args.stone is not None and args.stone not in scene.stone_centers:
             raise LiveConfigError(f"--stone {args.stone!r} is not a stone of the scene; it has {sorted(scene.stone_centers)}")
-    except (LiveConfigError, SceneError, KeyFileError) as exc:
+        if gui_problem(args):
+            raise LiveConfigError(gui_problem(args))
+        viewer = open_viewer(args, scene, "shadow mode", stone=args.stone)
+    except (LiveConfigError, SceneError, KeyFileError, ViewerError) as exc:
         print(f"twin-node: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
 
-    from drivers.bus import ZenohBus
     from drivers.wire import Keys
     from twin.gate import SafetyGate
     from twin.world import TwinWorld
@@ -98,12 +117,44 @@ def run(args: argparse.Namespace) -> int:
         field = default_field(scene, target=args.stone)
     gate = SafetyGate(scene)
     try:
-        bus = ZenohBus(listen=args.listen, connect=args.connect)
+        bus = bus_from_args(args, "twin")
     except ValueError as exc:
         print(f"twin-node: {exc}", file=sys.stderr)
         return 2
-    world = TwinWorld(scene)
-    loop = TwinLoop(bus, scene, config, key=key, keys=Keys(args.prefix), gate=gate, world=world, field=field)
+    world = TwinWorld(scene, gui=args.gui)
+    keys = Keys(args.prefix)
+    recorder = trials = None
+    problems: list = []  # set once the loop exists: the recorder's problems go out as twin events
+    if not args.no_record:
+        from twin.recording.bus import RecordingBus, default_decode_keys
+        from twin.recording.replay import field_id, live_session_metadata
+        from twin.recording.trials import LiveTrials
+        from twin.recording.writer import RecordingError, SessionRecorder
+
+        try:
+            recorder = SessionRecorder.open_session(
+                args.sessions_dir, "shadow", scene_path=scene.path, urdf_path=world.urdf_path,
+                field_id=field_id(field), extra_metadata=live_session_metadata(
+                    prefix=args.prefix, stone=args.stone, config=config, gate_config=gate.config,
+                    haptics=field is not None, argv=tuple(sys.argv[1:])),
+                on_problem=lambda code, text: [fn(code, text) for fn in problems])
+        except RecordingError as exc:
+            print(f"twin-node: {exc}", file=sys.stderr)
+            bus.close()
+            world.close()
+            return 2
+        bus = RecordingBus(bus, recorder, decode_keys=default_decode_keys(keys))
+    loop = TwinLoop(bus, scene, config, key=key, keys=keys, gate=gate, world=world, field=field)
+    if viewer is not None:
+        loop.add_tick_observer(viewer.observe)
+    if recorder is not None:
+        problems.append(lambda code, text: loop.event(
+            Severity.ERROR if code == "RECORDING_FAILED" else Severity.WARNING, code, text))
+        trials = LiveTrials(recorder, scene.stone_centers, stone=args.stone, haptics=field is not None,
+                            rate_hz=config.rate_hz)
+        loop.add_tick_observer(recorder.record_tick)
+        loop.add_tick_observer(trials)
+        print(f"twin-node: recording the session to {recorder.path}", flush=True)
     loop.event(Severity.INFO, "TWIN_READY", f"twin node ready at {config.rate_hz:g} Hz, haptics {'on' if field else 'off'}")
     loop.start()
     print(f"twin-node: running at {config.rate_hz:g} Hz, prefix {args.prefix!r}, key {key.key_id}", flush=True)
@@ -117,6 +168,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"twin-node: stopped; {json.dumps(stats)}", flush=True)
         if args.stats_json is not None:
             args.stats_json.write_text(json.dumps(stats, indent=2) + "\n")
+        if recorder is not None:
+            trials.finish()
+            rs = recorder.close()
+            print(f"twin-node: recording closed: {rs.records} records in {recorder.path}"
+                  + (f"; {rs.lost} LOST" if rs.lost else "") + (f"; {rs.error}" if rs.error else ""), flush=True)
+        if viewer is not None:
+            viewer.close()
         bus.close()
         world.close()
     return 0
+

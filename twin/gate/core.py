@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, cast
 
 import fcl
 import numpy as np
+import numpy.typing as npt
 import trimesh
 
 from ik import point_to_segment_distance
@@ -31,6 +34,9 @@ from .kin import LINK_SPANS_M, KinCache, compose
 from .parts import Placement, RobotPart, StaticObstacle, axis_capsule_radius, inflated_geometry, rotation_rows
 from .types import BadInput, ConfigurationCheck, GateConfig, GateConfigError, LimitResult, Reason, Verdict
 
+if TYPE_CHECKING:
+    from ..scene import Scene
+
 _TISSUE, _KIDNEY, _CS = 0, 1, 2
 _SURFACE_NAMES = ("tissue block", "kidney", "collecting system")
 
@@ -38,7 +44,7 @@ _SURFACE_NAMES = ("tissue block", "kidney", "collecting system")
 class SafetyGate:
     """Checks joint-space steps of the Meca500 against the scene; see the package docstring."""
 
-    def __init__(self, scene, config: GateConfig | None = None):
+    def __init__(self, scene: Scene, config: GateConfig | None = None) -> None:
         self.config = cfg = config or GateConfig()
         self.scene = scene
         self.limits = scene.limits
@@ -110,7 +116,10 @@ class SafetyGate:
         self._phantom_hi = tuple(max(st.hi[k] for st in self._phantom) for k in range(3))
         self._nogo = [StaticObstacle(name, prepared_mesh(m.mesh, name)) for name, m in scene.nogo.items()]
         if self._nogo:
-            allm = trimesh.util.concatenate([prepared_mesh(m.mesh, n) for n, m in scene.nogo.items()])
+            # a list of meshes concatenates into one mesh
+            allm = cast(
+                trimesh.Trimesh, trimesh.util.concatenate([prepared_mesh(m.mesh, n) for n, m in scene.nogo.items()])
+            )
             self._nogo_all = fcl.CollisionObject(fcl_bvh(allm), fcl.Transform())
             lo = np.min([n.lo for n in self._nogo], axis=0)
             hi = np.max([n.hi for n in self._nogo], axis=0)
@@ -156,14 +165,20 @@ class SafetyGate:
             reach.append(best)
         return tuple(reach)
 
-    def substeps_for(self, q_from, q_to) -> int:
+    def substeps_for(self, q_from: Sequence[float], q_to: Sequence[float]) -> int:
         """Sub-samples the gate uses for this step (>= 1)."""
         D = sum(R * abs(b - a) for R, a, b in zip(self.reach_m, q_from, q_to, strict=True))
         return max(1, math.ceil(D / self.substep_m - 1e-12))
 
     # ------------------------------------------------------------------ public API
 
-    def check(self, q_from, q_to, rcm_point=None, period_s: float | None = None) -> Verdict:
+    def check(
+        self,
+        q_from: npt.ArrayLike,
+        q_to: npt.ArrayLike,
+        rcm_point: npt.ArrayLike | None = None,
+        period_s: float | None = None,
+    ) -> Verdict:
         """Judge the step q_from -> q_to (rad, 6 each); never raises."""
         t0 = time.perf_counter()
         try:
@@ -176,13 +191,18 @@ class SafetyGate:
             text = f"the gate failed internally and rejects the command: {type(e).__name__}: {e}"
             return Verdict(False, (Reason("INTERNAL_ERROR", text),), math.nan, None, time.perf_counter() - t0, 0)
 
-    def check_pose(self, q, rcm_point=None) -> Verdict:
+    def check_pose(self, q: npt.ArrayLike, rcm_point: npt.ArrayLike | None = None) -> Verdict:
         """Judge a configuration on its own (a zero-length step): limits, collisions, port, rcm,
         angle, region. Used by the workspace evaluation."""
         return self.check(q, q, rcm_point)
 
     def limit(
-        self, q_from, q_to, rcm_point=None, period_s: float | None = None, refine_iterations: int = 12
+        self,
+        q_from: npt.ArrayLike,
+        q_to: npt.ArrayLike,
+        rcm_point: npt.ArrayLike | None = None,
+        period_s: float | None = None,
+        refine_iterations: int = 12,
     ) -> LimitResult:
         """The farthest point along q_from -> q_to up to which the whole motion is safe, and the
         full step's verdict. The returned point's own step verdict is re-checked (ok), else the
@@ -215,7 +235,7 @@ class SafetyGate:
     # ------------------------------------------------------------------ parsing
 
     @staticmethod
-    def _vec(v, n: int, name: str) -> tuple[float, ...]:
+    def _vec(v: object, n: int, name: str) -> tuple[float, ...]:
         if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (n,):
             lst = v.tolist()
         else:
@@ -235,7 +255,9 @@ class SafetyGate:
                 raise BadInput(f"{name} must be finite, got {lst}")
         return tuple(lst)
 
-    def _parse(self, q_from, q_to, rcm_point, period_s):
+    def _parse(
+        self, q_from: object, q_to: object, rcm_point: object, period_s: float | None
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...] | None, float]:
         a = self._vec(q_from, N_JOINTS, "q_from")
         b = self._vec(q_to, N_JOINTS, "q_to")
         rcm = None if rcm_point is None else self._vec(rcm_point, 3, "rcm_point")

@@ -10,6 +10,7 @@ here owns its geometry (see the python-fcl pitfall in :func:`twin.meshtools.fcl_
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import fcl
@@ -133,7 +134,9 @@ class SurfaceSet:
             self._probe_len = length
         return self._probe
 
-    def crossings(self, p0, p1, rotation: np.ndarray | None = None) -> list[SurfaceCrossing]:
+    def crossings(
+        self, p0, p1, rotation: np.ndarray | Sequence[Sequence[float]] | None = None
+    ) -> list[SurfaceCrossing]:
         """Crossings of the segment p0 -> p1 (3-tuples) with every surface, sorted by distance.
 
         ``rotation`` is any 3x3 rotation (array or row tuples) whose z axis is along p1 - p0
@@ -310,7 +313,7 @@ class CollarTube:
             p0, p1 = c[i] + self.axial_lo_m * n[i], c[i] + self.axial_hi_m * n[i]
             lo.append(min(p0, p1) - e)
             hi.append(max(p0, p1) + e)
-        return tuple(lo), tuple(hi)
+        return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
 
 
 class CollarCheck:

@@ -15,6 +15,8 @@ import fcl
 import numpy as np
 import trimesh
 
+from ik.kinematics import Vec3
+
 from .. import robot_geometry as rg
 from .geometry import world_object
 from .kin import compose
@@ -102,6 +104,7 @@ class RobotPart:
         self.r_self = bounding_radius(shape, self_margin_half)
         # Inflated cylinders, capsules and spheres lie within a capsule around the shape's own
         # axis segment (link frame); its radius is seg_r_*. None for boxes (sphere test only).
+        self.seg: tuple[Vec3, Vec3] | None
         if shape.kind in ("cylinder", "capsule", "sphere"):
             half = 0.0 if shape.kind == "sphere" else 0.5 * shape.size[1]
             z = T[:3, 2]
@@ -166,9 +169,9 @@ class Placement:
                 )
             )
         self.link_centres = centres
-        self._centres = {}
-        self._segments = {}
-        self._transforms = {}
+        self._centres: dict[RobotPart, Vec3] = {}
+        self._segments: dict[RobotPart, tuple[Vec3, Vec3]] = {}
+        self._transforms: dict[RobotPart, fcl.Transform] = {}
 
     def centre(self, p: RobotPart):
         """The part's centre in the base frame."""
@@ -188,6 +191,8 @@ class Placement:
         """The ends of the part's axis segment (``RobotPart.seg``) in the base frame."""
         w = self._segments.get(p)
         if w is None:
+            if p.seg is None:
+                raise ValueError(f"{p.name} is a box: it has no axis segment")
             R, o = self.frames[p.link]
             (ax, ay, az), (bx, by, bz) = p.seg
             w = (

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from twin.rehearsal import TOPIC_SAMPLE, TOPIC_TRIAL_BEGIN, TOPIC_TRIAL_END, TRIAL_NAME_RE
+from twin.recording.writer import TOPIC_TRIAL_BEGIN, TOPIC_TRIAL_END
+from twin.rehearsal import TOPIC_SAMPLE, TRIAL_NAME_RE
 
 CSV_COLUMNS = (
     "t_s",
@@ -90,13 +91,14 @@ def export_csv(recording_path: Path | str, out_dir: Path | str) -> CsvExport:
     """Write the per-trial CSV logs of the rehearsal recorded in ``recording_path`` into ``out_dir``.
 
     See the module docstring; :class:`ExportError` for a file that is not a rehearsal's recording."""
-    from twin.recording.reader import RecordingError, open_recording
+    from twin.recording.reader import RecordingFileError, open_recording
 
     path = Path(recording_path)
-    if not path.is_file():
-        raise ExportError(f"{path}: no such recording")
     try:
         recording = open_recording(path)
+        mode = recording.info.get("mode")
+        if mode != "rehearsal":
+            raise ExportError(f"{path}: a {mode!r} session, not a rehearsal's recording (no per-trial logs to export)")
         trials: dict[str, Any] = {}
         for _, begin in recording.json(TOPIC_TRIAL_BEGIN):
             name = begin.get("trial") if isinstance(begin, dict) else None
@@ -106,8 +108,7 @@ def export_csv(recording_path: Path | str, out_dir: Path | str) -> CsvExport:
                 raise ExportError(f"{path}: the trial {name!r} begins twice")
             trials[name] = begin
         if not trials:
-            mode = recording.metadata.get("session", {}).get("mode", "unknown")
-            raise ExportError(f"{path}: not a rehearsal's recording (no {TOPIC_TRIAL_BEGIN} record; mode {mode!r})")
+            raise ExportError(f"{path}: the rehearsal's recording holds no trial (no {TOPIC_TRIAL_BEGIN} record)")
         rows: dict[str, list[list[str]]] = {name: [] for name in trials}
         for log_time_ns, sample in recording.json(TOPIC_SAMPLE):
             problem = _sample_problem(sample, trials)
@@ -116,8 +117,8 @@ def export_csv(recording_path: Path | str, out_dir: Path | str) -> CsvExport:
             rows[sample["trial"]].append(csv_row(sample))
         ends = {end.get("trial"): end for _, end in recording.json(TOPIC_TRIAL_END) if isinstance(end, dict)}
         truncated = bool(recording.truncated)
-    except RecordingError as exc:
-        raise ExportError(f"{path}: not a readable recording ({exc})") from None
+    except RecordingFileError as exc:
+        raise ExportError(str(exc)) from None
     incomplete = tuple(name for name in trials if name not in ends or ends[name].get("samples") != len(rows[name]))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -91,7 +91,10 @@ class SimulatedArm:
         for i, v in enumerate(q_rad):
             lo, hi = self.limits.lower[i], self.limits.upper[i]
             if not lo <= v <= hi:
-                return f"Joint {i + 1} over limit ({v * DEG_PER_RAD:.1f} not in [{lo * DEG_PER_RAD:.1f},{hi * DEG_PER_RAD:.1f}])."
+                return (
+                    f"Joint {i + 1} over limit "
+                    f"({v * DEG_PER_RAD:.1f} not in [{lo * DEG_PER_RAD:.1f},{hi * DEG_PER_RAD:.1f}])."
+                )
         return None
 
     def discard_queue(self, out: list[str]) -> None:
@@ -205,7 +208,7 @@ class SimulatedArm:
             elif kind == "move":
                 self.active = item[1]
             elif kind == "rel":
-                q = [a + b for a, b in zip(self.q, item[1])]
+                q = [a + b for a, b in zip(self.q, item[1], strict=True)]
                 bad = self.limit_violation(q)
                 if bad:
                     self.enter_error(1007, bad, out)

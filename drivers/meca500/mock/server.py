@@ -42,13 +42,15 @@ class MockMeca500:
         homing_s: float = 0.05,
         tick_s: float = 0.001,
         record_len: int = 60000,
-    ):
+    ) -> None:
         if host != "127.0.0.1":
             raise ValueError(f"the mock Meca500 binds 127.0.0.1 only, not {host!r}")
         self.host = host
         self._req_port = int(port)
         self.faults = Faults()
-        self.arm = SimulatedArm(limits=limits, activation_s=activation_s, homing_s=homing_s, record_len=record_len)
+        self.arm: SimulatedArm = SimulatedArm(
+            limits=limits, activation_s=activation_s, homing_s=homing_s, record_len=record_len
+        )
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -57,13 +59,13 @@ class MockMeca500:
         self.port = 0
         self.tick_s = tick_s
         # monitoring settings (persist across connections, except the control-port switch)
-        self.monitoring_interval_s = float(monitoring_interval_s)
+        self.monitoring_interval_s: float = float(monitoring_interval_s)
         self.rt_enabled: set[int] = set()
         self.ctrl_port_monitoring = False
         self._last_status: tuple | None = None
         self._next_monitor = 0.0
         self._frozen: list[str] | None = None
-        self.received: deque = deque(maxlen=2000)  # (t_mono_s, command line), for tests
+        self.received: deque[tuple[float, str]] = deque(maxlen=2000)  # (t_mono_s, command line), for tests
         self.connections = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -197,9 +199,12 @@ class MockMeca500:
     # ------------------------------------------------------------------ networking
 
     def _accept_loop(self) -> None:
+        server = self._server
+        if server is None:
+            raise RuntimeError("the mock Meca500 is not started")
         while not self._stop.is_set():
             try:
-                conn, _ = self._server.accept()
+                conn, _ = server.accept()
             except (TimeoutError, OSError):
                 continue
             with self._lock:
