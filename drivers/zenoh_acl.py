@@ -103,7 +103,7 @@ def lab_acl(
     for name in extra_subjects:
         puts.setdefault(name, [])
     forwarded = _unique(k for ks in puts.values() for k in ks)
-    puts[ROUTER_ROLE] = [k for k in forwarded if k != keys.approved_command]
+    puts[ROUTER_ROLE] = forwarded
     everything = f"{keys.prefix}/**"
     rules: list[dict[str, Any]] = [
         {

@@ -18,6 +18,8 @@ connects to E0, the drivers connect to E0 and E1.
 
 from __future__ import annotations
 
+import functools
+import itertools
 import os
 import signal
 import socket
@@ -139,7 +141,7 @@ class NodeProcess:
 # ----------------------------------------------------------------------------- the shadow-mode rig
 
 
-@dataclass
+@dataclass(frozen=True)
 class FalconScript:
     """What the mock Falcon's hand does: ``--hand-path`` and its options (see ``falcon-driver --help``)."""
 
@@ -150,7 +152,15 @@ class FalconScript:
     extra: tuple = ()
 
     def args(self) -> list[str]:
-        out = ["--mock", "--grip", "scripted", "--hand-path", self.hand_path, "--homing-start-s", str(self.homing_start_s)]
+        out = [
+            "--mock",
+            "--grip",
+            "scripted",
+            "--hand-path",
+            self.hand_path,
+            "--homing-start-s",
+            str(self.homing_start_s),
+        ]
         for t, p in self.waypoints:
             out += ["--waypoint", str(t), *map(str, p)]
         for press in self.presses:
@@ -177,8 +187,16 @@ class ShadowRig:
         ("status", "twin_status", "TwinStatus", "twin-node/telemetry"),
     )
 
-    def __init__(self, log_dir: Path | None = None, falcon: FalconScript = FalconScript(), twin_args: tuple = (),
-                 driver_args: tuple = (), keep_s: float = 120.0, record: bool = False, network=None):
+    def __init__(
+        self,
+        log_dir: Path | None = None,
+        falcon: FalconScript = FalconScript(),
+        twin_args: tuple = (),
+        driver_args: tuple = (),
+        keep_s: float = 120.0,
+        record: bool = False,
+        network=None,
+    ):
         from drivers.auth import write_key_file
         from drivers.bus import ZenohBus
         from drivers.wire import Keys
@@ -218,9 +236,14 @@ class ShadowRig:
         from drivers.guard import Binding, InputStream, StreamGuard
 
         for name, key_attr, cls_name, sender in self.STREAMS:
-            guard = StreamGuard(f"rig {name}", binding=Binding.FOLLOW, senders=frozenset({wire.sender_id_for(sender)}), rebind_after_s=0.3)
+            guard = StreamGuard(
+                f"rig {name}",
+                binding=Binding.FOLLOW,
+                senders=frozenset({wire.sender_id_for(sender)}),
+                rebind_after_s=0.3,
+            )
             inp = InputStream(getattr(wire, cls_name), self.key, guard, rate_hz=5000.0, burst=256, max_age_s=1.0)
-            self.bus.subscribe(getattr(self.keys, key_attr), lambda b, inp=inp, name=name: self._add(name, inp, b))
+            self.bus.subscribe(getattr(self.keys, key_attr), functools.partial(self._add, name, inp))
 
     def _add(self, name: str, inp, raw: bytes) -> None:
         rec, _ = inp.offer(raw, time.monotonic_ns())
@@ -238,13 +261,17 @@ class ShadowRig:
     # ------------------------------------------------------------------ nodes
 
     def _spawn(self, name: str, args: list[str]) -> NodeProcess:
-        n = NodeProcess(CLI + args, self.log_dir / f"{name}-{len(self._all)}.log", env={"PCNL_KEY_FILE": str(self.key_file)})
+        n = NodeProcess(
+            CLI + args, self.log_dir / f"{name}-{len(self._all)}.log", env={"PCNL_KEY_FILE": str(self.key_file)}
+        )
         self.nodes[name] = n
         self._all.append(n)
         return n
 
     def start_mock_robot(self) -> NodeProcess:
-        n = self._spawn("mock-meca500", ["mock-meca500", "--port", str(self.robot_port), "--fault-port", str(self.fault_port)])
+        n = self._spawn(
+            "mock-meca500", ["mock-meca500", "--port", str(self.robot_port), "--fault-port", str(self.fault_port)]
+        )
         wait_for_port(self.fault_port, 20.0)
         return n
 
@@ -252,15 +279,30 @@ class ShadowRig:
         rec = ["--no-record"] if self.sessions_dir is None else ["--sessions-dir", str(self.sessions_dir)]
         links = self._links("twin", ["--listen", self.e1, "--connect", self.e0])
         n = self._spawn("twin-node", ["twin-node", *links, "--prefix", self.keys.prefix, *rec, *self.twin_args])
-        wait_until(lambda: "twin-node: running" in n.log() or not n.alive(), 90.0, "the twin node running", poll_s=0.05, context=self.logs)
+        wait_until(
+            lambda: "twin-node: running" in n.log() or not n.alive(),
+            90.0,
+            "the twin node running",
+            poll_s=0.05,
+            context=self.logs,
+        )
         if not n.alive():
             raise RuntimeError(f"the twin node exited:\n{n.log()[-3000:]}")
         return n
 
     def start_driver(self) -> NodeProcess:
-        return self._spawn("meca500-driver", ["meca500-driver", "--robot", f"127.0.0.1:{self.robot_port}",
-                                              *self._links("meca500", ["--connect", self.e0, "--connect", self.e1]),
-                                              "--prefix", self.keys.prefix, *self.driver_args])
+        return self._spawn(
+            "meca500-driver",
+            [
+                "meca500-driver",
+                "--robot",
+                f"127.0.0.1:{self.robot_port}",
+                *self._links("meca500", ["--connect", self.e0, "--connect", self.e1]),
+                "--prefix",
+                self.keys.prefix,
+                *self.driver_args,
+            ],
+        )
 
     def start_falcon(self, script: FalconScript | None = None) -> NodeProcess:
         s = script or self.falcon_script
@@ -271,12 +313,15 @@ class ShadowRig:
         """A node's Zenoh options: the direct links, or its configuration in the lab network."""
         return direct if self.network is None else self.network.node_args(role)
 
-    def start(self) -> "ShadowRig":
+    def start(self) -> ShadowRig:
         try:
             self.start_mock_robot()
             self.start_twin()
             self.start_driver()
-            self.wait(lambda: (s := self.last("state")) is not None and s.flags & _flag("HOMED"), "a homed robot from the driver")
+            self.wait(
+                lambda: (s := self.last("state")) is not None and s.flags & _flag("HOMED"),
+                "a homed robot from the driver",
+            )
             self.start_falcon()
         except BaseException:
             self.close()
@@ -349,7 +394,11 @@ class ShadowRig:
             result = self.console.send(op, timeout_s=timeout_s)
             if not result.ok:
                 raise RearmError(f"operator {op.name} refused: {result.kind}: {result.text}")
-        self.wait(lambda: any(r.message.flags & _flag("ARMED") for _, r in self.get("state", t0)), "the driver armed", timeout_s)
+        self.wait(
+            lambda: any(r.message.flags & _flag("ARMED") for _, r in self.get("state", t0)),
+            "the driver armed",
+            timeout_s,
+        )
 
     def close(self) -> None:
         for n in reversed(self._all):
@@ -360,7 +409,7 @@ class ShadowRig:
             if self._tmp is not None:
                 self._tmp.cleanup()
 
-    def __enter__(self) -> "ShadowRig":
+    def __enter__(self) -> ShadowRig:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -380,7 +429,7 @@ def time_to_rest(record: list, t_fault_s: float, still_for_s: float = 0.2, tol_r
     if len(after) < 2:
         return None
     last_change = t_fault_s
-    for (t0, q0), (t1, q1) in zip(after, after[1:]):
+    for (_, q0), (t1, q1) in itertools.pairwise(after):
         if float(np.max(np.abs(q1 - q0))) > tol_rad:
             last_change = t1
     if after[-1][0] - last_change < still_for_s:

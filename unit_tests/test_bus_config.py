@@ -461,3 +461,16 @@ def test_every_node_takes_the_bus_options():
         importlib.import_module(module).add_arguments(p)
         options = {o for a in p._actions for o in a.option_strings}
         assert {"--listen", "--connect", "--zenoh-config", "--insecure-network"} <= options, module
+
+
+def test_role_files_refuse_mixed_layouts_and_set_a_bounded_wait_for_the_router(certs):
+    cfg = role_config("falcon", certs.directory, router="tls/10.0.0.2:7447")
+    assert cfg["mode"] == "client" and cfg["listen"]["endpoints"] == []
+    assert cfg["connect"] == {"endpoints": ["tls/10.0.0.2:7447"], "timeout_ms": 30000, "exit_on_failure": True}
+    assert role_config("router", certs.directory)["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    with pytest.raises(BusConfigError, match="connects to it only"):
+        role_config("falcon", certs.directory, listen=["tls/127.0.0.1:1"], router="tls/10.0.0.2:7447")
+    with pytest.raises(BusConfigError, match="takes --listen, not --router"):
+        role_config("router", certs.directory, router="tls/10.0.0.2:7447")
+    with pytest.raises(BusConfigError, match="unknown role"):
+        role_config("robot", certs.directory)

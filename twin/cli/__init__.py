@@ -18,20 +18,44 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ik-limits": ("twin.cli.ik_limits", "reproduce Fig. 5: constrained IK with default and modified joint-1 limits"),
     "rehearse": ("twin.cli.rehearse", "pure-sim rehearsal (no hardware)"),
     "export": ("twin.cli.export", "export a rehearsal's session recording (.mcap) as one CSV log per trial"),
-    "workspace": ("twin.cli.workspace", "reproduce Fig. 6: the rcm-constrained tip workspace inside the kidney, judged by the gate"),
+    "workspace": (
+        "twin.cli.workspace",
+        "reproduce Fig. 6: the rcm-constrained tip workspace inside the kidney, judged by the gate",
+    ),
     "field": ("twin.cli.field", "haptic potential field: build from demonstrations (bake to .npz) or show slices"),
     "snapshot": ("twin.cli.snapshot", "render the scene headless to a PNG (pybullet TinyRenderer)"),
-    "mock-meca500": ("drivers.meca500.mock.node", "mock Meca500 robot (TCP text protocol) on 127.0.0.1 for CI and rehearsal"),
-    "meca500-driver": ("drivers.meca500.node", "Meca500 driver node: mecademicpy <-> Zenoh, motion only from approved commands"),
-    "falcon-driver": ("drivers.falcon.node", "Novint Falcon driver node: 1 kHz device loop <-> Zenoh (real device, or --mock)"),
-    "twin-node": ("twin.cli.twin_node", "the twin's shadow-mode live loop: Falcon -> teleop -> safety gate -> approved commands, haptic force"),
+    "mock-meca500": (
+        "drivers.meca500.mock.node",
+        "mock Meca500 robot (TCP text protocol) on 127.0.0.1 for CI and rehearsal",
+    ),
+    "meca500-driver": (
+        "drivers.meca500.node",
+        "Meca500 driver node: mecademicpy <-> Zenoh, motion only from approved commands",
+    ),
+    "falcon-driver": (
+        "drivers.falcon.node",
+        "Novint Falcon driver node: 1 kHz device loop <-> Zenoh (real device, or --mock)",
+    ),
+    "twin-node": (
+        "twin.cli.twin_node",
+        "the twin's shadow-mode live loop: Falcon -> teleop -> safety gate -> approved commands, haptic force",
+    ),
     "view": ("twin.cli.view", "watch a running system live in a browser (read-only viewer on 127.0.0.1)"),
-    "operator": ("twin.cli.operator", "operator console: status, reset, resume, stop, home (authenticated operator commands)"),
+    "operator": (
+        "twin.cli.operator",
+        "operator console: status, reset, resume, stop, home (authenticated operator commands)",
+    ),
     "keygen": ("twin.cli.keygen", "make the deployment key that the twin, the drivers and the console share"),
     "soak": ("twin.cli.soak", "soak test: shadow-mode teleoperation on a loopback rig with faults injected at random"),
     "certs": ("twin.cli.certs", "make a lab CA and one certificate per node (mutual TLS for a lab deployment)"),
-    "zenoh-config": ("twin.cli.zenoh_config", "write a ready, commented Zenoh configuration for one node's role (TLS, ACL, router)"),
-    "router": ("twin.cli.router", "run the lab's Zenoh router (star layout; it enforces the access control on every link)"),
+    "zenoh-config": (
+        "twin.cli.zenoh_config",
+        "write a ready, commented Zenoh configuration for one node's role (TLS, ACL, router)",
+    ),
+    "router": (
+        "twin.cli.router",
+        "run the lab's Zenoh router (star layout; it enforces the access control on every link)",
+    ),
     "record": ("twin.cli.record", "record a running system from outside into an MCAP file (read-only)"),
     "replay": ("twin.cli.replay", "replay a recorded session through a fresh twin loop and gate; criteria, plots"),
 }

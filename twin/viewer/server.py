@@ -112,7 +112,7 @@ class TwinViewer:
             self._stop_server()
             raise ViewerError(
                 f"port {requested} on {HOST} is in use (it would have been {got}): "
-                "choose another with --view-port, or 0 for a free one"
+                "choose another port, or 0 for a free one"
             )
         try:
             self._server.request_share_url = self._refuse_share_url  # type: ignore[method-assign]
