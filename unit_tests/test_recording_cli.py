@@ -71,7 +71,7 @@ def test_record_refuses_bad_arguments_in_one_line(capsys, tmp_path):
     one_line_error(
         capsys,
         ["record", "--connect", "tcp/10.1.2.3:7447", "--out", str(tmp_path / "x.mcap"), "--duration-s", "1"],
-        "not on loopback",
+        "use tls/10.1.2.3:7447",
     )
     (tmp_path / "exists.mcap").write_bytes(b"x")
     one_line_error(

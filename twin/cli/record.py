@@ -17,14 +17,11 @@ import sys
 import threading
 from pathlib import Path
 
+from drivers.bus_config import add_bus_arguments, bus_from_args
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT", help="loopback zenoh endpoint, repeatable"
-    )
-    p.add_argument(
-        "--listen", action="append", default=[], metavar="ENDPOINT", help="loopback endpoint to listen on too"
-    )
+    add_bus_arguments(p)
     p.add_argument(
         "--keys", action="append", default=None, metavar="EXPR", help="key expression, repeatable (default pcnl/**)"
     )
@@ -43,8 +40,8 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.duration_s) and args.duration_s >= 0):
         print(f"record: --duration-s must be >= 0, got {args.duration_s}", file=sys.stderr)
         return 2
-    if not args.connect and not args.listen:
-        print("record: give at least one --connect (or --listen) endpoint", file=sys.stderr)
+    if not args.connect and not args.listen and args.zenoh_config is None:
+        print("record: give at least one --connect (or --listen, or a --zenoh-config) endpoint", file=sys.stderr)
         return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -60,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
             listen=args.listen,
             scene_path=args.scene,
             overwrite=args.overwrite,
+            open_bus=lambda: bus_from_args(args, "recorder"),
         )
     except (RecordingError, ValueError) as exc:
         print(f"record: {exc}", file=sys.stderr)

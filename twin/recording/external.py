@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivers.bus import ZenohBus
 from twin.recording.bus import stamp_ns
 from twin.recording.writer import RecorderStats, RecordingError, SessionRecorder
 
@@ -37,10 +38,11 @@ def record_system(
     urdf_path: Path | None = None,
     overwrite: bool = False,
     on_status: Callable[[int, int], None] | None = None,
+    open_bus: Callable[[], ZenohBus] | None = None,
 ) -> ExternalRecording:
     """Record until ``stop`` is set (or ``duration_s`` > 0 elapses). :class:`RecordingError` at
-    start if the file cannot be made; ``ValueError`` for an endpoint that is not loopback."""
-    from drivers.bus import ZenohBus
+    start if the file cannot be made; ``ValueError`` for an endpoint that is not loopback.
+    ``open_bus`` makes the bus (a node's configuration, e.g. TLS); default: loopback ``listen``/``connect``."""
 
     if not key_exprs:
         raise RecordingError("give at least one key expression to record")
@@ -56,7 +58,7 @@ def record_system(
     count = [0]
     t0 = time.monotonic()
     try:
-        bus = ZenohBus(listen=listen, connect=connect)
+        bus = open_bus() if open_bus is not None else ZenohBus(listen=listen, connect=connect)
     except BaseException:
         recorder.close()
         raise
