@@ -412,14 +412,14 @@ def test_shadow_mode_live_in_the_browser_from_the_twin_node_and_from_pcnl_twin_v
     """The four-process rig with ``twin-node --view``, and ``pcnl-twin view`` connected to the twin and
     the robot driver: both pages show the live stage, the flowing approvals and the measured arm."""
     from drivers.wire import RobotFlags
-    from twin.rig import ShadowRig
+    from twin.console import ConsoleError
+    from twin.rig import RearmError, ShadowRig
 
     node_port, view_port, driver_listen = free_tcp_port(), free_tcp_port(), f"tcp/127.0.0.1:{free_tcp_port()}"
     with ShadowRig(
         log_dir=tmp_path, twin_args=("--view", "--view-port", str(node_port)), driver_args=("--listen", driver_listen)
     ) as rig:
         rig.start()
-        rig.arm()
         view = NodeProcess(
             [
                 PYTHON,
@@ -447,7 +447,14 @@ def test_shadow_mode_live_in_the_browser_from_the_twin_node_and_from_pcnl_twin_v
                 context=view.log,
             )
             assert view.alive(), view.log()
-            last_rearm = [time.monotonic()]
+            last_rearm = [-1e9]
+
+            def rearm() -> None:
+                last_rearm[0] = time.monotonic()
+                try:
+                    rig.arm(timeout_s=10.0)
+                except (TimeoutError, RearmError, ConsoleError):
+                    pass  # tried again on the next check: the page is what is under test
 
             def flowing(browser: Browser, title: str) -> str | None:
                 """The page once it shows approvals flowing; re-arms a driver that stopped meanwhile (on
@@ -456,9 +463,8 @@ def test_shadow_mode_live_in_the_browser_from_the_twin_node_and_from_pcnl_twin_v
                 if title in text and "Approvals flowing" in text and "shadow, t =" in text:
                     return text
                 st = rig.last("state")
-                if st is not None and not st.flags & RobotFlags.ARMED and time.monotonic() - last_rearm[0] > 2.0:
-                    last_rearm[0] = time.monotonic()
-                    rig.arm()
+                if (st is None or not st.flags & RobotFlags.ARMED) and time.monotonic() - last_rearm[0] > 2.0:
+                    rearm()
                 return None
 
             with Browser(CHROMIUM) as browser:

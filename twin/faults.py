@@ -256,9 +256,10 @@ class FaultMatrix:
         wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
         record = rig.motion_record(t0 + rest + 0.05)
         moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
-        rig.arm()
-        rig.wait(rig.arm_moving, f"the arm moving again after {name}", self.timeout_s)
-        return FaultResult(name, "stop", rest, moved, detail=f"{len(record)} still samples before the re-arm")
+        result = FaultResult(name, "stop", rest, moved, detail=f"{len(record)} still samples before the re-arm")
+        # the operator's re-arm; a stop nobody injected after it is re-armed again and counted as spurious
+        self.ready(operator_stopped=True)
+        return result
 
     def _node(self, name: str):
         return self.rig.nodes[name]
@@ -324,9 +325,9 @@ class FaultMatrix:
         wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
         record = rig.motion_record(t0 + rest + 0.05)
         moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
-        rig.arm()
-        rig.wait(rig.arm_moving, "the arm moving again after the unplug", self.timeout_s)
-        return FaultResult(name, "stop", rest, moved, detail="injection time = the Falcon's DEVICE_LOST event")
+        result = FaultResult(name, "stop", rest, moved, detail="injection time = the Falcon's DEVICE_LOST event")
+        self.ready(operator_stopped=True)
+        return result
 
     def _mock_fault(self, name: str, on: str, off: str | None) -> FaultResult:
         return self._stop_fault(
