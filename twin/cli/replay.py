@@ -44,6 +44,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "changed gate judges differently",
     )
     p.add_argument("--no-plots", action="store_true", help="do not write the per-trial PNGs")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="then play the recorded session in the viewer (http://127.0.0.1:PORT) with a timeline: pause, scrub, "
+        "speed; until Ctrl-C",
+    )
+    p.add_argument("--view-port", type=int, default=0, metavar="PORT", help="the viewer's port (default 0: a free one)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,7 +129,45 @@ def run(args: argparse.Namespace) -> int:
                 print(f"replay: cannot write the plot to {out}: {exc.strerror or exc}", file=sys.stderr)
                 return 2
             print(f"  {png}")
+    if args.view:
+        view_status = _play_in_viewer(rec, args.view_port)
+        if view_status:
+            return view_status
     return status
+
+
+def _play_in_viewer(rec, port: int) -> int:
+    """Serve the viewer and play the recorded ticks on its timeline until SIGINT/SIGTERM."""
+    import signal
+    import tempfile
+    import threading
+
+    from twin.recording.playback import Playback, PlaybackError, recorded_ticks
+    from twin.recording.reader import RecordingFileError
+    from twin.recording.replay import ReplayError, materialize_scene
+    from twin.recording.writer import TOPIC_TICK
+    from twin.scene import SceneError, load_scene
+    from twin.viewer import TwinViewer, ViewerError
+
+    try:
+        ticks = recorded_ticks(rec.json(TOPIC_TICK))
+        with tempfile.TemporaryDirectory(prefix="pcnl-replay-view-") as tmp:
+            scene = load_scene(materialize_scene(rec, Path(tmp)))
+        viewer = TwinViewer(scene, port=port, title=f"replay of {rec.path.name}")
+    except (PlaybackError, RecordingFileError, ReplayError, SceneError, ViewerError) as exc:
+        print(f"replay: cannot play it in the viewer: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        playback = Playback(ticks, viewer)
+        print(f"replay: open {viewer.url} in a browser ({len(ticks)} ticks; Ctrl-C to stop)", flush=True)
+        playback.run(stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        viewer.close()
+    return 0
 
 
 def _recorded_angle_limit(rec) -> float | None:
