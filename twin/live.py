@@ -636,7 +636,9 @@ class TwinLoop:
             self._latched = self._measured_safe(measured)
         if self._latched is not None:
             cause = self._latched
-        force = self._force(robot if fresh_robot else None)
+        # guidance only while the trainee teleoperates: no push on the hand while the arm waits or homes
+        guiding = fresh_robot and cause is None and self.stage is Stage.TELEOP
+        force = self._force(robot if guiding else None)
         self._publish_force(force)
         self._set_blocked(cause)
         self._publish_status(now_s)

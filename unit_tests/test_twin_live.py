@@ -316,15 +316,44 @@ def test_homing_moves_the_arm_to_home_under_gate_approval_then_teleop_starts(def
 def test_force_is_the_field_at_the_mirrored_tip_and_zero_without_haptics(default_scene, safety_gate, world):
     rig = Rig(default_scene, safety_gate, world)
     q = np.asarray(default_scene.home_q)
-    rig.arm(q)
-    rig.tick()
     tip = default_scene.robot().tip(q)
+    for _ in range(2):  # the first tick enters teleoperation, the second guides
+        rig.arm(q)
+        rig.falcon(tip)
+        rig.tick()
+    assert rig.loop.stage is Stage.TELEOP
     assert np.allclose(world.q, q)  # shadow mode: the twin shows the measured arm
     assert rig.forces[-1].force_workspace_n == pytest.approx(tuple(tip), abs=1e-6)
     off = Rig(default_scene, safety_gate, world, haptics=False)
-    off.arm(q)
-    off.tick()
+    for _ in range(2):
+        off.arm(q)
+        off.falcon(tip)
+        off.tick()
     assert off.forces[-1].force_workspace_n == (0.0, 0.0, 0.0)
+
+
+def test_no_guidance_force_while_approvals_are_blocked(default_scene, safety_gate, world):
+    """The field pushes the hand only during teleoperation: not while the twin waits for the Falcon,
+    the robot or the operator (the arm would not follow, the push would only shove the hand)."""
+    rig = Rig(default_scene, safety_gate, world)
+    q = np.asarray(default_scene.home_q)
+    tip = default_scene.robot().tip(q)
+    rig.arm(q)
+    assert rig.tick().blocked == "NO_FALCON_STATE"
+    assert rig.forces[-1].force_workspace_n == (0.0, 0.0, 0.0)
+    rig.falcon(tip, homing=3)
+    rig.arm(q)
+    assert rig.tick().blocked == "FALCON_NOT_HOMED"
+    assert rig.forces[-1].force_workspace_n == (0.0, 0.0, 0.0)
+    rig.falcon(tip)
+    rig.arm(q, flags=READY & ~int(RobotFlags.ARMED))
+    assert rig.tick().blocked == "ROBOT_DISARMED"
+    assert rig.forces[-1].force_workspace_n == (0.0, 0.0, 0.0)
+    for _ in range(2):
+        rig.falcon(tip)
+        rig.arm(q)
+        rig.tick()
+    assert rig.forces[-1].force_workspace_n == pytest.approx(tuple(tip), abs=1e-6)
 
 
 def test_verdicts_are_rate_limited_when_ok(rig, default_scene):
