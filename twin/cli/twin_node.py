@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.falcon.codec import Buttons
@@ -41,14 +42,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     p.add_argument("--rate-hz", type=float, default=500.0, help="loop rate (default %(default)s)")
-    p.add_argument("--falcon-stale-ms", type=float, default=30.0, help="a Falcon stream older than this stops the arm (default %(default)s)")
-    p.add_argument("--robot-stale-ms", type=float, default=40.0, help="a robot-state stream older than this stops the arm (default %(default)s)")
-    p.add_argument("--valid-for-ms", type=float, default=30.0, help="validity of each approval (default %(default)s; the driver's own limit applies too)")
+    p.add_argument(
+        "--falcon-stale-ms",
+        type=float,
+        default=30.0,
+        help="a Falcon stream older than this stops the arm (default %(default)s)",
+    )
+    p.add_argument(
+        "--robot-stale-ms",
+        type=float,
+        default=40.0,
+        help="a robot-state stream older than this stops the arm (default %(default)s)",
+    )
+    p.add_argument(
+        "--valid-for-ms",
+        type=float,
+        default=30.0,
+        help="validity of each approval (default %(default)s; the driver's own limit applies too)",
+    )
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
-    p.add_argument("--operator", action="append", default=None, metavar="NAME",
-                   help="identity whose operator commands (reset) the twin obeys, repeatable (default: operator)")
-    p.add_argument("--divergence-rad", type=float, default=0.05, help="measured-vs-approved bound beyond which approvals stop (default %(default)s)")
-    p.add_argument("--button", choices=sorted(b.name for b in Buttons if b), default="CENTER", help="Falcon button that toggles the entry/RCM (default %(default)s)")
+    p.add_argument(
+        "--operator",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="identity whose operator commands (reset) the twin obeys, repeatable (default: operator)",
+    )
+    p.add_argument(
+        "--divergence-rad",
+        type=float,
+        default=0.05,
+        help="measured-vs-approved bound beyond which approvals stop (default %(default)s)",
+    )
+    p.add_argument(
+        "--button",
+        choices=sorted(b.name for b in Buttons if b),
+        default="CENTER",
+        help="Falcon button that toggles the entry/RCM (default %(default)s)",
+    )
     p.add_argument("--no-haptics", action="store_true", help="publish zero force")
     p.add_argument(
         "--stone",
@@ -56,13 +87,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the trial's target stone: guide along that stone's expert demonstrations only "
         "(default: every demonstration, which pulls toward whichever expert path is nearest)",
     )
-    p.add_argument("--no-home", action="store_true", help="do not move the arm to the scene's home pose before teleoperation")
-    p.add_argument("--home-speed-rad-s", type=float, default=0.5, help="joint speed of the gate-checked move to the home pose (default %(default)s)")
-    p.add_argument("--duration-s", type=float, default=0.0, help="stop after this many seconds (0: until SIGTERM/SIGINT)")
-    p.add_argument("--stats-json", type=Path, default=None, help="write the loop's counters and compute statistics here at exit")
-    p.add_argument("--sessions-dir", type=Path, default=Path("sessions"),
-                   help="record the session into a new folder <UTC date-time>-shadow/ here "
-                   "(default %(default)s/ in the working directory)")
+    p.add_argument(
+        "--no-home", action="store_true", help="do not move the arm to the scene's home pose before teleoperation"
+    )
+    p.add_argument(
+        "--home-speed-rad-s",
+        type=float,
+        default=0.5,
+        help="joint speed of the gate-checked move to the home pose (default %(default)s)",
+    )
+    p.add_argument(
+        "--duration-s", type=float, default=0.0, help="stop after this many seconds (0: until SIGTERM/SIGINT)"
+    )
+    p.add_argument(
+        "--stats-json", type=Path, default=None, help="write the loop's counters and compute statistics here at exit"
+    )
+    p.add_argument(
+        "--sessions-dir",
+        type=Path,
+        default=Path("sessions"),
+        help="record the session into a new folder <UTC date-time>-shadow/ here "
+        "(default %(default)s/ in the working directory)",
+    )
     p.add_argument("--no-record", action="store_true", help="do not record the session")
     from twin.cli.view import add_view_arguments  # --view, --view-port, --gui
 
@@ -76,6 +122,11 @@ def run(args: argparse.Namespace) -> int:
     from twin.live import LiveConfig, LiveConfigError, TwinLoop
     from twin.scene import SceneError, load_scene
     from twin.viewer import ViewerError
+
+    if TYPE_CHECKING:
+        from drivers.bus import Bus
+        from twin.recording.trials import LiveTrials
+        from twin.recording.writer import SessionRecorder
 
     try:
         key = resolve_key_file(args.key_file)
@@ -95,7 +146,9 @@ def run(args: argparse.Namespace) -> int:
             raise LiveConfigError(f"--duration-s must be >= 0, got {args.duration_s}")
         scene = load_scene(args.scene)
         if args.stone is not None and args.stone not in scene.stone_centers:
-            raise LiveConfigError(f"--stone {args.stone!r} is not a stone of the scene; it has {sorted(scene.stone_centers)}")
+            raise LiveConfigError(
+                f"--stone {args.stone!r} is not a stone of the scene; it has {sorted(scene.stone_centers)}"
+            )
         if gui_problem(args):
             raise LiveConfigError(gui_problem(args))
         viewer = open_viewer(args, scene, "shadow mode", stone=args.stone)
@@ -117,13 +170,14 @@ def run(args: argparse.Namespace) -> int:
         field = default_field(scene, target=args.stone)
     gate = SafetyGate(scene)
     try:
-        bus = bus_from_args(args, "twin")
+        bus: Bus = bus_from_args(args, "twin")
     except ValueError as exc:
         print(f"twin-node: {exc}", file=sys.stderr)
         return 2
     world = TwinWorld(scene, gui=args.gui)
     keys = Keys(args.prefix)
-    recorder = trials = None
+    recorder: SessionRecorder | None = None
+    trials: LiveTrials | None = None
     problems: list = []  # set once the loop exists: the recorder's problems go out as twin events
     if not args.no_record:
         from twin.recording.bus import RecordingBus, default_decode_keys
@@ -133,11 +187,21 @@ def run(args: argparse.Namespace) -> int:
 
         try:
             recorder = SessionRecorder.open_session(
-                args.sessions_dir, "shadow", scene_path=scene.path, urdf_path=world.urdf_path,
-                field_id=field_id(field), extra_metadata=live_session_metadata(
-                    prefix=args.prefix, stone=args.stone, config=config, gate_config=gate.config,
-                    haptics=field is not None, argv=tuple(sys.argv[1:])),
-                on_problem=lambda code, text: [fn(code, text) for fn in problems])
+                args.sessions_dir,
+                "shadow",
+                scene_path=scene.path,
+                urdf_path=world.urdf_path,
+                field_id=field_id(field),
+                extra_metadata=live_session_metadata(
+                    prefix=args.prefix,
+                    stone=args.stone,
+                    config=config,
+                    gate_config=gate.config,
+                    haptics=field is not None,
+                    argv=tuple(sys.argv[1:]),
+                ),
+                on_problem=lambda code, text: [fn(code, text) for fn in problems],
+            )
         except RecordingError as exc:
             print(f"twin-node: {exc}", file=sys.stderr)
             bus.close()
@@ -148,14 +212,20 @@ def run(args: argparse.Namespace) -> int:
     if viewer is not None:
         loop.add_tick_observer(viewer.observe)
     if recorder is not None:
-        problems.append(lambda code, text: loop.event(
-            Severity.ERROR if code == "RECORDING_FAILED" else Severity.WARNING, code, text))
-        trials = LiveTrials(recorder, scene.stone_centers, stone=args.stone, haptics=field is not None,
-                            rate_hz=config.rate_hz)
+        problems.append(
+            lambda code, text: loop.event(
+                Severity.ERROR if code == "RECORDING_FAILED" else Severity.WARNING, code, text
+            )
+        )
+        trials = LiveTrials(
+            recorder, scene.stone_centers, stone=args.stone, haptics=field is not None, rate_hz=config.rate_hz
+        )
         loop.add_tick_observer(recorder.record_tick)
         loop.add_tick_observer(trials)
         print(f"twin-node: recording the session to {recorder.path}", flush=True)
-    loop.event(Severity.INFO, "TWIN_READY", f"twin node ready at {config.rate_hz:g} Hz, haptics {'on' if field else 'off'}")
+    loop.event(
+        Severity.INFO, "TWIN_READY", f"twin node ready at {config.rate_hz:g} Hz, haptics {'on' if field else 'off'}"
+    )
     loop.start()
     print(f"twin-node: running at {config.rate_hz:g} Hz, prefix {args.prefix!r}, key {key.key_id}", flush=True)
     deadline = time.monotonic() + args.duration_s if args.duration_s > 0 else math.inf
@@ -168,14 +238,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"twin-node: stopped; {json.dumps(stats)}", flush=True)
         if args.stats_json is not None:
             args.stats_json.write_text(json.dumps(stats, indent=2) + "\n")
-        if recorder is not None:
+        if trials is not None:
             trials.finish()
+        if recorder is not None:
             rs = recorder.close()
-            print(f"twin-node: recording closed: {rs.records} records in {recorder.path}"
-                  + (f"; {rs.lost} LOST" if rs.lost else "") + (f"; {rs.error}" if rs.error else ""), flush=True)
+            print(
+                f"twin-node: recording closed: {rs.records} records in {recorder.path}"
+                + (f"; {rs.lost} LOST" if rs.lost else "")
+                + (f"; {rs.error}" if rs.error else ""),
+                flush=True,
+            )
         if viewer is not None:
             viewer.close()
         bus.close()
         world.close()
     return 0
-

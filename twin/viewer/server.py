@@ -137,8 +137,8 @@ class TwinViewer:
             self._stop_server()
             raise
         self._latest: TickReport | None = None  # the slot observe() writes
-        self._trial_samples: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=MAX_TRIAL_SAMPLES)
-        self._finished_trials: deque[deque[tuple[float, tuple[float, float, float]]]] = deque(maxlen=4)
+        self._trial_samples: deque[tuple[float, tuple[float, ...]]] = deque(maxlen=MAX_TRIAL_SAMPLES)
+        self._finished_trials: deque[deque[tuple[float, tuple[float, ...]]]] = deque(maxlen=4)
         self._live_trials = 0
         self._stone = stone
         self._latest_rejection: TickReport | None = None
@@ -308,7 +308,7 @@ class TwinViewer:
                     self._pushed = report
                     self._frame_cv.notify_all()
 
-    def _score_live_trial(self, samples: deque[tuple[float, tuple[float, float, float]]]) -> None:
+    def _score_live_trial(self, samples: deque[tuple[float, tuple[float, ...]]]) -> None:
         import numpy as np
 
         from twin.assessment import AssessmentError
