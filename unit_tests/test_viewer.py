@@ -332,3 +332,23 @@ def test_the_arm_is_drawn_where_the_urdf_and_the_twins_kinematics_put_it(default
                 parent, t = child_pose[link]
                 tip, link = t @ tip, parent
             assert np.allclose(tip[:3, 3], robot.tip(q), atol=1e-9)
+
+
+def test_the_view_command_closes_its_parts_within_a_bound_and_names_the_one_that_hangs(capsys):
+    import threading
+
+    from twin.cli.view import _close_within
+
+    closed: list[str] = []
+    release = threading.Event()
+
+    def boom() -> None:
+        raise RuntimeError("already gone")
+
+    assert (
+        _close_within(5.0, [("a", lambda: closed.append("a")), ("b", boom), ("c", lambda: closed.append("c"))]) is None
+    )
+    assert closed == ["a", "c"]  # a closer that raises does not keep the others open
+    assert "closing b failed: RuntimeError: already gone" in capsys.readouterr().err
+    assert _close_within(0.2, [("stuck", lambda: release.wait(5.0)), ("after", lambda: None)]) == "stuck"
+    release.set()

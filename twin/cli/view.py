@@ -22,6 +22,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -165,11 +166,39 @@ def run(args: argparse.Namespace) -> int:
         while not stop.is_set() and time.monotonic() < deadline:
             stop.wait(min(0.2, max(0.0, deadline - time.monotonic())))
     finally:
-        source.stop()
-        viewer.close()
-        bus.close()
+        stuck = _close_within(
+            CLOSE_TIMEOUT_S, [("the bus reader", source.stop), ("the viewer", viewer.close), ("the bus", bus.close)]
+        )
         print(
             f"pcnl-twin view: stopped; {source.reports} states shown, {source.rejected_records} records refused",
             flush=True,
         )
+        if stuck is not None:
+            # read-only: nothing is lost by leaving now; waiting could hang the exit for good
+            print(f"pcnl-twin view: {stuck} did not close within {CLOSE_TIMEOUT_S:g} s; exiting without it", flush=True)
+            sys.stderr.flush()
+            os._exit(0)
     return 0
+
+
+#: how long the viewer waits for its parts to close after SIGTERM/SIGINT before it exits anyway
+CLOSE_TIMEOUT_S = 10.0
+
+
+def _close_within(timeout_s: float, closers: list[tuple[str, Callable[[], None]]]) -> str | None:
+    """Run ``closers`` in order on a helper thread; the name of the one still running after
+    ``timeout_s`` (None when all finished). A closer that raises is reported and the rest still run."""
+    current = [""]
+    done = threading.Event()
+
+    def work() -> None:
+        for name, close in closers:
+            current[0] = name
+            try:
+                close()
+            except Exception as exc:  # broad on purpose: report it and close the rest
+                print(f"pcnl-twin view: closing {name} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        done.set()
+
+    threading.Thread(target=work, name="view-close", daemon=True).start()
+    return None if done.wait(timeout_s) else current[0]
