@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -33,6 +32,7 @@ from drivers.auth import AuthKey, KeyFileError, resolve_key_file
 from drivers.bus import Bus
 from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.guard import Binding, StreamGuard
+from drivers.stop_signal import StopRequest
 from drivers.throttle import Throttle
 
 from . import firmware as fw
@@ -332,9 +332,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     device = FalconDevice(transport, config, mapping)
     node = FalconNode(bus, device, key, keys)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()  # SIGTERM/SIGINT
     if mock_falcon is not None:
         mock_falcon.restart_clock()  # scripted gestures count from the loop's start
     device.start()

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from drivers.bus_config import add_bus_arguments, bus_from_args
+from drivers.stop_signal import StopRequest
 from drivers.wire import DEFAULT_PREFIX
 
 
@@ -79,9 +78,7 @@ def run(args: argparse.Namespace) -> int:
     except (DriverConfigError, KeyFileError) as exc:
         print(f"meca500-driver: {exc}", file=sys.stderr)
         return 2
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    signal.signal(signal.SIGINT, lambda *_: done.set())
+    done = StopRequest().install()  # SIGTERM/SIGINT
     try:
         bus = bus_from_args(args, "meca500")
     except ValueError as exc:

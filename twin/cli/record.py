@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from drivers.bus_config import add_bus_arguments, bus_from_args
+from drivers.stop_signal import StopRequest
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,9 +42,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.connect and not args.listen and args.zenoh_config is None:
         print("record: give at least one --connect (or --listen, or a --zenoh-config) endpoint", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()  # SIGTERM/SIGINT
     print(f"record: recording {' '.join(args.keys or ['pcnl/**'])} into {args.out}", flush=True)
     try:
         result = record_system(

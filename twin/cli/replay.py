@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from drivers.stop_signal import StopRequest
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="the recording (session.mcap)")
@@ -138,9 +140,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _play_in_viewer(rec, port: int) -> int:
     """Serve the viewer and play the recorded ticks on its timeline until SIGINT/SIGTERM."""
-    import signal
     import tempfile
-    import threading
 
     from twin.recording.playback import Playback, PlaybackError, recorded_ticks
     from twin.recording.reader import RecordingFileError
@@ -157,15 +157,13 @@ def _play_in_viewer(rec, port: int) -> int:
     except (PlaybackError, RecordingFileError, ReplayError, SceneError, ViewerError) as exc:
         print(f"replay: cannot play it in the viewer: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    stop = StopRequest().install()
     try:
         playback = Playback(ticks, viewer)
         print(f"replay: open {viewer.url} in a browser ({len(ticks)} ticks; Ctrl-C to stop)", flush=True)
         playback.run(stop)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()
         viewer.close()
     return 0
 

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
-import threading
+
+from drivers.stop_signal import StopRequest
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,9 +45,7 @@ def run(args: argparse.Namespace) -> int:
     except BusConfigError as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()  # SIGTERM/SIGINT
     try:
         print(f"router: running, {plan.describe()}, zid {bus.session.info.zid()}", flush=True)
         stop.wait(args.duration_s or None)

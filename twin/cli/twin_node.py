@@ -25,15 +25,14 @@ import argparse
 import json
 import logging
 import math
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.falcon.codec import Buttons
+from drivers.stop_signal import StopRequest
 from drivers.wire import DEFAULT_PREFIX, Severity
 
 
@@ -155,9 +154,7 @@ def run(args: argparse.Namespace) -> int:
     except (LiveConfigError, SceneError, KeyFileError, ViewerError) as exc:
         print(f"twin-node: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()  # SIGTERM/SIGINT
 
     from drivers.wire import Keys
     from twin.gate import SafetyGate

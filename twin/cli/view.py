@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.bus_config import add_bus_arguments, bus_from_args
+from drivers.stop_signal import StopRequest
 from drivers.wire import DEFAULT_PREFIX
 
 if TYPE_CHECKING:
@@ -85,15 +85,13 @@ def hold_viewer(viewer: TwinViewer | None, what: str) -> None:
     """After a run with ``--view``: keep serving until SIGINT/SIGTERM, then close the viewer."""
     if viewer is None:
         return
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    stop = StopRequest().install()
     try:
         print(f"viewer: {what} done; still serving {viewer.url} (Ctrl-C to stop)", flush=True)
         while not stop.wait(0.5):
             pass
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()
         viewer.close()
 
 
@@ -137,9 +135,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, SceneError, KeyFileError) as exc:
         print(f"pcnl-twin view: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopRequest().install()  # SIGTERM/SIGINT
     try:
         viewer = TwinViewer(
             scene, port=args.port, title="shadow mode (read-only)", stone=args.stone, rate_hz=args.rate_hz

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.bus import ZenohBus
+from drivers.stop_signal import StopRequest
 from twin.recording.bus import stamp_ns
 from twin.recording.writer import RecorderStats, RecordingError, SessionRecorder
 
@@ -31,7 +32,7 @@ def record_system(
     key_exprs: Sequence[str],
     out: Path,
     *,
-    stop: threading.Event,
+    stop: threading.Event | StopRequest,
     duration_s: float = 0.0,
     listen: Sequence[str] = (),
     scene_path: Path | None = None,

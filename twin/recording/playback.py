@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
+from drivers.stop_signal import StopRequest
 from twin.observe import GateReport, TickReport
 
 
@@ -112,7 +113,7 @@ class Playback:
         self.viewer.set_time(t)
         return report
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: threading.Event | StopRequest) -> None:
         """Play until ``stop`` is set."""
         last = self.clock()
         while not stop.wait(1.0 / self.rate_hz):

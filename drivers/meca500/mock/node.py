@@ -9,8 +9,8 @@ are reachable from another process (one text line per request).
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
+
+from drivers.stop_signal import StopRequest
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,9 +31,7 @@ def run(args: argparse.Namespace) -> int:
         homing_s=args.homing_s,
     ).start()
     faults = FaultServer(mock, args.fault_port) if args.fault_port is not None else None
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    signal.signal(signal.SIGINT, lambda *_: done.set())
+    done = StopRequest().install()  # SIGTERM/SIGINT
     extra = f", faults on 127.0.0.1:{faults.port}" if faults else ""
     print(f"mock-meca500: listening on {mock.address}{extra}", flush=True)
     try:
