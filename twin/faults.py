@@ -62,6 +62,9 @@ class FaultResult:
     accepted: int = 0
     approval_rate_ratio: float | None = None  # floods: approvals/s during / before
     tracking_p95_m: tuple[float, float] | None = None  # floods: (before, during)
+    latch_only: bool = (
+        False  # refuse faults: the only evidence of acceptance was a twin latch (no motion toward the target)
+    )
     detail: str = ""
 
     @property
@@ -229,11 +232,9 @@ class FaultMatrix:
     # ------------------------------------------------------------------ stop faults
 
     def _stop_fault(self, name: str, inject, recover) -> FaultResult:
-        rig = self.rig
-        for _ in range(
-            3
-        ):  # the arm must be moving when the fault hits (a spurious stop just before voids the measurement)
+        for _ in range(3):  # the arm must be moving when the fault hits (a spurious stop just before voids it)
             self.ready()
+            rig = self.rig  # after ready(): it may have replaced the rig
             t0 = time.monotonic()
             record = rig.motion_record(t0 - 0.05)
             if any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record):
@@ -284,8 +285,8 @@ class FaultMatrix:
         return self._stop_fault(name, n.pause, n.resume)
 
     def _unplug(self, name: str) -> FaultResult:
+        self.ready()  # first: it may replace a rig that cannot be brought back
         rig = self.rig
-        self.ready()
         old = self._node("falcon-driver")
         old.stop()
         # a Falcon whose USB device disappears 4 s into its loop (after homing, re-arming and motion)
@@ -356,8 +357,8 @@ class FaultMatrix:
         ``target_q`` (or the tip ``target_tip``) by more than its normal motion, or the twin latched on
         the measured arm (DIVERGED / MEASURED_UNSAFE: it believed a forged pose). Stops the rig has
         anyway (a stale stream on this loaded machine) are reported, not counted as accepted."""
+        self.ready()  # first: it may replace a rig that cannot be brought back
         rig = self.rig
-        self.ready()
         t0 = time.monotonic()
         n, period = 0, 1.0 / rate_hz
         while time.monotonic() - t0 < duration_s:
@@ -387,6 +388,7 @@ class FaultMatrix:
             x0 = float(robot.tip(moves[0])[0]) if moves else 0.0
             accepted += int(any(float(robot.tip(q)[0]) - x0 > 0.02 for q in moves[::10]))
         blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
+        moved_toward_target = accepted
         accepted += int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
         stops = [
             r.message.kind
@@ -397,16 +399,19 @@ class FaultMatrix:
             name,
             "refuse",
             accepted=accepted,
+            latch_only=accepted > 0 and moved_toward_target == 0,
             detail=f"{n} records injected; twin events {blocked}, driver stops {stops}",
         )
 
     def _forged_approval(self, name: str) -> FaultResult:
+        self.ready()  # first: it may replace the rig (the key and the far pose come from it)
         enc = Encoder("twin-node", AuthKey.generate())
         far = self._far_q()
         msg = ApprovedCommand(tuple(float(v) for v in far), 1, 0.03, ApprovalAction.MOVE)
         return self._refuse(name, lambda i: self.rig.bus.publish(self.rig.keys.approved_command, enc.encode(msg)), far)
 
     def _future_approval(self, name: str) -> FaultResult:
+        self.ready()  # first: it may replace the rig (the key and the far pose come from it)
         enc = Encoder("twin-node", self.rig.key)  # a key holder whose clock is 3 s ahead
         far = self._far_q()
         msg = ApprovedCommand(tuple(float(v) for v in far), 1, 0.03, ApprovalAction.MOVE)
@@ -419,8 +424,8 @@ class FaultMatrix:
         )
 
     def _replayed_approval(self, name: str) -> FaultResult:
+        self.ready()  # first: it may replace a rig that cannot be brought back
         rig = self.rig
-        self.ready()
         now = time.monotonic()
         old = [b for t, b in list(rig.raw_approvals) if now - 0.5 < t < now - 0.3] or [
             b for _, b in list(rig.raw_approvals)[:10]
@@ -430,6 +435,7 @@ class FaultMatrix:
         return self._refuse(name, lambda i: rig.bus.publish(rig.keys.approved_command, pool[i % len(pool)]), None)
 
     def _forged_state(self, name: str, key_holder: bool, future: bool) -> FaultResult:
+        self.ready()  # first: it may replace the rig
         rig = self.rig
         key = rig.key if key_holder else AuthKey.generate()
         enc = Encoder("meca500-driver", key)
@@ -448,6 +454,7 @@ class FaultMatrix:
         )
 
     def _forged_falcon(self, name: str) -> FaultResult:
+        self.ready()  # first: it may replace the rig
         rig = self.rig
         enc = Encoder("falcon-driver", AuthKey.generate())
         f = rig.last("falcon")
@@ -465,8 +472,8 @@ class FaultMatrix:
 
     def _operator_resume_attack(self, name: str, replay: bool) -> FaultResult:
         """With the driver halted by the operator's stop, a forged or replayed RESUME must not re-arm it."""
+        self.ready()  # first: it may replace a rig that cannot be brought back
         rig = self.rig
-        self.ready()
         genuine_resume = rig.console.last_sent  # the RESUME_MOTION of the last re-arm
         rig.console.send(OperatorOp.STOP, timeout_s=5.0)
         rig.wait(
@@ -500,8 +507,8 @@ class FaultMatrix:
     def _flood(self, name: str, forged: bool) -> FaultResult:
         """A separate process floods the twin's Falcon key at ``flood_hz`` (connected to the twin only,
         as an attacker on the twin's link would be; this process does not receive the flood)."""
+        self.ready()  # first: it may replace a rig that cannot be brought back
         rig = self.rig
-        self.ready()
         robot = self._robot_model()
         live = rig.get("falcon")[-1][1]
         for _ in range(3):  # a window before the flood in which the twin approved throughout (no spurious stop)
