@@ -41,6 +41,7 @@ from drivers.auth import AuthKey
 from drivers.bus import Bus
 from drivers.guard import Binding, StreamGuard
 from drivers.meca500.controller import ControllerConfig, ErrorReport, EventSpec, Mode, MotionSupervisor, Step
+from drivers.meca500.send_guard import MotionSendGuard, guarded_robot_class
 from drivers.throttle import Throttle
 from drivers.wire import (
     TEXT_BYTES,
@@ -139,10 +140,12 @@ class Meca500Driver:
         self.config = config
         self.bus = bus
         self.keys = Keys(config.prefix)
+        #: checks each velocity command's approval deadline when its bytes are written (see send_guard)
+        self.send_guard = MotionSendGuard()
+        self._send_drops_seen = 0
+        self._send_drop_throttle = Throttle(0.2)
         if robot_factory is None:
-            import mecademicpy.robot as mdr
-
-            robot_factory = mdr.Robot
+            robot_factory = guarded_robot_class(self.send_guard)
         self._robot_factory = robot_factory
         self.robot: Any = None  # a mecademicpy.robot.Robot (untyped) once connected
         key = config.key
@@ -208,7 +211,7 @@ class Meca500Driver:
         if robot is not None:
             try:
                 if self._connected:
-                    robot.MoveJointsVel(*([0.0] * 6))
+                    self._send_velocity((0.0,) * 6, None)
                     robot.PauseMotion()
                 robot.Disconnect()
             except Exception as exc:  # broad on purpose: shutting down: log and go on
@@ -224,6 +227,7 @@ class Meca500Driver:
         return {
             "loop_ticks": self.ticks,
             "velocity_commands": self.commands_sent,
+            "velocity_commands_not_sent": self.send_guard.dropped,
             "approvals_accepted": sup.accepted,
             "approvals_refused": refused,
             "approvals_lost": self.approved_decoder.missed,
@@ -239,6 +243,7 @@ class Meca500Driver:
         from mecademicpy.mx_robot_def import MxRobotStatusCode as St
 
         cfg = self.config
+        self.send_guard.reset()  # a new connection starts with an empty transmit queue
         robot = self._robot_factory()
         callbacks = mdr.RobotCallbacks()
         callbacks.on_command_message = self._on_robot_message
@@ -453,15 +458,38 @@ class Meca500Driver:
         if step.kind == "move" and self._connected:
             if time.monotonic_ns() > self.supervisor.expires_ns:
                 return  # the approval ran out while this step was made (e.g. the process was frozen): send nothing
-            self.robot.MoveJointsVel(*[v * _DEG for v in step.qd])
+            self._send_velocity(step.qd, self.supervisor.expires_ns)
             self.commands_sent += 1
         elif step.kind == "stop" and self._connected:
             try:
-                self.robot.MoveJointsVel(*([0.0] * 6))
+                self._send_velocity((0.0,) * 6, None)
                 self.robot.PauseMotion()
             except Exception as exc:  # broad on purpose: the robot is gone: it pauses by itself
                 log.warning("stop command not delivered: %s", exc)
         self._publish_events(step)
+
+    def _send_velocity(self, qd_rad_s, deadline_ns: int | None) -> None:
+        """The one place a ``MoveJointsVel`` is sent: its approval deadline (None: a stop) goes to the
+        send guard first, which checks it again when mecademicpy writes the bytes."""
+        self.send_guard.expect(deadline_ns)
+        self.robot.MoveJointsVel(*[v * _DEG for v in qd_rad_s])
+
+    def _report_send_drops(self) -> None:
+        dropped = self.send_guard.dropped
+        if dropped != self._send_drops_seen:
+            self._send_drop_throttle.hit(dropped - self._send_drops_seen)
+            self._send_drops_seen = dropped
+        new = self._send_drop_throttle.pending(time.monotonic())
+        if new:
+            self._publish_event(
+                EventSpec(
+                    Severity.WARNING,
+                    0,
+                    "MOTION_NOT_SENT",
+                    f"{new} velocity command(s) not sent: their approval ran out before they reached the "
+                    "robot's socket (was the driver frozen?)",
+                )
+            )
 
     def _publish_events(self, step: Step) -> None:
         for ev in step.events:
@@ -497,6 +525,7 @@ class Meca500Driver:
     def _tick(self) -> None:
         self.ticks += 1
         robot = self.robot
+        self._report_send_drops()
         while not self._robot_errors.empty():
             code, text = self._robot_errors.get_nowait()
             self._publish_event(EventSpec(Severity.ERROR, code, "ROBOT_ERROR_MESSAGE", f"[{code}] {text}"))
