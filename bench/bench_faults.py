@@ -5,9 +5,10 @@ Falcon) ``ROUNDS`` times over every fault (``python -m bench.bench_faults [round
 faults: the time from injection to the arm at rest, from the mock robot's own motion record,
 and whether anything moved before the operator's re-arm. For refuse faults: records accepted
 (goal 0); for the floods, the twin's approval rate and the p95 tip-to-grip tracking error beside
-the same window before the flood. Peer, in the same run: the driver's staleness limit plus the
-deceleration, i.e. the stop a dead twin gets without the twin's active STOP (the ``kill -9 twin``
-row itself). Goal: every stop fault at rest within 60 ms.
+the same window before the flood, and a control: the same flooder publishing on a key nobody
+subscribes to (what the flooder's own CPU costs the rig on this machine). Peer, in the same
+run: the driver's staleness limit plus the deceleration, i.e. the stop a dead twin gets without
+the twin's active STOP (the ``kill -9 twin`` row itself). Goal: every stop fault at rest within 60 ms.
 
 Writes ``bench/results/faults.json``.
 """
@@ -30,10 +31,11 @@ def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     rounds = int(argv[0]) if argv else ROUNDS
     fm = FaultMatrix.start()
-    results: dict[str, list] = {name: [] for name in FaultMatrix.FAULTS}
+    names = FaultMatrix.FAULTS + FaultMatrix.CONTROLS
+    results: dict[str, list] = {name: [] for name in names}
     try:
         for _ in range(rounds):
-            for name in FaultMatrix.FAULTS:
+            for name in names:
                 try:
                     results[name].append(fm.run(name))
                 except Exception as exc:  # broad on purpose: a row that could not run is reported as such
@@ -42,7 +44,7 @@ def main(argv: list[str] | None = None) -> None:
         spurious, restarts = fm.spurious_stops, fm.rig_restarts
         fm.close()
     rows, out = [], {}
-    for name in FaultMatrix.FAULTS:
+    for name in names:
         rs = results[name]
         if name in FaultMatrix.STOP_FAULTS:
             t = [r.time_to_rest_s for r in rs if r.time_to_rest_s is not None]
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> None:
             extra = ""
             if ratios:
                 extra = (
-                    f"approval rate {min(ratios) * 100:.0f} % (min), "
+                    f"approval rate {min(ratios) * 100:.0f} % (min), {np.median(ratios) * 100:.0f} % (median), "
                     f"tracking p95 {np.median([a for a, _ in trk]) * 1e3:.1f} -> "
                     f"{np.median([b for _, b in trk]) * 1e3:.1f} mm"
                 )
@@ -84,13 +86,18 @@ def main(argv: list[str] | None = None) -> None:
                     "-",
                     "-",
                     f"{acc} accepted {extra}",
-                    "ok" if acc == 0 and all(x >= 0.95 for x in ratios) else "MISS",
+                    "control"
+                    if name in FaultMatrix.CONTROLS
+                    else "ok"
+                    if acc == 0 and all(x >= 0.95 for x in ratios)
+                    else "MISS",
                 ]
             )
             out[name] = {
                 "n": len(rs),
                 "accepted": acc,
                 "approval_rate_ratio_min": min(ratios) if ratios else None,
+                "approval_rate_ratio_median": float(np.median(ratios)) if ratios else None,
                 "tracking_p95_m": trk,
             }
     print_table(

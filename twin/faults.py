@@ -104,6 +104,9 @@ class FaultMatrix:
         "flood of forged falcon records",
     )
     FAULTS = STOP_FAULTS + REFUSE_FAULTS
+    #: not a fault: the same flooder process publishing on a key nobody subscribes to. Its approval-rate
+    #: ratio is what the flooder's own CPU costs the rig; the difference to a real flood is the twin's handling.
+    CONTROLS = ("flood of records nobody hears (control)",)
 
     def __init__(
         self,
@@ -504,7 +507,7 @@ class FaultMatrix:
         )  # the operator's re-arm (a rig that cannot be brought back is replaced, and counted)
         return result
 
-    def _flood(self, name: str, forged: bool) -> FaultResult:
+    def _flood(self, name: str, forged: bool, unheard: bool = False) -> FaultResult:
         """A separate process floods the twin's Falcon key at ``flood_hz`` (connected to the twin only,
         as an attacker on the twin's link would be; this process does not receive the flood)."""
         self.ready()  # first: it may replace a rig that cannot be brought back
@@ -538,6 +541,8 @@ class FaultMatrix:
         ]
         if forged:
             args += ["--forge-session", str(live.session_id)]
+        if unheard:
+            args += ["--unheard"]
         flooder = NodeProcess(
             [PYTHON, "-m", "twin.faults", *args],
             rig.log_dir / f"flood-{int(forged)}.log",
@@ -614,6 +619,7 @@ class FaultMatrix:
             "future-stamped robot state": lambda: self._forged_state(name, key_holder=True, future=True),
             "flood of valid falcon records": lambda: self._flood(name, forged=False),
             "flood of forged falcon records": lambda: self._flood(name, forged=True),
+            "flood of records nobody hears (control)": lambda: self._flood(name, forged=False, unheard=True),
         }
         if name not in table:
             raise KeyError(f"unknown fault {name!r}; known: {', '.join(self.FAULTS)}")
@@ -660,6 +666,7 @@ def flood_main(argv: list[str]) -> int:
     p.add_argument("--duration-s", type=float, default=3.0)
     p.add_argument("--position", type=float, nargs=3, required=True)
     p.add_argument("--forge-session", type=int, default=None)
+    p.add_argument("--unheard", action="store_true", help="publish on a key nobody subscribes to (a control)")
     a = p.parse_args(argv)
     keys = Keys(a.prefix)
     key = resolve_key_file(None) if a.forge_session is None else AuthKey.generate()
@@ -667,6 +674,7 @@ def flood_main(argv: list[str]) -> int:
     sender = sender_id_for("falcon-driver")
     session = a.forge_session if a.forge_session is not None else random.getrandbits(63) + 1
     seq0 = 10**9
+    target = f"{a.prefix}/control/unheard" if a.unheard else keys.falcon_state
     bus = ZenohBus(connect=a.connect)
     try:
         time.sleep(0.5)  # let the link come up (a flood that starts early is lost, not a failure)
@@ -681,7 +689,7 @@ def flood_main(argv: list[str]) -> int:
             due = int((now - t0) / period) + 1
             while n < due:
                 n += 1
-                bus.publish(keys.falcon_state, encode(msg, key, sender, session, seq0 + n))
+                bus.publish(target, encode(msg, key, sender, session, seq0 + n))
             time.sleep(0.001)  # send in 1 ms batches: this process must not eat the CPU the rig runs on
         print(f"flood: sent {n} records", flush=True)
     finally:
