@@ -7,7 +7,10 @@ the C kernel's warm-tracking median over pybullet's (jointDamping=1e-3).
 
 - Warm tracking: 10 tip paths x 100 steps of 1 mm through a fixed entry point
   (the RCM), each solve warm-started from the previous answer.
-- Cold: 200 targets (FK of random in-limit configurations), every solve from q = 0.
+- Cold: 200 targets (FK of random in-limit configurations), every solve from q = 0. Ours is
+  ``RcmSolver.solve_cold`` (from q = 0, then, only if that does not converge, restarts from its
+  fixed seed configurations, nearest first); the single solve from q = 0 (``solve``) is reported
+  beside it ("single start"), and pybullet gets one solve from q = 0.
 
 The reference joint path of each tracked path comes from the RCM solver at
 tight tolerance; pybullet is given the full tip pose of that reference (a pose
@@ -173,11 +176,17 @@ def main(argv=None) -> dict:
         lo, hi = DEFAULT_LIMITS.lower_array, DEFAULT_LIMITS.upper_array
         q_true = rng.uniform(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo))
         cold_targets.append((q_true, robot.tip(q_true), robot.point_on_tool(q_true, 0.08)))
-    times = {n: [] for n in [*ours, *peers]}
+    single = {f"{n}, single start": s for n, s in ours.items()}
+    times = {n: [] for n in [*ours, *single, *peers]}
     ok = {n: 0 for n in times}
     with gc_paused():
         for q_true, tip, c in cold_targets:
             for name, s in ours.items():
+                t0 = time.perf_counter()
+                r = s.solve_cold(tip, c, np.zeros(6))
+                times[name].append(time.perf_counter() - t0)
+                ok[name] += judge(robot, r.q, tip, c)
+            for name, s in single.items():
                 t0 = time.perf_counter()
                 r = s.solve(tip, c, np.zeros(6))
                 times[name].append(time.perf_counter() - t0)

@@ -163,7 +163,7 @@ def run_bench() -> dict:
     prefix = f"benchnet{free_tcp_port()}"
     keys = Keys(prefix)
     samples: dict[str, dict[str, list[float]]] = {
-        n: {"recv": [], "stamp": [], "rtt": [], "tick": [], "one_way": []} for n in LAYOUTS
+        n: {"recv": [], "stamp": [], "rtt": [], "tick": [], "one_way": [], "offset_worst": []} for n in LAYOUTS
     }
     try:
         for rnd in range(ROUNDS):
@@ -179,6 +179,7 @@ def run_bench() -> dict:
                     n0 = len(probe.approvals)
                     recv, stamp = probe.step_latencies(STEPS, STEP_M)
                     one_way = [(arr - st) * 1e-9 for arr, st, _ in probe.approvals[n0:]]
+                    offset = probe.clock_offset()
                 except BaseException:
                     for proc in procs:
                         print(f"--- {proc.log_path.name}\n{proc.log()[-2000:]}", file=sys.stderr)
@@ -194,6 +195,8 @@ def run_bench() -> dict:
                 s["stamp"] += stamp
                 s["rtt"] += probe.round_trips_s
                 s["one_way"] += one_way
+                if offset.worst_offset_s is not None:
+                    s["offset_worst"].append(offset.worst_offset_s)
                 node = json.loads(layout.stats_path.read_text()) if layout.stats_path.exists() else {}
                 if "compute_median_us" in node:
                     s["tick"].append(node["compute_median_us"] * 1e-6)
@@ -202,6 +205,7 @@ def run_bench() -> dict:
                     f"raw round trip median {np.median(probe.round_trips_s) * 1e3:.3f} ms",
                     flush=True,
                 )
+                print(f"    clock offset: {offset.advice()}", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     out: dict = {"layouts": {}}
@@ -213,6 +217,9 @@ def run_bench() -> dict:
             "zenoh_round_trip_raw": stats_us(s["rtt"]),
             "approval_one_way": stats_us(s["one_way"]),
             "twin_tick_compute_median_us": float(np.median(s["tick"]) * 1e6) if s["tick"] else None,
+            # the twin node's clock against this process's, bounded by the approvals and the round trip
+            # (one machine: it bounds what the measurement can resolve, the true offset being 0)
+            "clock_offset_bound_worst_us": float(max(s["offset_worst"]) * 1e6) if s["offset_worst"] else None,
         }
     lay = out["layouts"]
 

@@ -6,6 +6,9 @@ kidney, the path of ``bench_recording``), haptics on, paced at 500 Hz like the n
 monotonic clock. One per configuration:
 
 - ``off``: the bare loop;
+- ``off2``: a second bare loop, the same as ``off``: the A/A control. Its ratio to ``off`` is the
+  noise of this run (two identical loops differ by that much); an overhead smaller than it is not
+  measured;
 - ``recording``: the node's recording set-up (:class:`twin.recording.bus.RecordingBus` around the
   bus, :class:`~twin.recording.writer.SessionRecorder` into a temporary folder, its ``record_tick``
   and the :class:`~twin.recording.trials.LiveTrials` tracker as tick observers, as
@@ -16,21 +19,40 @@ monotonic clock. One per configuration:
 - ``both``: the viewer's observer, then the recorder's, as the node registers them.
 
 Blocks of ticks run in a shuffled order in every round, so that machine noise and what one block
-leaves behind hit every configuration alike; before each block the recorders' writers have emptied
-their queues and the viewer has sent its last frame (a backlog is not charged to the next block).
+leaves behind hit every configuration alike (the paired ratio, the median over rounds of a block's
+median over the median of the ``off`` block of the same round, follows a load that drifts during
+the run better than the ratio of the whole medians; both are reported); before each block the
+recorders' writers have emptied their queues and the viewer has sent its last frame (a backlog is
+not charged to the next block).
 
-Measured per configuration: the whole ``tick()`` (observers included) and ``TickResult.compute_s``
-(the loop's own timing, observers excluded), and the approval latency inside the loop: from the
+Measured per configuration: the whole ``tick()`` (observers included), ``TickResult.compute_s``
+(the loop's own timing, observers excluded; their difference, ``notify``, is the tick report and
+the observers), how late each tick starts after its scheduled time (a loop thread waking from its
+sleep waits there for the GIL if another thread of the process holds it: contention shows up here,
+not in the tick), and the approval latency inside the loop: from the
 stamp (``t_mono_ns``) of the newest Falcon record, made just before the tick as a driver makes it, to
 the moment the approval is handed to the transport (the LocalBus under the RecordingBus: whatever the
 recording does before the approval goes out is counted). Goal: recording and viewer together add at
 most 5 % to the median tick and nothing to the approvals' latency beyond noise.
 
-Writes ``bench/results/session_overhead.json``.
+``--diagnose`` adds two configurations that tell where the cost is (not product set-ups):
+
+- ``recording-nowrite``: the recording set-up whose writer thread takes the records off its queue
+  and writes nothing (no JSON, no MCAP framing, no compression): against ``recording``, what the
+  writer's work in the twin's process costs the loop (GIL contention), i.e. the most that moving
+  the MCAP writer to a child process could gain;
+- ``recording-child``: the recording set-up with the MCAP writer in a child process
+  (``SessionRecorder(writer_process=True)``, :mod:`twin.recording.child`): the recorder's thread
+  only encodes the JSON records and hands bytes over a pipe;
+- ``viewer-norender``: a second viewer whose render thread sends nothing: against ``viewer``, what
+  the rendering in the twin's process costs the loop.
+
+Writes ``bench/results/session_overhead.json`` (``session_overhead_diagnose.json`` with ``--diagnose``).
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import random
 import subprocess
@@ -45,7 +67,9 @@ from drivers.bus import LocalBus
 
 BLOCK = 100  # ticks per block (0.2 s: several viewer frames per block)
 ROUNDS = 60  # blocks per configuration: 6000 ticks each, three turns of the 4 s path
-CONFIGS = ("off", "recording", "viewer", "both")
+CONFIGS = ("off", "off2", "recording", "viewer", "both")
+DIAGNOSE_CONFIGS = ("recording-nowrite", "recording-child", "viewer-norender")
+RECORDING_CONFIGS = ("recording", "both", "recording-nowrite", "recording-child")
 GOAL_RATIO = 1.05
 SEED = 20240611
 
@@ -106,6 +130,7 @@ class _Side:
                 extra_metadata=live_session_metadata(
                     prefix=self.keys.prefix, stone=None, config=config, gate_config=gate.config, haptics=True
                 ),
+                writer_process=name == "recording-child",
             )
             bus = RecordingBus(self.inner, self.recorder, decode_keys=default_decode_keys(self.keys))
         self.loop = TwinLoop(bus, scene, config, key=key, keys=self.keys, gate=gate, world=self.world, field=field)
@@ -122,6 +147,7 @@ class _Side:
         self.tick_s: list[float] = []
         self.compute_s: list[float] = []
         self.latency_s: list[float] = []
+        self.late_s: list[float] = []  # how late each tick started after its scheduled time
 
     def tick(self) -> None:
         from drivers.falcon.mapping import DEFAULT_MAPPING
@@ -173,7 +199,7 @@ class _Side:
 
 def _run_blocks(sides: dict[str, _Side], viewer, shown: _LastReport) -> None:
     rng = random.Random(SEED)
-    order = list(CONFIGS)
+    order = list(sides)
     for _ in range(ROUNDS):
         rng.shuffle(order)
         for name in order:
@@ -191,10 +217,20 @@ def _run_blocks(sides: dict[str, _Side], viewer, shown: _LastReport) -> None:
                         time.sleep(delay * 1e-9)
                     else:
                         next_ns = time.monotonic_ns()
+                    side.late_s.append((time.monotonic_ns() - next_ns) * 1e-9)
                     side.tick()
 
 
-def run_bench(tmp: Path) -> dict:
+def _paired_ratio(ticks_s: list[float], off_s: list[float]) -> float:
+    """The median over rounds of (this block's median tick / the off block's median tick, same round)."""
+    import numpy as np
+
+    a = np.asarray(ticks_s, dtype=float).reshape(-1, BLOCK)
+    b = np.asarray(off_s, dtype=float).reshape(-1, BLOCK)
+    return float(np.median(np.median(a, axis=1) / np.median(b, axis=1)))
+
+
+def run_bench(tmp: Path, diagnose: bool = False) -> dict:
     from drivers.auth import AuthKey
     from haptics.defaults import default_field
     from twin.gate import SafetyGate
@@ -207,6 +243,11 @@ def run_bench(tmp: Path) -> dict:
     field = default_field(scene)
     sides: dict[str, _Side] = {}
     recorder_stats = {}
+    configs = CONFIGS + (DIAGNOSE_CONFIGS if diagnose else ())
+    quiet = None
+    if diagnose:  # a viewer whose frames are never made nor sent
+        quiet = TwinViewer(scene, port=0, title="bench-norender")
+        quiet._render = lambda report: None  # type: ignore[method-assign]
     with TwinViewer(scene, port=0, title="bench") as viewer:
         client = subprocess.Popen(
             [sys.executable, "-m", "bench.bench_viewer", "--client", f"ws://127.0.0.1:{viewer.port}"],
@@ -219,10 +260,15 @@ def run_bench(tmp: Path) -> dict:
                 raise RuntimeError("the benchmark's viewer client did not connect")
             wait_until(lambda: viewer.stats().clients == 1, 30.0, "the client on the viewer")
             shown = _LastReport(viewer.observe)
-            for name in CONFIGS:
-                record_dir = tmp / name if name in ("recording", "both") else None
+            for name in configs:
+                record_dir = tmp / name if name in RECORDING_CONFIGS else None
                 observer = shown if name in ("viewer", "both") else None
+                if name == "viewer-norender":
+                    assert quiet is not None
+                    observer = _LastReport(quiet.observe)
                 sides[name] = _Side(name, scene, SafetyGate(scene), field, key, record_dir, observer)
+            if diagnose:  # a diagnosis only: the writer takes the records off its queue and writes nothing
+                sides["recording-nowrite"].recorder._write = lambda item: None  # type: ignore[method-assign]
             frames0 = viewer.stats().frames_sent
             t0 = time.monotonic()
             _run_blocks(sides, viewer, shown)
@@ -240,6 +286,8 @@ def run_bench(tmp: Path) -> dict:
                     }
             client.terminate()
             out, _ = client.communicate(timeout=30)
+            if quiet is not None:
+                quiet.close()
         render_errors = viewer.stats().render_errors
     received = [int(line.split()[1]) for line in out.splitlines() if line.startswith("received ")]
     per: dict[str, dict] = {}
@@ -247,20 +295,24 @@ def run_bench(tmp: Path) -> dict:
         per[name] = {
             "tick": stats_us(side.tick_s),
             "compute": stats_us(side.compute_s),
+            "notify": stats_us([t - c for t, c in zip(side.tick_s, side.compute_s, strict=True)]),
+            "start_late": stats_us(side.late_s),
             "approval_latency": stats_us(side.latency_s),
             "approvals": len(side.latency_s),
         }
     off = per["off"]
-    for name in CONFIGS:
+    for name in configs:
         p = per[name]
         p["tick_median_ratio"] = p["tick"]["median_us"] / off["tick"]["median_us"]
+        p["tick_paired_ratio"] = _paired_ratio(sides[name].tick_s, sides["off"].tick_s)
         p["tick_p99_ratio"] = p["tick"]["p99_us"] / off["tick"]["p99_us"]
         p["latency_median_ratio"] = p["approval_latency"]["median_us"] / off["approval_latency"]["median_us"]
         p["latency_p99_ratio"] = p["approval_latency"]["p99_us"] / off["approval_latency"]["p99_us"]
     return {
         "configs": per,
         "recorders": recorder_stats,
-        "viewer_frames_per_s": frames / (wall_s * 2 / len(CONFIGS)),  # the viewer is fed half of the time
+        # the viewer is fed in two of the configurations
+        "viewer_frames_per_s": frames / (wall_s * sum(c in ("viewer", "both") for c in configs) / len(configs)),
         "viewer_render_errors": render_errors,
         "client_bytes_received": received[0] if received else None,
         "ticks_each": BLOCK * ROUNDS,
@@ -271,30 +323,61 @@ def run_bench(tmp: Path) -> dict:
 def goal_line(r: dict) -> str:
     both = r["configs"]["both"]
     pct = (both["tick_median_ratio"] - 1.0) * 100.0
+    noise = (r["configs"]["off2"]["tick_median_ratio"] - 1.0) * 100.0
+    paired = (both["tick_paired_ratio"] - 1.0) * 100.0
+    paired_noise = (r["configs"]["off2"]["tick_paired_ratio"] - 1.0) * 100.0
     met = "met" if both["tick_median_ratio"] <= GOAL_RATIO else "not met"
     return (
         f"recording and viewer together: median tick {pct:+.1f} % (goal <= {(GOAL_RATIO - 1) * 100:.0f} %): {met}; "
-        f"approval latency median ratio {both['latency_median_ratio']:.3f}"
+        f"approval latency median ratio {both['latency_median_ratio']:.3f}; "
+        f"A/A control (off2 vs off) {noise:+.1f} %; paired by round: both {paired:+.1f} %, A/A {paired_noise:+.1f} %"
     )
 
 
 def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.bench_session_overhead", description=(__doc__ or "").split("\n")[0]
+    )
+    parser.add_argument(
+        "--diagnose",
+        action="store_true",
+        help="also run recording-nowrite and viewer-norender: where the cost is (see the module docstring)",
+    )
+    args = parser.parse_args(argv)
     load = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bench-session-") as d:
-        r = run_bench(Path(d))
+        r = run_bench(Path(d), diagnose=args.diagnose)
     after = os.getloadavg()
     r = {"load_average": list(load), "after_load_average": list(after), **r}
     per = r["configs"]
     print_table(
         "twin loop, haptics on, paced at 500 Hz, same run (us; ratio = median / median of off)",
-        ["config", "tick med", "tick p99", "ratio", "compute med", "latency med", "latency p99", "ratio", "n"],
+        [
+            "config",
+            "tick med",
+            "tick p99",
+            "ratio",
+            "paired",
+            "compute med",
+            "notify med",
+            "late med",
+            "late p99",
+            "latency med",
+            "latency p99",
+            "ratio",
+            "n",
+        ],
         [
             [
                 name,
                 p["tick"]["median_us"],
                 p["tick"]["p99_us"],
                 p["tick_median_ratio"],
+                p["tick_paired_ratio"],
                 p["compute"]["median_us"],
+                p["notify"]["median_us"],
+                p["start_late"]["median_us"],
+                p["start_late"]["p99_us"],
                 p["approval_latency"]["median_us"],
                 p["approval_latency"]["p99_us"],
                 p["latency_median_ratio"],
@@ -313,7 +396,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"  load average {load[0]:.2f} before, {after[0]:.2f} after; {r['wall_s']:.0f} s of blocks")
     print(f"  {goal_line(r)}")
-    path = write_result("session_overhead", {**r, "goal": goal_line(r)})
+    path = write_result(
+        "session_overhead_diagnose" if args.diagnose else "session_overhead", {**r, "goal": goal_line(r)}
+    )
     print(f"wrote {path}")
     return 0
 

@@ -16,6 +16,14 @@ so the twin goes straight to teleoperation).
 3. Per-tick compute of the twin (teleop + gate + field + encode/publish), from the node's own
    ``--stats-json`` (every tick of the run, median and p99).
 
+Variants, one after the other in the same run (same machine, same load as far as that goes): the
+twin node as it runs by default (event-driven: a Falcon sample wakes its loop), and with
+``--clock-only`` (it ticks on its 500 Hz clock only, as before the event-driven path), each with its
+own raw round trip measured beside it. ``--baseline-tree DIR`` adds a third: the twin node of another
+source tree (e.g. ``git archive HEAD | tar -x -C DIR``: the code before a change), run from there.
+The top-level figures are the default variant's; ``variants`` holds all of them and
+``ratio_event_to_clock_median`` compares the two latencies.
+
 Writes ``bench/results/twin_node.json``.
 """
 
@@ -58,7 +66,7 @@ def _wait(pred, what: str, timeout_s: float = 30.0):
     return wait_until(pred, timeout_s, what, poll_s=0.002)
 
 
-def run_bench() -> dict:
+def run_bench(twin_args: tuple[str, ...] = (), cwd: Path = REPO) -> dict:
     from bench.common import stats_us
     from drivers.auth import write_key_file
     from drivers.bus import ZenohBus
@@ -93,8 +101,9 @@ def run_bench() -> dict:
             str(stats_path),
             "--sessions-dir",
             str(tmp / "sessions"),
+            *twin_args,
         ],
-        cwd=REPO,
+        cwd=cwd,
         env=env,
         stdout=twin_log,
         stderr=subprocess.STDOUT,
@@ -245,25 +254,54 @@ def run_bench() -> dict:
     }
 
 
+def _report(name: str, r: dict) -> None:
+    from bench.common import print_table
+
+    rows = []
+    for what in ("falcon_to_approval_arrival", "falcon_to_approval_stamp", "zenoh_round_trip_raw"):
+        s = r[what]
+        rows.append([what, s.get("n", 0), s.get("median_us", float("nan")), s.get("p99_us", float("nan"))])
+    c = r["twin_tick_compute"]
+    rows.append(["twin tick compute", c.get("n", 0), c.get("median_us", float("nan")), c.get("p99_us", float("nan"))])
+    print_table(f"twin node, {name} (load {r['load_average_1min']:.1f})", ["what", "n", "median us", "p99 us"], rows)
+    lat, rtt = r["falcon_to_approval_arrival"], r["zenoh_round_trip_raw"]
+    if lat.get("n") and rtt.get("n"):
+        r["ratio_latency_to_round_trip_median"] = lat["median_us"] / rtt["median_us"]
+        r["latency_minus_round_trip_median_us"] = lat["median_us"] - rtt["median_us"]
+        print(
+            f"  Falcon->approval latency / raw round trip (medians): {r['ratio_latency_to_round_trip_median']:.2f}"
+            f" (latency - round trip: {r['latency_minus_round_trip_median_us']:.0f} us)"
+        )
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "--echo":
         prefix = argv[argv.index("--prefix") + 1]
         raise SystemExit(_echo(argv[1], prefix))
-    from bench.common import print_table, write_result
+    from bench.common import write_result
 
-    r = run_bench()
-    rows = []
-    for name in ("falcon_to_approval_arrival", "falcon_to_approval_stamp", "zenoh_round_trip_raw"):
-        s = r[name]
-        rows.append([name, s.get("n", 0), s.get("median_us", float("nan")), s.get("p99_us", float("nan"))])
-    c = r["twin_tick_compute"]
-    rows.append(["twin tick compute", c.get("n", 0), c.get("median_us", float("nan")), c.get("p99_us", float("nan"))])
-    print_table(f"twin node (load {r['load_average_1min']:.1f})", ["what", "n", "median us", "p99 us"], rows)
-    lat, rtt = r["falcon_to_approval_arrival"], r["zenoh_round_trip_raw"]
-    if lat.get("n") and rtt.get("n"):
-        r["ratio_latency_to_round_trip_median"] = lat["median_us"] / rtt["median_us"]
-        print(f"  Falcon->approval latency / raw round trip (medians): {r['ratio_latency_to_round_trip_median']:.2f}")
+    variants: list[tuple[str, tuple[str, ...], Path]] = [
+        ("event_driven", (), REPO),
+        ("clock_only", ("--clock-only",), REPO),
+    ]
+    if "--baseline-tree" in argv:
+        tree = Path(argv[argv.index("--baseline-tree") + 1]).resolve()
+        if not (tree / "twin" / "cli" / "__main__.py").is_file():
+            raise SystemExit(f"--baseline-tree {tree}: not a pcnl-twin source tree (no twin/cli/__main__.py)")
+        variants.append(("baseline_tree", (), tree))
+    results = {}
+    for name, args, cwd in variants:
+        results[name] = run_bench(args, cwd)
+        _report(name, results[name])
+    r = dict(results["event_driven"])
+    r["variants"] = results
+    ev, clk = results["event_driven"], results["clock_only"]
+    if ev["falcon_to_approval_arrival"].get("n") and clk["falcon_to_approval_arrival"].get("n"):
+        r["ratio_event_to_clock_median"] = (
+            ev["falcon_to_approval_arrival"]["median_us"] / clk["falcon_to_approval_arrival"]["median_us"]
+        )
+        print(f"  event-driven / clock-only latency (medians): {r['ratio_event_to_clock_median']:.2f}")
     path = write_result("twin_node", r)
     print(f"  written {path.relative_to(REPO)}")
 

@@ -6,6 +6,8 @@ Every node entry point calls :func:`add_bus_arguments` on its parser and
     --listen ENDPOINT / --connect ENDPOINT   (repeatable; added to the file's endpoints)
     --zenoh-config FILE                      a standard Zenoh JSON5 configuration, merged over the defaults
     --insecure-network                       allow plain tcp/udp to other machines (logged, records marked)
+    --time-base monotonic|synced             what record stamps are (drivers.clock); default: the file's
+                                             metadata.pcnl_time_base, else monotonic
 
 **Defaults** (what a node gets with no file): peer mode (router mode for the router role),
 multicast and gossip scouting off, no endpoint but those given. A key the file sets wins over
@@ -31,6 +33,12 @@ the network can read the traffic, and only the records' tags (the deployment key
 between a stranger and the command path. The node logs a warning at every start and every
 record it sends carries :attr:`drivers.wire.RecordFlags.INSECURE_NETWORK`.
 
+**Time base** (:mod:`drivers.clock`): ``monotonic`` (one machine) or ``synced`` (a lab whose
+machines' clocks are synchronised). The lab's file may declare it as ``metadata.pcnl_time_base``
+(Zenoh's ``metadata`` is free JSON that Zenoh itself does not interpret); ``--time-base`` that
+contradicts the file is refused. :func:`bus_from_args` sets the process's time base before the
+bus opens; :func:`open_bus` alone does not (a test or a bench opening a bus keeps its own).
+
 :func:`role_config_text` writes the commented per-role file that ``pcnl-twin zenoh-config`` ships.
 """
 
@@ -47,6 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers import clock
 from drivers.bus import ZenohBus, is_loopback_endpoint
 from drivers.wire import DEFAULT_PREFIX, Keys, RecordFlags, set_process_flags
 from drivers.zenoh_acl import NODE_ROLES, ROLES, ROUTER_ROLE, allowed_puts, common_name_for, lab_acl
@@ -55,6 +64,8 @@ _log = logging.getLogger("pcnl.bus")
 
 #: the TLS settings (``transport/link/tls/...``) that mutual TLS needs
 TLS_KEY = "transport/link/tls"
+#: where a Zenoh file declares the lab's time base (Zenoh's free-form ``metadata``)
+TIME_BASE_KEY = "pcnl_time_base"
 #: how long a client waits for its router at start before it gives up (the generated configs)
 ROUTER_WAIT_MS = 30_000
 
@@ -83,6 +94,7 @@ class BusPlan:
     certificate_cn: str | None
     config_file: Path | None
     config: Any = field(compare=False, repr=False)  # the zenoh.Config
+    time_base: clock.TimeBase = clock.TimeBase.MONOTONIC  # --time-base, else the file's, else monotonic
 
     def describe(self) -> str:
         """One line for the node's start-up message."""
@@ -92,7 +104,7 @@ class BusPlan:
             if self.mtls
             else ("INSECURE network" if self.insecure_network else "loopback only")
         )
-        return f"zenoh {self.mode}: {links or 'no endpoint'}; {security}"
+        return f"zenoh {self.mode}: {links or 'no endpoint'}; {security}; time base {self.time_base.value}"
 
 
 # ----------------------------------------------------------------------------- arguments
@@ -127,12 +139,23 @@ def add_bus_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup)
         help="allow plain tcp/udp links to other machines: no encryption, no peer authentication (logged; "
         "every record sent is marked)",
     )
+    parser.add_argument(
+        "--time-base",
+        choices=clock.TIME_BASES,
+        default=None,
+        help="what record stamps are: monotonic (one machine) or synced (the wall clock of a lab whose machines "
+        "are synchronised by chrony or PTP); every node of a system must use the same (default: the "
+        f"--zenoh-config file's metadata.{TIME_BASE_KEY}, else monotonic)",
+    )
 
 
 def bus_from_args(args: argparse.Namespace, role: str) -> ZenohBus:
     """The node's bus from the options of :func:`add_bus_arguments` (and ``--prefix``, ``--approver``,
-    ``--operator`` when the node has them). :class:`BusConfigError` (a ValueError) if refused."""
-    return open_bus(plan_from_args(args, role))
+    ``--operator`` when the node has them), after setting the process's time base
+    (:func:`drivers.clock.set_time_base`). :class:`BusConfigError` (a ValueError) if refused."""
+    plan = plan_from_args(args, role)
+    clock.set_time_base(plan.time_base)
+    return open_bus(plan)
 
 
 def plan_from_args(args: argparse.Namespace, role: str) -> BusPlan:
@@ -149,6 +172,7 @@ def plan_from_args(args: argparse.Namespace, role: str) -> BusPlan:
         operators=tuple(common_name_for(o) for o in operators) if operators else ("operator",),
         check_approver=role == "meca500" and bool(approver),
         check_operators=role in ("meca500", "twin"),
+        time_base=getattr(args, "time_base", None),
     )
 
 
@@ -229,6 +253,7 @@ def plan_bus(
     operators: Sequence[str] = ("operator",),
     check_approver: bool = False,
     check_operators: bool = False,
+    time_base: str | clock.TimeBase | None = None,
 ) -> BusPlan:
     """Resolve a node's bus configuration (see the module docstring); :class:`BusConfigError` if refused."""
     import zenoh
@@ -264,6 +289,7 @@ def plan_bus(
             _set(cfg, f"{direction}/endpoints", merged)
         except zenoh.ZError as exc:
             raise BusConfigError(f"{where}{direction} endpoints {merged}: zenoh refuses them: {exc}") from exc
+    base = _time_base(cfg, where, time_base)
     if mode == "client" and endpoints["listen"]:
         raise BusConfigError(f"{where}a client does not listen; remove listen endpoints or use mode 'peer'")
     tls_used = {d: any(_proto(e) == "tls" for e in eps) for d, eps in endpoints.items()}
@@ -302,7 +328,25 @@ def plan_bus(
         certificate_cn=cn,
         config_file=path,
         config=cfg,
+        time_base=base,
     )
+
+
+def _time_base(cfg: Any, where: str, option: str | clock.TimeBase | None) -> clock.TimeBase:
+    """``--time-base`` (``option``), else the file's ``metadata.pcnl_time_base``, else monotonic."""
+    metadata = _get(cfg, "metadata")
+    declared = metadata.get(TIME_BASE_KEY) if isinstance(metadata, dict) else None
+    try:
+        from_file = None if declared is None else clock.parse_time_base(declared)
+        given = None if option is None else clock.parse_time_base(option)
+    except clock.ClockConfigError as exc:
+        raise BusConfigError(f"{where}metadata.{TIME_BASE_KEY}: {exc}" if declared is not None else str(exc)) from exc
+    if given is not None and from_file is not None and given is not from_file:
+        raise BusConfigError(
+            f"{where}--time-base {given.value} contradicts the file's metadata.{TIME_BASE_KEY} {from_file.value}: "
+            "every node of a lab must stamp in the same time base; drop the option or fix the file"
+        )
+    return given or from_file or clock.TimeBase.MONOTONIC
 
 
 def _proto(endpoint: str) -> str:
@@ -448,8 +492,12 @@ def role_config(
     prefix: str = DEFAULT_PREFIX,
     approvers: Sequence[str] = ("twin",),
     operators: Sequence[str] = ("operator",),
+    time_base: str | clock.TimeBase | None = None,
 ) -> dict[str, Any]:
     """A role's Zenoh configuration (a JSON-able dict) for a lab with certificates in ``tls_dir``.
+
+    ``time_base`` (if given) is declared as ``metadata.pcnl_time_base``: every node using the file
+    stamps in it (``synced`` for a lab across machines).
 
     With ``router`` (an endpoint such as ``tls/10.0.0.5:7447``) a node is a client of the lab's
     router (the star layout); without, a peer with the given direct links. The router role
@@ -495,10 +543,20 @@ def role_config(
     if mode == "client":
         out["connect"]["timeout_ms"] = ROUTER_WAIT_MS
         out["connect"]["exit_on_failure"] = True
+    if time_base is not None:
+        try:
+            out["metadata"] = {TIME_BASE_KEY: clock.parse_time_base(time_base).value}
+        except clock.ClockConfigError as exc:
+            raise BusConfigError(str(exc)) from exc
     return out
 
 
 _COMMENTS = {
+    "metadata": [
+        "pcnl_time_base: what record stamps are (docs/deploying.md, Time base). synced: the wall clock, for a lab",
+        "whose machines are synchronised by chrony or PTP (check with `chronyc tracking`); monotonic: one machine.",
+        "Every node of the lab must use the same; a node refuses records stamped in another base.",
+    ],
     "mode": [
         "peer: direct links to the nodes given; client: everything through the lab's router (star layout);",
         "router: `pcnl-twin router` only. A client does not listen.",

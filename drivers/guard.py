@@ -4,6 +4,9 @@
 :class:`StreamGuard` decides whether one verified record may be *acted on*:
 
 - it comes from an allowed sender (``senders``; None allows any key holder);
+- it is stamped in this node's time base (``time_base``, default the process's,
+  :mod:`drivers.clock`): a stamp in another base cannot be compared with ours at all
+  (``time_base``, with a sentence saying what to configure);
 - it is not stamped in the future beyond ``future_tolerance_s`` (a broken or
   hostile clock cannot make a record look fresh for longer than it is);
 - it is not older than ``max_age_s`` (if set);
@@ -21,8 +24,11 @@
     next :meth:`arm` (the robot driver's approver: a restarted twin is obeyed only
     after the operator re-arms).
 
-No wall-clock: callers pass ``now_ns`` (``time.monotonic_ns()``, the clock the
-records are stamped with). Thread-safe.
+Callers pass ``now_ns`` from :func:`drivers.clock.stamp_ns` (the clock the records are
+stamped with; never stepped, see :mod:`drivers.clock`). In the synced time base, skew between
+two machines shows up as ``from_future`` or ``stale``, and those sentences say what clock offset
+they imply. A refusal for the time base or the stamp is also logged (at most once per reason
+every 5 s per guard). Thread-safe.
 
 :class:`InputStream` puts a decoder, a guard and a flood budget together for one input key:
 ``offer(payload, now_ns)`` drops what can be dropped *before* the tag is verified (records
@@ -32,13 +38,21 @@ followed session's surplus over its rate), then verifies, decodes and guards the
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from enum import Enum
 
+from drivers import clock
 from drivers.auth import AuthKey
-from drivers.wire import Decoder, Message, Record, peek_header
+from drivers.wire import Decoder, Message, Record, peek_header, time_base_of
+
+_log = logging.getLogger("pcnl.guard")
+#: refusals whose sentence is also logged (what an operator must see to fix a lab's clocks or time bases)
+_LOGGED = frozenset({"time_base", "from_future", "stale"})
+_LOG_INTERVAL_S = 5.0
 
 
 class Binding(Enum):
@@ -71,8 +85,11 @@ class StreamGuard:
         future_tolerance_s: float = 0.005,
         max_age_s: float | None = None,
         rebind_after_s: float = 0.1,
+        time_base: clock.TimeBase | None = None,
     ):
         self.what = what
+        #: the time base records must be stamped in (None: this process's, read at every check)
+        self.time_base = None if time_base is None else clock.parse_time_base(time_base)
         self.binding = binding
         self.senders = senders
         self.future_tolerance_ns = int(future_tolerance_s * 1e9)
@@ -85,6 +102,7 @@ class StreamGuard:
         self.rejected: dict[str, int] = {}
         self.accepted = 0
         self.rebinds = 0
+        self._logged_s: dict[str, float] = {}
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ state
@@ -110,23 +128,34 @@ class StreamGuard:
 
     # ------------------------------------------------------------------ the rules
 
+    def expected_time_base(self) -> clock.TimeBase:
+        """The time base this guard judges stamps in."""
+        return clock.time_base() if self.time_base is None else self.time_base
+
     def _reject(self, reason: str, text: str) -> GuardVerdict:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        return GuardVerdict(False, reason, f"{self.what}: {text}")
+        n = self.rejected.get(reason, 0) + 1
+        self.rejected[reason] = n
+        verdict = GuardVerdict(False, reason, f"{self.what}: {text}")
+        if reason in _LOGGED:
+            t = time.monotonic()
+            if t - self._logged_s.get(reason, -_LOG_INTERVAL_S) >= _LOG_INTERVAL_S:
+                self._logged_s[reason] = t
+                _log.warning("refused (%s, %d so far): %s", reason, n, verdict.text)
+        return verdict
 
     def check(self, rec: Record, now_ns: int) -> GuardVerdict:
         """Accept or refuse ``rec`` (received at ``now_ns``); an accepted record advances its stream."""
         with self._lock:
             if self.senders is not None and rec.sender_id not in self.senders:
                 return self._reject("wrong_sender", f"sender 0x{rec.sender_id:08x} may not publish here")
+            base = self.expected_time_base()
+            if rec.time_base is not base:
+                return self._reject("time_base", clock.mismatch_sentence(rec.time_base, base))
             ahead = rec.t_mono_ns - now_ns
             if ahead > self.future_tolerance_ns:
-                return self._reject("from_future", f"record stamped {ahead * 1e-6:.1f} ms in the future")
+                return self._reject("from_future", clock.future_sentence(ahead, self.future_tolerance_ns, base))
             if self.max_age_ns is not None and now_ns - rec.t_mono_ns > self.max_age_ns:
-                return self._reject(
-                    "stale",
-                    f"record is {(now_ns - rec.t_mono_ns) * 1e-6:.1f} ms old (limit {self.max_age_ns * 1e-6:.1f} ms)",
-                )
+                return self._reject("stale", clock.stale_sentence(now_ns - rec.t_mono_ns, self.max_age_ns, base))
             stream = rec.stream
             last = self._streams.get(stream)
             if last is not None:
@@ -173,7 +202,8 @@ class InputStream:
     cannot exhaust it; while it is empty the followed session's surplus is dropped before the
     (costlier) verification. Records of another session are dropped unverified while the
     followed one is live, and records stamped older than ``max_age_s`` (a backlog after a pause)
-    are dropped unverified too: they could not be acted on and must not spend the budget.
+    are dropped unverified too: they could not be acted on and must not spend the budget (unless
+    they say they are stamped in another time base: the guard refuses those, saying why).
     The pre-verification drops read the unverified header: they only ever drop, never accept.
     """
 
@@ -202,7 +232,7 @@ class InputStream:
         bound = self.guard.bound_stream
         if bound is None:
             return True
-        if now_ns - h.t_mono_ns > self.max_age_ns:
+        if now_ns - h.t_mono_ns > self.max_age_ns and self._same_base(h.flags):
             self.old_dropped += 1
             return False
         if (h.sender_id, h.session_id) != bound:
@@ -216,6 +246,11 @@ class InputStream:
             self.flood_dropped += 1
             return False
         return True
+
+    def _same_base(self, flags: int) -> bool:
+        """The unverified header says its stamp is in the guard's time base (else its age means nothing:
+        it goes on to the guard, which refuses it with the time-base sentence)."""
+        return time_base_of(flags) is self.guard.expected_time_base()
 
     def offer(self, payload: bytes, now_ns: int) -> tuple[Record | None, bool]:
         """(the record if it may be acted on, whether it moved the guard's binding)."""
@@ -249,7 +284,7 @@ class InputStream:
             h = peek_header(payload)
             bound = self.guard.bound_stream
             if h is not None and bound is not None:
-                if now_ns - h.t_mono_ns > self.max_age_ns:
+                if now_ns - h.t_mono_ns > self.max_age_ns and self._same_base(h.flags):
                     self.old_dropped += 1
                     continue
                 if (h.sender_id, h.session_id) != bound and now_ns - self._last_accept_ns <= self.guard.rebind_after_ns:

@@ -17,9 +17,11 @@ Wire format 1 (magic 0x7C4E, a CRC32 instead of a tag, no session) is refused
 with an error that says so. ``session_id`` is random per publisher start
 (:class:`Encoder`), ``seq`` counts from 1 within a session and never wraps, so
 a consumer's replay check is per ``(sender_id, session_id)``
-(:class:`drivers.guard.StreamGuard`). ``t_mono_ns`` is the sender's
-``time.monotonic_ns()`` (CLOCK_MONOTONIC, shared by all processes on one
-machine). Every float field must be finite; a record with NaN/inf, a wrong
+(:class:`drivers.guard.StreamGuard`). ``t_mono_ns`` is the sender's stamp in its
+process's time base (:func:`drivers.clock.stamp_ns`: CLOCK_MONOTONIC by default,
+shared by all processes on one machine; or the synced wall clock of a lab whose
+machines are synchronised), and the ``flags`` bit :attr:`RecordFlags.SYNCED_TIME`
+says which (so the layout is unchanged). Every float field must be finite; a record with NaN/inf, a wrong
 size, an unknown schema, a wrong version or a tag that does not verify is
 rejected by :class:`Decoder`, which counts each rejection by reason so that no
 bad record is silently lost.
@@ -34,12 +36,12 @@ import math
 import secrets
 import struct
 import threading
-import time
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from typing import Any, ClassVar, Generic, TypeVar, cast, overload
 
+from drivers import clock as _clock
 from drivers.auth import TAG_BYTES, AuthKey
 
 WIRE_VERSION = 2
@@ -137,6 +139,11 @@ class Keys:
     def falcon_event(self) -> str:
         return self._k("falcon/event")
 
+    @property
+    def falcon_guidance(self) -> str:
+        """The twin's :class:`HapticGuidance` for the Falcon driver (which field, when, the grip mapping)."""
+        return self._k("falcon/guidance")
+
 
 # --------------------------------------------------------------------------- enums
 
@@ -158,7 +165,8 @@ class RobotFlags(IntFlag):
 
 
 class OperatorOp(IntEnum):
-    """Explicit operator commands to the Meca500 driver (never automatic)."""
+    """Explicit operator commands (never automatic): to the Meca500 driver, except SET_SCALE,
+    which is the twin's (the follow mode's motion scale, ``OperatorCommand.value``; twin.live)."""
 
     ACTIVATE = 1
     HOME = 2
@@ -170,6 +178,7 @@ class OperatorOp(IntEnum):
     ACTIVATE_SIM = 8
     DEACTIVATE_SIM = 9
     STOP = 10
+    SET_SCALE = 11  # the twin's: value = the new motion scale (0.1 to 2), only while clutched or disabled
 
 
 class Severity(IntEnum):
@@ -340,9 +349,11 @@ class OperatorCommand(Message):
     """An explicit operator command to a driver (see :class:`OperatorOp`)."""
 
     SCHEMA_ID: ClassVar[int] = 4
-    LAYOUT: ClassVar = (("op", "H", 1), ("operator", "s", 32))
+    VERSION: ClassVar[int] = 2  # 2: the value field (SET_SCALE's argument)
+    LAYOUT: ClassVar = (("op", "H", 1), ("operator", "s", 32), ("value", "d", 1))
     op: int
     operator: str = ""
+    value: float = 0.0  # the op's argument (SET_SCALE: the scale); 0 for the ops that take none
 
 
 @dataclass(frozen=True)
@@ -389,6 +400,7 @@ class TwinStatus(Message):
     """The twin loop's state, a few times a second (what an operator console shows)."""
 
     SCHEMA_ID: ClassVar[int] = 7
+    VERSION: ClassVar[int] = 2  # 2: follow and scale
     LAYOUT: ClassVar = (
         ("stage", "s", 16),  # waiting, homing, teleop
         ("blocked", "s", 32),  # the blocking cause's code, "" when approving
@@ -398,6 +410,8 @@ class TwinStatus(Message):
         ("rejections", "Q", 1),
         ("stops", "Q", 1),
         ("rejected_records", "Q", 1),
+        ("follow", "s", 16),  # the follow mode's state (disabled, aligning, following, clutched, fault)
+        ("scale", "d", 1),  # the follow mode's motion scale
     )
     stage: str
     blocked: str
@@ -407,6 +421,8 @@ class TwinStatus(Message):
     rejections: int = 0
     stops: int = 0
     rejected_records: int = 0
+    follow: str = ""
+    scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -444,6 +460,75 @@ class FalconForce(Message):
     force_workspace_n: tuple[float, ...]
 
 
+class GuidanceMode(IntEnum):
+    """What the Falcon driver renders from a :class:`HapticGuidance`."""
+
+    OFF = 0  # no guidance force
+    FIELD = 1  # the named field at anchor_tip_m + scale * (grip - anchor_grip_m)
+    HOLD = 2  # a spring of hold_stiffness_n_per_m toward anchor_grip_m (the clutch point), at most hold_max_n
+
+
+#: the largest relative scale a :class:`HapticGuidance` may carry (tip metres per grip metre)
+GUIDANCE_MAX_SCALE = 10.0
+#: the stiffest hold spring a :class:`HapticGuidance` may ask for, N/m
+GUIDANCE_MAX_HOLD_N_PER_M = 2000.0
+#: the largest hold force a :class:`HapticGuidance` may ask for, N (the Falcon's maximum)
+GUIDANCE_MAX_HOLD_N = 8.0
+
+
+@dataclass(frozen=True)
+class HapticGuidance(Message):
+    """The twin tells the Falcon driver how to render the guidance itself, every device cycle.
+
+    ``field_hash`` names the baked field by its content hash
+    (:func:`haptics.field_file.baked_content_hash`, 64 hex digits; the driver renders nothing
+    for a hash it does not hold). In ``FIELD`` mode the field is evaluated at
+    ``anchor_tip_m + scale * (grip - anchor_grip_m)``, ``grip`` being the grip mapped into the
+    workspace as in :attr:`FalconState.position_workspace_m`; today's absolute mapping is
+    anchors at zero and scale 1. Stale like :class:`FalconForce` (the driver's force staleness
+    limit). Newtons come out in the robot frame and are mapped back to the device like a
+    :class:`FalconForce`, to which they are added."""
+
+    SCHEMA_ID: ClassVar[int] = 12
+    LAYOUT: ClassVar = (
+        ("field_hash", "s", 64),
+        ("mode", "B", 1),  # GuidanceMode
+        ("anchor_grip_m", "d", 3),  # workspace frame: the mapped grip at engagement (or the clutch point)
+        ("anchor_tip_m", "d", 3),  # robot base frame: the tip (target) at engagement
+        ("scale", "d", 1),  # tip metres per mapped grip metre, (0, GUIDANCE_MAX_SCALE]
+        ("hold_stiffness_n_per_m", "d", 1),  # HOLD: spring toward anchor_grip_m, [0, GUIDANCE_MAX_HOLD_N_PER_M]
+        ("hold_max_n", "d", 1),  # HOLD: the spring's force at most this, [0, GUIDANCE_MAX_HOLD_N]
+    )
+    field_hash: str
+    mode: int
+    anchor_grip_m: tuple[float, ...] = (0.0, 0.0, 0.0)
+    anchor_tip_m: tuple[float, ...] = (0.0, 0.0, 0.0)
+    scale: float = 1.0
+    hold_stiffness_n_per_m: float = 0.0
+    hold_max_n: float = 0.0
+
+    def validate(self) -> None:
+        super().validate()
+        if self.mode not in tuple(GuidanceMode):
+            raise WireError("bad_field", f"HapticGuidance.mode {self.mode!r} is not a GuidanceMode")
+        if self.field_hash and (
+            len(self.field_hash) != 64 or any(c not in "0123456789abcdef" for c in self.field_hash)
+        ):
+            raise WireError("bad_field", "HapticGuidance.field_hash must be 64 lower-case hex digits (or empty)")
+        if not 0.0 < self.scale <= GUIDANCE_MAX_SCALE:
+            raise WireError("bad_field", f"HapticGuidance.scale must be in (0, {GUIDANCE_MAX_SCALE}], got {self.scale}")
+        if not 0.0 <= self.hold_stiffness_n_per_m <= GUIDANCE_MAX_HOLD_N_PER_M:
+            raise WireError(
+                "bad_field",
+                f"HapticGuidance.hold_stiffness_n_per_m must be in [0, {GUIDANCE_MAX_HOLD_N_PER_M}] N/m, "
+                f"got {self.hold_stiffness_n_per_m}",
+            )
+        if not 0.0 <= self.hold_max_n <= GUIDANCE_MAX_HOLD_N:
+            raise WireError(
+                "bad_field", f"HapticGuidance.hold_max_n must be in [0, {GUIDANCE_MAX_HOLD_N}] N, got {self.hold_max_n}"
+            )
+
+
 SCHEMAS: dict[int, type[Message]] = {}
 for _cls in (
     RobotState,
@@ -455,6 +540,7 @@ for _cls in (
     TwinStatus,
     FalconState,
     FalconForce,
+    HapticGuidance,
 ):
     if _cls.SCHEMA_ID in SCHEMAS:
         raise RuntimeError(f"duplicate schema id {_cls.SCHEMA_ID}")
@@ -468,6 +554,12 @@ class RecordFlags(IntFlag):
     """Header flags (authenticated with the record)."""
 
     INSECURE_NETWORK = 1  # sent by a node running with --insecure-network
+    SYNCED_TIME = 2  # the stamp is in the synced time base (drivers.clock), else the sender machine's CLOCK_MONOTONIC
+
+
+def time_base_of(flags: int) -> _clock.TimeBase:
+    """The time base a record's (or header's) ``flags`` say its stamp is in."""
+    return _clock.TimeBase.SYNCED if flags & RecordFlags.SYNCED_TIME else _clock.TimeBase.MONOTONIC
 
 
 _process_flags = 0
@@ -519,7 +611,12 @@ class Record(Generic[M_co]):
     flags: int = 0
 
     def age_s(self, now_ns: int | None = None) -> float:
-        return ((time.monotonic_ns() if now_ns is None else now_ns) - self.t_mono_ns) * 1e-9
+        return ((_clock.stamp_ns() if now_ns is None else now_ns) - self.t_mono_ns) * 1e-9
+
+    @property
+    def time_base(self) -> _clock.TimeBase:
+        """The time base of ``t_mono_ns`` (the header's :attr:`RecordFlags.SYNCED_TIME`)."""
+        return time_base_of(self.flags)
 
     @property
     def stream(self) -> tuple[int, int]:
@@ -548,13 +645,21 @@ def encode(
     seq: int,
     t_mono_ns: int | None = None,
     flags: int = 0,
+    time_base: _clock.TimeBase | None = None,
 ) -> bytes:
-    """Encode and tag one record. Raises :class:`WireError` for a message that cannot go on the wire."""
+    """Encode and tag one record. Raises :class:`WireError` for a message that cannot go on the wire.
+
+    ``t_mono_ns`` None: now on this process's stamp clock (:func:`drivers.clock.stamp_ns`).
+    ``time_base`` (None: this process's) sets :attr:`RecordFlags.SYNCED_TIME`; a given
+    ``t_mono_ns`` must be in that base."""
     if not isinstance(message, Message):
         raise WireError("bad_type", f"not a wire message: {type(message).__name__}")
     if not isinstance(key, AuthKey):
         raise WireError("no_key", "records are tagged with the deployment key: pass an AuthKey")
-    t = time.monotonic_ns() if t_mono_ns is None else int(t_mono_ns)
+    c = _clock.process_clock()
+    t = c.stamp_ns() if t_mono_ns is None else int(t_mono_ns)
+    synced = c.synced if time_base is None else time_base is _clock.TimeBase.SYNCED
+    flags = (flags & ~RecordFlags.SYNCED_TIME) | (RecordFlags.SYNCED_TIME if synced else 0)
     try:
         header = HEADER.pack(
             MAGIC, message.SCHEMA_ID, message.VERSION, flags & 0xFF, 0, sender_id & 0xFFFFFFFF, session_id, seq, t
@@ -617,8 +722,9 @@ def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Mess
 class Encoder:
     """Per-sender encoder: one random session per encoder, records numbered from 1 and tagged.
 
-    Every record carries ``flags`` (:class:`RecordFlags`) and the process flags
-    (:func:`set_process_flags`)."""
+    Every record carries ``flags`` (:class:`RecordFlags`), the process flags
+    (:func:`set_process_flags`) and the process's time base (:mod:`drivers.clock`); a stamp
+    passed to :meth:`encode` must come from :func:`drivers.clock.stamp_ns`."""
 
     def __init__(self, sender: str | int, key: AuthKey, flags: int = 0):
         if not isinstance(key, AuthKey):

@@ -10,7 +10,7 @@ certificate CN          may put on (``<prefix>/...``)
 ======================  =====================================================================
 ``twin`` (approver)     ``twin/approved`` (the approval key: only the ``approvers``)
 ``twin``                ``twin/request``, ``twin/verdict``, ``twin/status``, ``twin/event``,
-                        ``falcon/force``
+                        ``falcon/force``, ``falcon/guidance``
 ``meca500``             ``meca500/state``, ``meca500/event``
 ``falcon``              ``falcon/state``, ``falcon/event``
 ``operator`` (allowed)  ``meca500/operator`` (only the ``operators`` the lab allows)
@@ -64,7 +64,14 @@ def common_name_for(identity: str) -> str:
 def role_put_keys(keys: Keys) -> dict[str, tuple[str, ...]]:
     """The keys each role publishes (the approval key apart: see :func:`lab_acl`)."""
     return {
-        "twin": (keys.joint_request, keys.gate_verdict, keys.twin_status, keys.twin_event, keys.falcon_force),
+        "twin": (
+            keys.joint_request,
+            keys.gate_verdict,
+            keys.twin_status,
+            keys.twin_event,
+            keys.falcon_force,
+            keys.falcon_guidance,
+        ),
         "meca500": (keys.robot_state, keys.robot_event),
         "falcon": (keys.falcon_state, keys.falcon_event),
         "operator": (),

@@ -20,9 +20,12 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from .bake import BAKE_ALGORITHM_VERSION, truncation_log_cutoff
 from .baked import BakedField, GridSpec
@@ -37,18 +40,38 @@ class FieldFileError(ValueError):
     """A field file is missing, unreadable, of another format/version, or inconsistent."""
 
 
-def content_hash(field: PotentialField, grid: GridSpec, truncation_ratio: float) -> str:
-    """sha256 (hex) over what determines the baked file of ``field`` on ``grid`` (module docstring)."""
+def _hash(
+    demo_checksums: Sequence[str], params: Mapping[str, Any], points: npt.ArrayLike, grid: GridSpec, ratio: float
+) -> str:
     doc = {
         "format_version": FIELD_FORMAT_VERSION,
         "bake_algorithm": BAKE_ALGORITHM_VERSION,
-        "demo_checksums": list(field.provenance.get("demo_checksums", ())),
-        "params": field.provenance.get("params", {}),
+        "demo_checksums": list(demo_checksums),
+        "params": dict(params),
         "grid": [list(grid.origin_m), grid.spacing_m, list(grid.shape)],
-        "truncation_ratio": truncation_ratio,
-        "points_sha256": hashlib.sha256(np.ascontiguousarray(field.points, dtype="<f8").tobytes()).hexdigest(),
+        "truncation_ratio": ratio,
+        "points_sha256": hashlib.sha256(np.ascontiguousarray(points, dtype="<f8").tobytes()).hexdigest(),
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def content_hash(field: PotentialField, grid: GridSpec, truncation_ratio: float) -> str:
+    """sha256 (hex) over what determines the baked file of ``field`` on ``grid`` (module docstring)."""
+    prov = field.provenance
+    return _hash(prov.get("demo_checksums", ()), prov.get("params", {}), field.points, grid, truncation_ratio)
+
+
+def baked_content_hash(baked: BakedField) -> str:
+    """The :func:`content_hash` of a baked field, from what the field itself holds (pure, no I/O).
+
+    The same value whether ``baked`` was just baked or read back with :func:`load_field` (which
+    keeps the demonstration checksums, the parameters, the points and the grid): how the twin
+    names its field to the Falcon driver and how the driver checks the file it loaded. It covers
+    what the values were baked from, not the baked values themselves. Raises
+    :class:`FieldInputError` for a field without its :class:`PotentialField`."""
+    if baked.field is None:
+        raise FieldInputError("a baked field without its PotentialField (points, parameters) has no content hash")
+    return _hash(baked.demo_checksums, baked.params, baked.field.points, baked.grid, baked.truncation_ratio)
 
 
 _REQUIRED = (

@@ -12,12 +12,19 @@ before they reach the Meca500 driver (it counts none) and the arm does not move,
 records put with the twin's certificate do reach it (the control that lets the test fail); a
 viewer's certificate can subscribe but every put it makes is dropped; the shadow-mode scenario
 runs through the router; a loopback ``tcp/`` endpoint still works with no configuration.
+
+Across machines (the time base, :mod:`drivers.clock`): the twin node runs with its monotonic clock
+shifted by a day (the test-only hook ``PCNL_TEST_ONLY_MONOTONIC_OFFSET_S``: as on a machine booted at
+another time); with every node (and this process) in the ``synced`` time base the shadow scenario
+still passes through the router, and in the ``monotonic`` base the driver refuses every approval of
+that twin as stamped in the future and the arm never follows.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import json
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -28,7 +35,7 @@ import zenoh
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 
-from drivers import wire
+from drivers import clock, wire
 from drivers.bus import ZenohBus
 from drivers.bus_config import role_config
 from drivers.meca500.mock import fault_request
@@ -235,7 +242,7 @@ def test_each_peer_enforces_the_acl_on_its_own_direct_links(direct):
 def test_a_viewer_certificate_can_subscribe_but_cannot_put_on_any_key(star):
     keys = net_keys(star)
     every_key = [getattr(keys, name) for name in dir(Keys) if isinstance(getattr(Keys, name), property)]
-    assert keys.approved_command in every_key and keys.robot_operator in every_key and len(every_key) == 11
+    assert keys.approved_command in every_key and keys.robot_operator in every_key and len(set(every_key)) >= 12
     at_driver, at_twin, at_viewer = Counter(), Counter(), Counter()
     with star.open_bus("meca500") as driver_side, star.open_bus("twin") as twin, star.open_bus("viewer") as viewer:
         driver_side.subscribe(f"{keys.prefix}/**", at_driver)
@@ -393,55 +400,136 @@ P_FOLLOW = (0.17, 0.0, 0.18)  # above the phantom (as hil_tests/test_shadow_mode
 P_NOGO = (0.235, 0.0, 0.075)  # inside the colon
 
 
-def test_shadow_mode_runs_through_the_router_with_every_node_on_its_own_certificate(tmp_path):
-    """Falcon node, twin node and Meca500 driver (and this process, the operator) each link only to
-    the router: the twin homes the arm, the tip follows the grip, a grip in the colon is refused."""
-    net = LabNetwork.create(tmp_path / "lab", prefix=f"labshadow{free_tcp_port()}")
-    router = start_router(net, tmp_path)
+def _shadow_rig(tmp_path: Path, net: LabNetwork) -> ShadowRig:
     script = FalconScript(
         hand_path="waypoints",
         waypoints=((0.0, P_FOLLOW), (8.0, P_FOLLOW), (10.0, P_NOGO), (30.0, P_NOGO)),
         extra=("--duration-s", "90"),
     )
     (tmp_path / "rig").mkdir()
+    return ShadowRig(
+        tmp_path / "rig",
+        falcon=script,
+        twin_args=("--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
+        driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"),
+        network=net,
+    )
+
+
+def test_shadow_mode_runs_through_the_router_with_every_node_on_its_own_certificate(tmp_path):
+    """Falcon node, twin node and Meca500 driver (and this process, the operator) each link only to
+    the router: the twin homes the arm, the tip follows the grip, a grip in the colon is refused."""
+    net = LabNetwork.create(tmp_path / "lab", prefix=f"labshadow{free_tcp_port()}")
+    router = start_router(net, tmp_path)
     rig = None
     try:
-        rig = ShadowRig(
-            tmp_path / "rig",
-            falcon=script,
-            twin_args=("--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
-            driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"),
-            network=net,
-        )
+        rig = _shadow_rig(tmp_path, net)
         rig.start()
-        assert len(list(rig.bus.session.info.routers_zid())) == 1 and list(rig.bus.session.info.peers_zid()) == []
-        rig.wait(lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator", T)
-        rig.arm(T)
-        robot = load_scene().robot()
-
-        def tip() -> np.ndarray:
-            return robot.tip(np.array(rig.last("state").q))
-
-        def rearm_if_stopped() -> None:
-            st = rig.last("state")
-            if st is not None and not st.flags & RobotFlags.ARMED:
-                rig.arm(T)  # a descheduled node on this 2-core machine stopped the arm: the operator re-arms
-
-        def at(p, tol_m: float) -> bool:
-            rearm_if_stopped()
-            return bool(np.linalg.norm(tip() - np.asarray(p)) < tol_m)
-
-        rig.wait(lambda: at(P_FOLLOW, 1.5e-3), "the tip at the grip", 60.0)
-        rig.wait(
-            lambda: any(not v.message.ok for _, v in rig.get("verdict")), "a gate rejection of the colon grip", 30.0
-        )
-        t_held = time.monotonic()
-        rig.wait(lambda: time.monotonic() - t_held > 1.0 and rig.last("falcon") is not None, "a second in the colon")
-        assert np.linalg.norm(tip() - np.asarray(P_NOGO)) > 0.03
-        assert rig.get("approved"), "no approval seen through the router"
-        for name in ("twin-node", "meca500-driver", "falcon-driver"):
-            assert rig.nodes[name].alive(), f"{name} exited:\n{rig.nodes[name].log()}"
+        _shadow_scenario(rig)
     finally:
         if rig is not None:
             rig.close()
         router.stop()
+
+
+def _shadow_scenario(rig: ShadowRig) -> None:
+    """The shadow-mode scenario through the router: homing, the tip at the grip, the colon refused."""
+    assert len(list(rig.bus.session.info.routers_zid())) == 1 and list(rig.bus.session.info.peers_zid()) == []
+    rig.wait(lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator", T)
+    rig.arm(T)
+    robot = load_scene().robot()
+
+    def tip() -> np.ndarray:
+        return robot.tip(np.array(rig.last("state").q))
+
+    def rearm_if_stopped() -> None:
+        st = rig.last("state")
+        if st is not None and not st.flags & RobotFlags.ARMED:
+            rig.arm(T)  # a descheduled node on this 2-core machine stopped the arm: the operator re-arms
+
+    def at(p, tol_m: float) -> bool:
+        rearm_if_stopped()
+        return bool(np.linalg.norm(tip() - np.asarray(p)) < tol_m)
+
+    rig.wait(lambda: at(P_FOLLOW, 1.5e-3), "the tip at the grip", 60.0)
+    rig.wait(lambda: any(not v.message.ok for _, v in rig.get("verdict")), "a gate rejection of the colon grip", 30.0)
+    t_held = time.monotonic()
+    rig.wait(lambda: time.monotonic() - t_held > 1.0 and rig.last("falcon") is not None, "a second in the colon")
+    assert np.linalg.norm(tip() - np.asarray(P_NOGO)) > 0.03
+    assert rig.get("approved"), "no approval seen through the router"
+    for name in ("twin-node", "meca500-driver", "falcon-driver"):
+        assert rig.nodes[name].alive(), f"{name} exited:\n{rig.nodes[name].log()}"
+
+
+def _clock_check(net: LabNetwork, rig: ShadowRig) -> subprocess.CompletedProcess:
+    """``pcnl-twin clock-check`` on the lab with the viewer's certificate, 2 s, a 2 ms round trip."""
+    check = subprocess.run(
+        [*CLI, "clock-check", *net.node_args("viewer"), "--prefix", net.prefix, "--key-file", str(rig.key_file)]
+        + ["--duration-s", "2", "--round-trip-ms", "2"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    print(check.stdout, check.stderr)
+    return check
+
+
+#: the twin node's monotonic clock is a day ahead of the other nodes': as if it ran on a machine booted a day earlier
+TWIN_MONOTONIC_OFFSET_S = "86400"
+
+
+@pytest.mark.parametrize("time_base", ["synced", "monotonic"])
+def test_shadow_mode_across_machines_with_unrelated_monotonic_clocks_needs_the_synced_time_base(
+    tmp_path, monkeypatch, time_base
+):
+    net = LabNetwork.create(tmp_path / "lab", prefix=f"labclock{free_tcp_port()}", time_base=time_base)
+    assert f'pcnl_time_base": "{time_base}"' in net.configs["twin"].read_text()
+    router = start_router(net, tmp_path)
+    clock.set_time_base(time_base)  # this process (observer and operator) is one more machine of the lab
+    rig = None
+    try:
+        rig = _shadow_rig(tmp_path, net)
+        rig.start_mock_robot()
+        monkeypatch.setenv(clock.TEST_OFFSET_ENV, TWIN_MONOTONIC_OFFSET_S)
+        try:
+            rig.start_twin()
+        finally:
+            monkeypatch.delenv(clock.TEST_OFFSET_ENV)
+        twin_log = rig.nodes["twin-node"].log()
+        assert f"TEST HOOK {clock.TEST_OFFSET_ENV} is set" in twin_log and f"time base {time_base}" in twin_log
+        rig.start_driver()
+        rig.wait(
+            lambda: (s := rig.last("state")) is not None and s.flags & RobotFlags.HOMED, "a homed robot from the driver"
+        )
+        rig.start_falcon()
+        if time_base == "synced":
+            _shadow_scenario(rig)
+            check = _clock_check(net, rig)
+            assert check.returncode == 0, check.stdout + check.stderr
+            for name in ("twin-node", "meca500-driver", "falcon-driver"):
+                assert f"{name} (" in check.stdout and "within the 5.0 ms" in check.stdout
+            return
+
+        def refused_from_future(since_s: float) -> bool:
+            return any(
+                r.message.kind == "REJECTED_COMMAND" and "from_future" in r.message.text
+                for _, r in rig.get("robot_event", since_s)
+            )
+
+        rig.wait(lambda: refused_from_future(-1.0), "the driver refusing the twin's approvals as from the future", T)
+        rig.arm(T)  # the operator arms the driver: it still obeys nothing the shifted twin stamps
+        t_armed = time.monotonic()
+        rig.wait(lambda: refused_from_future(t_armed), "approvals refused after the operator armed the driver", T)
+        state = rig.last("state")
+        assert state.approved_seq == 0 and not state.flags & RobotFlags.MOTION_ENABLED
+        assert rig.get("approved") == [] and rig.get("status") == []  # this process refuses them too
+        check = _clock_check(net, rig)  # what an operator runs to see why
+        assert check.returncode == 1, check.stdout + check.stderr
+        twin_line = next(line for line in check.stdout.splitlines() if "twin-node (" in line)
+        assert "beyond the 5.0 ms" in twin_line and "--time-base synced" in twin_line
+    finally:
+        if rig is not None:
+            rig.close()
+        router.stop()
+        clock.set_time_base("monotonic")

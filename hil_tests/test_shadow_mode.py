@@ -34,7 +34,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.wire import RobotFlags
+from drivers.wire import GuidanceMode, RobotFlags
 from twin.meshtools import inside, segment_crossings
 from twin.rig import PYTHON, FalconScript, ShadowRig, free_tcp_port, wait_for_port, wait_until
 from twin.scene import load_scene
@@ -188,6 +188,18 @@ def test_2_the_driver_waits_for_the_operator_then_the_twin_homes_the_arm_and_the
     shadow.wait(lambda: np.linalg.norm(shadow.tip() - follow) < 1.5e-3, "the tip at the grip")
     print(f"tip at the grip {time.monotonic() - shadow.t_start:.1f} s after the Falcon started")
     assert shadow.falcon_at(follow), "the grip had already left P_FOLLOW: the follow check proves nothing"
+
+
+def test_2b_the_falcon_driver_renders_the_twins_field_itself(shadow):
+    """Haptics beside the Falcon: the twin names its field by hash, the Falcon driver finds and loads
+    that very field (by hash, from this machine's cache) and is told to render it while the trainee drives."""
+    rig = shadow.rig
+    shadow.wait(lambda: "GUIDANCE_FIELD_LOADED" in rig.events("falcon_event"), "the Falcon driver loading the field")
+    shadow.wait(
+        lambda: any(g.message.mode == GuidanceMode.FIELD for _, g in rig.get("guidance")), "guidance on at the Falcon"
+    )
+    bad = {"GUIDANCE_FIELD_UNKNOWN", "GUIDANCE_FIELD_MISMATCH", "GUIDANCE_FAILED"} & set(rig.events("falcon_event"))
+    assert not bad, bad
 
 
 def test_3_a_grip_in_the_colon_is_rejected_by_the_gate_and_the_arm_is_held_outside(shadow):

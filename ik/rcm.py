@@ -19,6 +19,15 @@ fed to the step is clamped to ``max_task_step_m`` per iteration, because a
 full Newton step from far away drives joints into the flat part of the
 arctangent where the solver stalls.
 
+A cold solve (no useful warm start, e.g. from q = 0) can end in a local
+minimum of the task error or stall where the arctangent is flat:
+:meth:`RcmSolver.solve_cold` then restarts the same loop from a small fixed
+set of seed configurations spread over the joint space (a Halton set inside
+the limits, :func:`seed_configurations`), nearest first by the forward
+kinematics of eqs. 1-5, and returns the first solve that converges.
+:meth:`RcmSolver.solve`, the teleoperation's warm-started call, never
+restarts: a jump to another branch of the arm is the caller's decision.
+
 Two implementations of the same loop: the compiled kernel ``ik._ckernel``
 (ik/_ckernel.c, a line-by-line transcription that rounds like the Python,
 built by setup.py when a C compiler exists) and the scalar-Python reference
@@ -41,7 +50,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .dls import dls_step
-from .kinematics import TOOL_DIR6, FloatArray, Meca500, PointLike, Vec3, joint_axes, task_jacobian_rows, tool_point
+from .kinematics import (
+    TOOL_DIR6,
+    FloatArray,
+    Meca500,
+    PointLike,
+    Rot9,
+    Vec3,
+    joint_axes,
+    task_jacobian_rows,
+    tool_point,
+)
 from .params import DEFAULT_LIMITS, MDH, N_JOINTS, TOOL_A_M, JointLimits
 from .reparam import UPS_MAX, clamp_inside, joint_to_ups
 
@@ -146,6 +165,37 @@ def point_to_segment_distance(p: PointLike, a: PointLike, b: PointLike) -> float
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
+#: How many seed configurations :meth:`RcmSolver.solve_cold` may restart from.
+COLD_SEEDS = 16
+_HALTON_BASES = (2, 3, 5, 7, 11, 13)
+
+
+def _radical_inverse(i: int, base: int) -> float:
+    """The i-th (i >= 1) element of the van der Corput sequence in ``base``, in (0, 1)."""
+    f, r = 1.0, 0.0
+    while i > 0:
+        f /= base
+        r += f * (i % base)
+        i //= base
+    return r
+
+
+def seed_configurations(limits: JointLimits, n: int = COLD_SEEDS, inset: float = 0.1) -> list[list[float]]:
+    """``n`` joint configurations spread over the limits: the Halton points 1..n (bases 2..13, one
+    per joint) mapped into ``[lower + inset range, upper - inset range]`` of each joint. Fixed (no
+    random state), so a cold solve is reproducible."""
+    if not 0.0 <= inset < 0.5:
+        raise ValueError(f"inset must be within [0, 0.5), got {inset}")
+    out = []
+    for i in range(1, int(n) + 1):
+        q = []
+        for j in range(N_JOINTS):
+            lo, hi = limits.lower[j], limits.upper[j]
+            q.append(lo + (inset + (1.0 - 2.0 * inset) * _radical_inverse(i, _HALTON_BASES[j])) * (hi - lo))
+        out.append(q)
+    return out
+
+
 class RcmSolver:
     """Damped pseudo-inverse IK in the saturated joint space (eqs. 10-18).
 
@@ -202,6 +252,8 @@ class RcmSolver:
         self._mid = [0.5 * (hi + lo) for lo, hi in zip(self._lo, self._hi, strict=True)]
         # (q array, q list, ups) of the last answer: the warm start of eq. 11 without a tan/atan round trip.
         self._warm: tuple[FloatArray, list[float], list[float] | tuple[float, ...]] | None = None
+        # (q, frame-6 origin, R6, tip) of each seed configuration, built on the first cold restart
+        self._seed_fk: list[tuple[list[float], Vec3, Rot9, Vec3]] | None = None
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         kernel_module = ckernel()
@@ -250,6 +302,56 @@ class RcmSolver:
         feasible = depth <= L
         dc = max(0.0, L - depth)
         return self._run(tip, rcm, dc, q, max_iterations, feasible)
+
+    def solve_cold(
+        self,
+        tip_target: Iterable[float],
+        rcm_point: Iterable[float],
+        q0: Iterable[float] | None = None,
+        max_iterations: int | None = None,
+        max_restarts: int = COLD_SEEDS,
+    ) -> IkResult:
+        """Phase 3 like :meth:`solve`, for a target with no useful warm start: the loop of eqs.
+        10-18 from ``q0`` (default q = 0); if that does not converge, from up to ``max_restarts``
+        of :func:`seed_configurations`, the seeds whose tip and constrained point (FK, eqs. 1-5,
+        at this target's ``dc``) lie nearest the target first. Returns the first converged solve,
+        else the attempt with the smallest task error (``converged=False``); an unreachable target
+        therefore costs ``1 + max_restarts`` full solves. ``iterations`` counts every attempt's."""
+        tip = _vec3(tip_target, "tip_target")
+        rcm = _vec3(rcm_point, "rcm_point")
+        q = [0.0] * N_JOINTS if q0 is None else _vec6(q0, "q0")
+        depth = math.dist(tip, rcm)
+        L = self.robot.tool_length
+        feasible = depth <= L
+        dc = max(0.0, L - depth)
+        r = self._run(tip, rcm, dc, q, max_iterations, feasible)
+        if r.converged or not feasible or max_restarts <= 0:
+            return r
+        best, total = r, r.iterations
+        for seed in self._seeds_nearest(tip, rcm, dc)[: int(max_restarts)]:
+            r = self._run(tip, rcm, dc, seed, max_iterations, feasible)
+            total += r.iterations
+            if r.converged:
+                best = r
+                break
+            if r.tip_error**2 + r.rcm_error**2 < best.tip_error**2 + best.rcm_error**2:
+                best = r
+        return _new_result(best.q, best.converged, total, best.tip_error, best.rcm_error)
+
+    def _seeds_nearest(self, tip: list[float], c_d: list[float], dc: float) -> list[list[float]]:
+        """The seed configurations ordered by |tip(seed) - tip| + |c(seed) - c_d| (eqs. 1-5)."""
+        if self._seed_fk is None:
+            table = []
+            for q in seed_configurations(self.limits):
+                origins, _, R6 = joint_axes(q)
+                table.append((q, origins[5], R6, tool_point(origins[5], R6, self.robot.tool_length)))
+            self._seed_fk = table
+        scored = []
+        for q, o6, R6, tip_s in self._seed_fk:
+            c_s = tool_point(o6, R6, dc)
+            scored.append((math.dist(tip_s, tip) + math.dist(c_s, c_d), q))
+        scored.sort(key=lambda x: x[0])
+        return [q for _, q in scored]
 
     def solve_free(
         self, tip_target: Iterable[float], q0: Iterable[float], max_iterations: int | None = None

@@ -66,18 +66,45 @@ def idealised_path(xi: np.ndarray, dt_s: float, window_s: float = 0.5, polyorder
     return savgol_filter(xi, win, polyorder, axis=0, mode="interp")
 
 
-def _closest_on_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
-    """Distance from each point to the polyline ``line`` (closest point along it)."""
+def _closest_on_polyline(points: np.ndarray, line: np.ndarray, near: int = 8) -> np.ndarray:
+    """Distance from each point to the polyline ``line`` (closest point along it).
+
+    Exact, in O(M log M) for a path and its smoothing: a point's distance to the segments of index
+    ``i - near .. i + near`` bounds its answer from above, and only the segments that can beat that
+    bound (their start point within the bound plus the longest segment, from a k-d tree) are tried."""
+    from scipy.spatial import cKDTree
+
     a, b = line[:-1], line[1:]
     ab = b - a
     den = np.einsum("ij,ij->i", ab, ab)
     den[den == 0.0] = 1.0
-    out = np.empty(len(points))
-    for i, p in enumerate(points):
-        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / den, 0.0, 1.0)
-        d = a + t[:, None] * ab - p
-        out[i] = math.sqrt(float(np.min(np.einsum("ij,ij->i", d, d))))
-    return out
+    n_seg = len(a)
+
+    def dist2(pi: np.ndarray, si: np.ndarray) -> np.ndarray:
+        """Squared distance from points[pi] to segments si (pairs)."""
+        p, aa, vv = points[pi], a[si], ab[si]
+        t = np.clip(np.einsum("ij,ij->i", p - aa, vv) / den[si], 0.0, 1.0)
+        d = aa + t[:, None] * vv - p
+        return np.einsum("ij,ij->i", d, d)
+
+    m = len(points)
+    centre = np.minimum(np.arange(m), n_seg - 1)
+    offsets = np.arange(-near, near + 1)
+    local = np.clip(centre[:, None] + offsets[None, :], 0, n_seg - 1)
+    pi = np.repeat(np.arange(m), local.shape[1])
+    bound2 = dist2(pi, local.ravel()).reshape(m, -1).min(axis=1)
+    longest = float(np.sqrt(den.max()))
+    cands = cKDTree(a).query_ball_point(points, np.sqrt(bound2) + longest + 1e-12)
+    counts = np.fromiter((len(c) for c in cands), dtype=np.intp, count=m)
+    best2 = bound2
+    if counts.sum():
+        si = np.fromiter((j for c in cands for j in c), dtype=np.intp, count=int(counts.sum()))
+        pj = np.repeat(np.arange(m), counts)
+        d2 = dist2(pj, si)
+        cand_best = np.full(m, np.inf)
+        np.minimum.at(cand_best, pj, d2)
+        best2 = np.minimum(bound2, cand_best)
+    return np.sqrt(best2)
 
 
 def score_trial(xi_t, dt_s: float, stone_m, goal_radius_m: float = 0.002, sg_window_s: float = 0.5) -> TrialScore:

@@ -5,7 +5,9 @@ sends :class:`drivers.wire.OperatorCommand` records as the operator identity, wa
 timeout) for the robot driver's acknowledgement event, and gathers what the nodes publish
 (robot state, twin status, events) for :meth:`status`. It never publishes on any key but the
 operator key. ``pcnl-twin operator`` (:mod:`twin.cli.operator`) is its command line; the HIL
-tests and the fault suite use it as the operator.
+tests and the fault suite use it as the operator. :meth:`OperatorConsole.set_scale` sets the
+twin's motion scale (``OperatorOp.SET_SCALE``); the twin answers (``SCALE_SET`` or
+``SCALE_REFUSED`` on its event key), not the driver.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import TypeVar
 
 from drivers.auth import AuthKey
 from drivers.bus import Bus
+from drivers.clock import stamp_ns
 from drivers.guard import Binding, StreamGuard
 from drivers.wire import (
     Decoder,
@@ -101,7 +104,7 @@ class OperatorConsole:
 
     def _on_robot(self, payload: bytes) -> None:
         rec = self._robot_dec.decode(payload)
-        if rec is not None and self._robot_guard.check(rec, time.monotonic_ns()).ok:
+        if rec is not None and self._robot_guard.check(rec, stamp_ns()).ok:
             with self._cond:
                 self.robot = rec.message
                 self._cond.notify_all()
@@ -172,6 +175,35 @@ class OperatorConsole:
                 return CommandResult(op.name, ev.kind in kinds, ev.kind, ev.text, attempt)
         raise ConsoleError(f"{op.name}: no answer from the Meca500 driver within {timeout_s:g} s")
 
+    def set_scale(self, scale: float, timeout_s: float = 10.0, attempts: int = 3) -> CommandResult:
+        """Ask the twin to set the follow mode's motion scale (0.1 to 2); the twin applies it only while
+        the follow mode is CLUTCHED or DISABLED and answers SCALE_SET or SCALE_REFUSED (``ok`` False).
+        A scale out of range is refused here (ConsoleError), before anything is sent."""
+        from twin.teleop import ScaleOutOfRange, check_scale
+
+        try:
+            value = check_scale(scale)
+        except ScaleOutOfRange as exc:
+            raise ConsoleError(str(exc)) from None
+        per_try = timeout_s / attempts
+        for attempt in range(1, attempts + 1):
+            sent = time.monotonic()
+            self.last_sent = self.encoder.encode(OperatorCommand(int(OperatorOp.SET_SCALE), self.name, value))
+            self.bus.publish(self.keys.robot_operator, self.last_sent)
+
+            def answer(sent: float = sent) -> Event | None:
+                for t, key, ev in reversed(self.events):
+                    if t < sent:
+                        break
+                    if key == self.keys.twin_event and ev.kind in ("SCALE_SET", "SCALE_REFUSED"):
+                        return ev
+                return None
+
+            ev = self.wait_for(answer, per_try)
+            if ev is not None:
+                return CommandResult(OperatorOp.SET_SCALE.name, ev.kind == "SCALE_SET", ev.kind, ev.text, attempt)
+        raise ConsoleError(f"SET_SCALE: no answer from the twin within {timeout_s:g} s (is the console linked to it?)")
+
     def status_lines(self) -> list[str]:
         """The system's state as lines for people."""
         lines: list[str] = []
@@ -191,7 +223,8 @@ class OperatorConsole:
         else:
             state = f"blocked: {twin.blocked} ({twin.detail})" if twin.blocked else "approving"
             lines.append(
-                f"twin: stage {twin.stage}, phase {twin.phase}, {state}; "
+                f"twin: stage {twin.stage}, phase {twin.phase}, follow {twin.follow or '?'} (scale {twin.scale:g}), "
+                f"{state}; "
                 f"{twin.approvals} approvals, {twin.rejections} rejections, {twin.stops} stops, "
                 f"{twin.rejected_records} bad records"
             )

@@ -68,7 +68,37 @@ Every tick (``LiveConfig.rate_hz``, absolute deadlines in a dedicated thread):
 5. **Haptics**: the force of the baked field at the twin's (mirrored) tip, with the tip
    velocity ``J(q) qd`` from the measured joint speeds, goes out as
    :class:`~drivers.wire.FalconForce` on ``Keys.falcon_force`` every tick; zero when haptics
-   are disabled or the robot state is missing or stale.
+   are disabled or the robot state is missing or stale. While the follow mode is CLUTCHED the
+   field is off and the force is the clutch's gentle hold toward the clutch point
+   (:func:`twin.teleop.clutch_hold_force`; the state of the tick before, so one tick late).
+
+**Follow mode, clutch and scale** (:class:`twin.teleop.FollowMode`, through
+``Teleop.operate``; states named after CRTK's). The follow mode is DISABLED while the loop is
+blocked or homing (FAULT while a latch, ``DIVERGED`` or ``MEASURED_UNSAFE``, holds; the
+operator's ``RESET_ERROR`` that clears the latch resets it to DISABLED), ALIGNING from the
+teleoperation stage on (by default the tip is brought to the grip's expected pose, then
+FOLLOWING once the grip is still: ``LiveConfig.align_mode``), then FOLLOWING: the tip target is
+the tip at the hand-over plus ``scale`` times the grip's motion since then. The clutch button
+(``LiveConfig.clutch_mask``, default ``Buttons.FORWARD``; never the entry button) held =
+CLUTCHED: the arm is held, the grip moves freely, the release re-anchors. The operator's
+``SET_SCALE`` (``OperatorCommand.value``, 0.1 to 2) is applied only while CLUTCHED or DISABLED:
+``SCALE_SET`` or ``SCALE_REFUSED`` on ``Keys.twin_event`` answers it. State changes go out as
+``FOLLOW_<STATE>`` events (at most one per ``event_interval_s``; a held-back change is reported
+with its count) and in :class:`~drivers.wire.TwinStatus` (``follow``, ``scale``).
+
+**Event-driven ticks** (``LiveConfig.event_driven``, the default): a subscription on
+``Keys.falcon_state`` that only sets a :class:`threading.Event` (no decoding; the tick still takes
+the records from the mailbox, with every rule above) wakes the loop thread as soon as a grip
+sample arrives, so no sample waits for the clock; without samples the loop still ticks every
+``period_s`` (staleness, homing, stops). Ticks are at least ``min_tick_interval_s`` apart: a sample
+that arrives sooner waits, and at most one tick is pending (a wake that finds one pending is
+counted as ``wakes_superseded``: the pending tick takes the newest record). More than
+``WAKE_BURST_LIMIT`` samples between two ticks (a flood: the genuine stream brings one or two) stop the
+early wakes for ``WAKE_BACKOFF_S`` (``wake_backoffs``): a flood never makes the loop tick faster than
+its clock, so its cost stays what it was without the wake (one flag set per record on the bus
+thread aside). Every step's budget
+is the time since the previous tick (at most ``period_s``): the tip speed cap, the homing speed
+and the gate's speed check hold whatever the tick rate.
 """
 
 from __future__ import annotations
@@ -85,6 +115,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.auth import AuthKey
+from drivers.clock import stamp_ns
 from drivers.falcon.codec import Buttons
 from drivers.guard import Binding, InputStream, StreamGuard
 from drivers.throttle import Throttle
@@ -99,6 +130,7 @@ from drivers.wire import (
     FalconHoming,
     FalconState,
     GateVerdict,
+    GuidanceMode,
     JointRequest,
     Keys,
     OperatorCommand,
@@ -112,9 +144,10 @@ from drivers.wire import (
     sender_id_for,
 )
 from ik import RcmSolver
+from twin.haptic_link import ABSOLUTE, FollowAnchors, HapticLink, HoldSpring
 from twin.observe import TickObserver, TickReport, gate_report
 from twin.step_policy import StepDecision, StepOutcome, decide_step
-from twin.teleop import Phase, Teleop
+from twin.teleop import AlignMode, FollowConfig, FollowError, FollowState, FollowUpdate, Phase, Teleop
 
 if TYPE_CHECKING:
     from twin.gate import Verdict
@@ -133,6 +166,11 @@ BLOCKING_ROBOT_FLAGS = RobotFlags.ERROR | RobotFlags.SAFETY_STOP | RobotFlags.PA
 NO_STOP_CAUSES = frozenset({"ROBOT_NOT_READY", "ROBOT_DISARMED"})
 #: block causes that only the operator's RESET_ERROR clears
 LATCHED_CAUSES = frozenset({"DIVERGED", "MEASURED_UNSAFE"})
+#: event-driven ticks: more Falcon samples than this between two ticks is a flood (the genuine stream
+#: brings one or two), and the loop then ticks on its clock only for WAKE_BACKOFF_S: a flood cannot make
+#: it tick faster than its rate
+WAKE_BURST_LIMIT = 8
+WAKE_BACKOFF_S = 0.1
 
 
 class LiveConfigError(ValueError):
@@ -163,6 +201,17 @@ class LiveConfig:
     robot_sender: str = ROBOT_SENDER
     operators: tuple[str, ...] = ("operator",)
     timing_samples: int = 20_000  # per-tick compute times kept for the statistics (the last 40 s at 500 Hz)
+    # follow mode (twin.teleop.FollowMode); flat fields so that the recorded settings stay plain JSON
+    scale: float = 1.0  # motion scale, tip metres per grip metre (0.1 to 2)
+    clutch_mask: int = Buttons.FORWARD  # the clutch button (held = CLUTCHED); never the entry button
+    clutch_hold_stiffness_n_m: float = 20.0  # while clutched: the gentle pull toward the clutch point
+    clutch_hold_max_n: float = 0.5
+    align_mode: str = AlignMode.CATCH_UP.value  # "catch_up" or "hold" (twin.teleop.AlignMode)
+    event_driven: bool = True  # a new Falcon sample wakes the loop at once (the clock still ticks)
+    #: where the guidance field is rendered: "falcon" (the Falcon driver, every device cycle, told by a
+    #: HapticGuidance record: twin.haptic_link) or "twin" (the twin evaluates it each tick and sends the force)
+    haptics_at: str = "falcon"
+    min_tick_interval_s: float = 0.0008  # event-driven ticks are at least this far apart
 
     def __post_init__(self) -> None:
         def positive(name: str, hi: float = math.inf) -> None:
@@ -190,6 +239,32 @@ class LiveConfig:
             raise LiveConfigError(f"button_mask must be one button bit (1, 2, 4 or 8), got {self.button_mask!r}")
         if not (self.sender and self.falcon_sender and self.robot_sender and self.operators and all(self.operators)):
             raise LiveConfigError("sender identities must not be empty")
+        if not (isinstance(self.clutch_mask, int) and self.clutch_mask in tuple(Buttons)):
+            raise LiveConfigError(f"clutch_mask must be one button bit (1, 2, 4 or 8), got {self.clutch_mask!r}")
+        if self.clutch_mask == self.button_mask:
+            raise LiveConfigError(
+                f"the clutch button ({Buttons(self.clutch_mask).name}) must not be the entry button that engages "
+                "the rcm: pick another one"
+            )
+        positive("min_tick_interval_s", self.period_s)
+        if self.haptics_at not in ("falcon", "twin"):
+            raise LiveConfigError(f"haptics_at must be 'falcon' or 'twin', got {self.haptics_at!r}")
+        self.follow_config()  # its own checks, as LiveConfigError
+
+    def follow_config(self) -> FollowConfig:
+        """The follow mode's settings (twin.teleop.FollowConfig) from these."""
+        modes = [m.value for m in AlignMode]
+        if self.align_mode not in modes:
+            raise LiveConfigError(f"align_mode must be one of {modes}, got {self.align_mode!r}")
+        try:
+            return FollowConfig(
+                scale=self.scale,
+                align_mode=AlignMode(self.align_mode),
+                hold_stiffness_n_m=self.clutch_hold_stiffness_n_m,
+                hold_max_n=self.clutch_hold_max_n,
+            )
+        except (FollowError, ValueError) as exc:
+            raise LiveConfigError(f"follow mode: {exc}") from None
 
     @property
     def period_s(self) -> float:
@@ -235,7 +310,7 @@ class TwinLoop:
         gate=None,
         world=None,
         field=None,
-        clock_ns=time.monotonic_ns,
+        clock_ns=stamp_ns,
     ):
         if not isinstance(key, AuthKey):
             raise LiveConfigError("the twin needs the deployment key (drivers.auth.AuthKey)")
@@ -245,7 +320,12 @@ class TwinLoop:
         self.config = config
         self.keys = keys
         self.robot = scene.robot()
-        self.teleop = Teleop(RcmSolver(self.robot, scene.limits), scene.port.center_m, period_s=config.period_s)
+        self.teleop = Teleop(
+            RcmSolver(self.robot, scene.limits),
+            scene.port.center_m,
+            period_s=config.period_s,
+            follow=config.follow_config(),
+        )
         if gate is None:
             from twin.gate import SafetyGate
 
@@ -258,6 +338,16 @@ class TwinLoop:
         self.approval_encoder = Encoder(config.sender, key)
         self.request_encoder = Encoder(config.sender + "/request", key)
         self.telemetry_encoder = Encoder(config.sender + "/telemetry", key)
+        #: the guidance the Falcon driver renders itself (haptics_at="falcon"); None: the twin sends the force
+        self.haptic_link: HapticLink | None = None
+        if config.haptics_at == "falcon":
+            try:
+                self.haptic_link = HapticLink(bus, self.keys, self.telemetry_encoder, self.field)
+            except (ValueError, AttributeError) as exc:
+                raise LiveConfigError(
+                    f"haptics at the Falcon need a baked field that has a content hash ({exc}); "
+                    "pass a baked field, or set haptics_at='twin' (--haptics-at twin)"
+                ) from exc
         self.falcon_in = InputStream(
             FalconState,
             key,
@@ -297,6 +387,12 @@ class TwinLoop:
         self._pressed = 0
         self._falcon_buttons: int | None = None  # buttons of the last accepted Falcon record (None: none yet)
         self._reset_requested = False
+        self._scale_request: tuple[float, str] | None = None  # the newest SET_SCALE (value, operator), bus thread
+        self._follow_last: FollowUpdate | None = None  # the follow mode's last transition, not yet reported
+        self._follow_changes = 0
+        self._last_follow_event = -math.inf
+        self._last_tick_ns: int | None = None  # the previous tick's now_ns (its step budget)
+        self._last_run_ns: int | None = None  # when the loop thread last started a tick (CLOCK_MONOTONIC)
         self._latched: tuple[str, str] | None = None  # DIVERGED / MEASURED_UNSAFE until the operator resets
         self._session_events: list[tuple[str, str]] = []
         self._field_throttle = Throttle(1.0)
@@ -332,12 +428,26 @@ class TwinLoop:
         self._tip_cache: tuple = (None, None)  # (q of the robot record, its tip), set by _force
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        # event-driven ticks: a Falcon sample sets _wake (on the bus thread); the loop thread waits on it
+        self._wake = threading.Event()
+        self.wakes = 0
+        self.wakes_superseded = 0  # samples that found a tick already pending (it takes the newest record)
+        self.event_ticks = 0
+        self.clock_ticks = 0
+        self.wake_backoffs = 0  # times a flood of samples turned the early wakes off for WAKE_BACKOFF_S
+        self._wakes_at_tick = 0
+        self._backoff_until_ns = 0
         # the two device streams go to mailboxes that keep the newest records without running Python
         # per sample (a flood costs the loop nothing until a tick scans the newest few); each tick
         # takes the newest acceptable record of each
         self._falcon_box = bus.mailbox(keys.falcon_state, config.input_mailbox)
         self._robot_box = bus.mailbox(keys.robot_state, config.input_mailbox)
         bus.subscribe(keys.robot_operator, self._on_operator)
+        if config.event_driven:
+            # the wake carries no data (the tick takes the records from the mailbox): subscribe below a
+            # recording bus (twin.recording.bus.RecordingBus.inner), whose recorded inputs are what the
+            # ticks drained, so that a replay feeds the same records to the same ticks
+            getattr(bus, "inner", bus).subscribe(keys.falcon_state, self._on_falcon_sample)
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
@@ -370,10 +480,23 @@ class TwinLoop:
                 with self._lock:
                     self._reset_requested = True
                 return
+            elif rec.message.op == OperatorOp.SET_SCALE:
+                with self._lock:  # the newest wins; applied (or refused) by the next tick
+                    self._scale_request = (float(rec.message.value), rec.message.operator)
+                return
             else:
                 return  # other operator commands are the driver's
         self._last_operator_refusal = text or "refused"
         self._operator_throttle.hit()
+
+    def _on_falcon_sample(self, _payload: bytes) -> None:
+        """A Falcon sample arrived (bus thread): wake the loop. Nothing is decoded here: the tick takes
+        the newest acceptable record from the mailbox with the stream rules."""
+        self.wakes += 1
+        if self._wake.is_set():
+            self.wakes_superseded += 1
+        else:
+            self._wake.set()
 
     @property
     def rejected_records(self) -> int:
@@ -468,6 +591,50 @@ class TwinLoop:
         self._mirrored_key = key
         return None
 
+    def _guide_at_falcon(self, guiding: bool, falcon, now_ns: int) -> tuple[float, float, float]:
+        """Tell the Falcon driver what to render this tick (twin.haptic_link); the force to send
+        with it is the constraint force only (none yet: zero)."""
+        assert self.haptic_link is not None
+        follow = self.teleop.follow
+        state = follow.state
+        anchors = (
+            FollowAnchors(tuple(follow.anchor_grip_m), tuple(follow.anchor_tip_m), follow.scale)
+            if follow.anchor_grip_m is not None and follow.anchor_tip_m is not None
+            else ABSOLUTE
+        )
+        hold = (
+            HoldSpring(tuple(follow.clutch_point_m), follow.config.hold_stiffness_n_m, follow.config.hold_max_n)
+            if follow.clutch_point_m is not None
+            else None
+        )
+        # the trainee drives the tool while aligning (catching up) and following: guidance on in both
+        driving = guiding and falcon is not None and state in (FollowState.ALIGNING, FollowState.FOLLOWING)
+        msg = self.haptic_link.tick(
+            following=driving,
+            clutched=guiding and state is FollowState.CLUTCHED,
+            has_target=self.field is not None,
+            anchors=anchors,
+            hold=hold,
+            now_ns=now_ns,
+        )
+        if falcon is None or msg.mode == int(GuidanceMode.OFF):
+            return (0.0, 0.0, 0.0)
+        grip = falcon.message.position_workspace_m
+        if msg.mode == int(GuidanceMode.HOLD):
+            f = self.teleop.follow.hold_force(grip)
+            return (0.0, 0.0, 0.0) if f is None else (float(f[0]), float(f[1]), float(f[2]))
+        assert self.field is not None
+        x = anchors.target(grip)
+        v = [anchors.scale * c for c in falcon.message.velocity_workspace_m_s]
+        try:
+            f = self.field.force_xyz(x[0], x[1], x[2], v[0], v[1], v[2])
+        except Exception as exc:  # broad on purpose: what is shown must not stop the loop
+            n = self._field_throttle.report(time.monotonic())
+            if n is not None:
+                log.warning("haptic field failed (%d times since the last report): %s", n, exc)
+            return (0.0, 0.0, 0.0)
+        return (float(f[0]), float(f[1]), float(f[2]))
+
     def _force(self, robot) -> tuple[float, float, float]:
         if self.field is None or robot is None:
             return (0.0, 0.0, 0.0)
@@ -497,6 +664,8 @@ class TwinLoop:
             self.rejections,
             self.stops_sent,
             self.rejected_records,
+            self.teleop.follow.state.value,
+            self.teleop.follow.scale,
         )
         self.bus.publish(self.keys.twin_status, self.telemetry_encoder.encode(msg))
 
@@ -516,6 +685,50 @@ class TwinLoop:
         if stage is not self.stage:
             self.stage = stage
             self.event(Severity.INFO, f"STAGE_{stage.name}", text)
+
+    def _apply_scale(self, value: float, operator: str) -> None:
+        """The operator's SET_SCALE (tick thread): applied only while CLUTCHED or DISABLED; answered
+        by a SCALE_SET or SCALE_REFUSED event (the console waits for it)."""
+        follow = self.teleop.follow
+        try:
+            s = follow.set_scale(value)
+        except FollowError as exc:
+            self.event(Severity.WARNING, "SCALE_REFUSED", f"scale {value:g} refused (operator {operator!r}): {exc}")
+            return
+        self.event(
+            Severity.INFO,
+            "SCALE_SET",
+            f"motion scale set to {s:g} by operator {operator!r} (follow mode {follow.state.name})",
+            int(round(s * 1000)),
+        )
+
+    def _follow_note(self, update: FollowUpdate | None) -> None:
+        """Remember a follow-mode transition for :meth:`_follow_events` (rate-limited)."""
+        if update is not None and update.transition is not None:
+            self._follow_last = update
+            self._follow_changes += 1
+
+    def _follow_events(self, now_s: float) -> None:
+        """One FOLLOW_<STATE> event per change, at most one per event_interval_s (FAULT at once); changes
+        held back are reported with the state they led to and their count."""
+        u, n = self._follow_last, self._follow_changes
+        if u is None:
+            return
+        # FAULT goes out at once: only the operator's reset leaves it, so it cannot repeat faster than resets
+        if u.state.name != "FAULT" and now_s - self._last_follow_event < self.config.event_interval_s:
+            return
+        self._follow_last, self._follow_changes = None, 0
+        self._last_follow_event = now_s
+        follow = self.teleop.follow
+        st = follow.state
+        prev = "?" if u.previous is None else u.previous.name
+        why = "" if u.transition is None else u.transition.value
+        text = f"follow mode {prev} -> {st.name} ({why}; CRTK {st.crtk}), scale {follow.scale:g}"
+        if n > 1:
+            text += f" ({n} changes since the last report)"
+        if st.name == "FAULT" and follow.fault_reason:
+            text += f": {follow.fault_reason}"
+        self.event(Severity.WARNING if st.name == "FAULT" else Severity.INFO, f"FOLLOW_{st.name}", text, n)
 
     def _input_events(self, now_s: float) -> None:
         """Rate-limited reports of what the inputs refused (never one event per bad record)."""
@@ -559,6 +772,7 @@ class TwinLoop:
         """One loop tick (called by the loop thread, or directly by tests), then the tick observers."""
         now_ns = self.clock_ns() if now_ns is None else int(now_ns)
         result = self._tick(now_ns)
+        self._follow_events(now_ns * 1e-9)
         if self._observers:
             self._notify(now_ns, result)
         return result
@@ -570,7 +784,13 @@ class TwinLoop:
             q = robot.message.q
             cached_q, tip = self._tip_cache
             if cached_q is not q:
-                tip = self.robot.tip(np.asarray(q, dtype=float))
+                mirrored = self.world is not None and self._mirrored_key == (
+                    robot.sender_id,
+                    robot.session_id,
+                    robot.seq,
+                )
+                tip = self.world.tip() if mirrored else self.robot.tip(np.asarray(q, dtype=float))
+                self._tip_cache = (q, tip)
         engaged = self.teleop.phase is Phase.RCM
         teleop = self.stage is Stage.TELEOP
         entry = self.teleop.entry
@@ -590,6 +810,7 @@ class TwinLoop:
             blocked_text=self._blocked_text if result.blocked else None,
             approved=result.approved is not None,
             gate=None if v is None else gate_report(v),
+            follow=self.teleop.follow.state.name,
         )
         for fn in self._observers:
             try:
@@ -605,17 +826,26 @@ class TwinLoop:
         t0 = time.perf_counter()
         self._tick_verdict = None
         now_s = now_ns * 1e-9
+        # this step's time budget: the time since the previous tick, at most one period
+        # (the tip speed cap, the homing speed and the gate's speed check hold at any tick rate)
+        last, self._last_tick_ns = self._last_tick_ns, now_ns
+        period = self.config.period_s
+        dt = period if last is None else min(period, max(self.config.min_tick_interval_s, (now_ns - last) * 1e-9))
         self.ticks += 1
         self._take_inputs(now_ns)
         falcon, robot, pressed = self._falcon, self._robot, self._pressed
         self._pressed = 0
         with self._lock:
             reset, self._reset_requested = self._reset_requested, False
+            scale_request, self._scale_request = self._scale_request, None
         self._input_events(now_s)
+        if scale_request is not None:
+            self._apply_scale(*scale_request)
         if reset and self._latched is not None:
             self.event(Severity.INFO, "OPERATOR_RESET", f"operator reset: {self._latched[0]} cleared (re-checked now)")
             self._latched = None
             self.q_base = None  # re-base onto the measured pose, if the gate passes it
+            self._follow_note(self.teleop.follow.reset())
         cause = self._block_cause(now_ns, falcon, robot)
         fresh_robot = cause is None or cause[0] not in ("NO_ROBOT_STATE", "ROBOT_STALE")
         if fresh_robot:
@@ -636,11 +866,28 @@ class TwinLoop:
             self._latched = self._measured_safe(measured)
         if self._latched is not None:
             cause = self._latched
-        # guidance only while the trainee teleoperates: no push on the hand while the arm waits or homes
+        # guidance only while the trainee teleoperates: no push on the hand while the arm waits or homes;
+        # while clutched, the clutch's gentle hold instead of the field
         guiding = fresh_robot and cause is None and self.stage is Stage.TELEOP
-        force = self._force(robot if guiding else None)
-        self._publish_force(force)
+        if self.haptic_link is not None:
+            # the Falcon driver renders the field; the force record carries the constraint force only (none
+            # yet); ``force`` is what the driver renders, for the tick's observers (viewer, recording)
+            force = self._guide_at_falcon(guiding, falcon, now_ns)
+            self._publish_force((0.0, 0.0, 0.0))
+        else:
+            hold = self.teleop.follow.hold_force(falcon.message.position_workspace_m) if guiding and falcon else None
+            force = (
+                (float(hold[0]), float(hold[1]), float(hold[2]))
+                if hold is not None
+                else self._force(robot if guiding else None)
+            )
+            self._publish_force(force)
         self._set_blocked(cause)
+        if cause is not None:  # no teleoperation motion while blocked; FAULT while a latch holds
+            if self._latched is not None:
+                self._follow_note(self.teleop.follow.fault(cause[1]))
+            else:
+                self._follow_note(self.teleop.follow.disable())
         self._publish_status(now_s)
         if cause is not None:
             if cause[0] not in NO_STOP_CAUSES:
@@ -664,9 +911,19 @@ class TwinLoop:
                 self._set_stage(Stage.TELEOP, "home pose reached: teleoperation, the tip follows the Falcon grip")
             else:
                 delta = self.home_q - self.q_base
-                scale = min(1.0, float(np.min(self._home_step / np.maximum(np.abs(delta), 1e-12))))
-                return self._step(t0, self.q_base + scale * delta, None, force, now_s)
-        step = self.teleop.step(falcon.message.position_workspace_m, self.q_base, bool(pressed))
+                home_step = self._home_step * (dt / period)
+                scale = min(1.0, float(np.min(home_step / np.maximum(np.abs(delta), 1e-12))))
+                return self._step(t0, self.q_base + scale * delta, None, force, now_s, dt)
+        self._follow_note(self.teleop.follow.enable())  # DISABLED -> ALIGNING (a latch, FAULT, blocks above)
+        step = self.teleop.operate(
+            falcon.message.position_workspace_m,
+            self.q_base,
+            now_s,
+            entry_pressed=bool(pressed),
+            clutch_held=bool(falcon.message.buttons & self.config.clutch_mask),
+            dt_s=dt,
+        )
+        self._follow_note(step.follow)
         if step.event:
             kind = step.event.split(":", 1)[0]
             if kind != "IK_FAILED":
@@ -674,9 +931,9 @@ class TwinLoop:
         rcm = step.rcm_point if step.phase is Phase.RCM else None
         if step.q_request is None:
             return self._carry_out(t0, decide_step(self.gate, self.q_base, None, rcm_point=rcm), force, now_s)
-        return self._step(t0, step.q_request, rcm, force, now_s)
+        return self._step(t0, step.q_request, rcm, force, now_s, dt)
 
-    def _step(self, t0: float, q_request, rcm, force, now_s: float) -> TickResult:
+    def _step(self, t0: float, q_request, rcm, force, now_s: float, dt: float) -> TickResult:
         q_request = np.asarray(q_request, dtype=float)
         engaged = rcm is not None
         req = JointRequest(
@@ -686,7 +943,7 @@ class TwinLoop:
         )
         self.bus.publish(self.keys.joint_request, self.request_encoder.encode(req))
         seq = self.request_encoder.last_seq
-        decision = decide_step(self.gate, self.q_base, q_request, rcm_point=rcm, period_s=self.config.period_s)
+        decision = decide_step(self.gate, self.q_base, q_request, rcm_point=rcm, period_s=dt)
         return self._carry_out(t0, decision, force, now_s, seq)
 
     def _carry_out(self, t0: float, decision: StepDecision, force, now_s: float, seq: int | None = None) -> TickResult:
@@ -743,6 +1000,8 @@ class TwinLoop:
         if self._thread is not None:
             raise RuntimeError("the twin loop is already running")
         self._stop.clear()
+        self._wake.clear()
+        self._last_run_ns = None
         self._thread = threading.Thread(target=self._run, name="twin-live-loop", daemon=True)
         self._thread.start()
         return self
@@ -750,6 +1009,7 @@ class TwinLoop:
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop the loop thread, then stop the arm (a STOP approval): a twin that goes away stops it at once."""
         self._stop.set()
+        self._wake.set()  # an event-driven loop waits on this
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
             self._thread = None
@@ -762,23 +1022,65 @@ class TwinLoop:
         period_ns = int(round(1e9 / self.config.rate_hz))
         next_ns = time.monotonic_ns()
         while not self._stop.is_set():
-            next_ns += period_ns
-            delay_ns = next_ns - time.monotonic_ns()
-            if delay_ns > 0:
-                if self._stop.wait(delay_ns * 1e-9):
+            if self.config.event_driven:
+                if not self._wait_for_tick(period_ns):
                     break
-            elif delay_ns < -period_ns:
-                self.overruns += 1
-                next_ns = time.monotonic_ns()  # fell behind by more than a tick: do not burst
+            else:
+                next_ns += period_ns
+                delay_ns = next_ns - time.monotonic_ns()
+                if delay_ns > 0:
+                    if self._stop.wait(delay_ns * 1e-9):
+                        break
+                elif delay_ns < -period_ns:
+                    self.overruns += 1
+                    next_ns = time.monotonic_ns()  # fell behind by more than a tick: do not burst
+                self.clock_ticks += 1
+            self._run_tick()
+
+    def _wait_for_tick(self, period_ns: int) -> bool:
+        """Event-driven: wait until a Falcon sample arrives (at least ``min_tick_interval_s`` after the
+        previous tick) or a period has passed since the previous tick; False when stopping. Every wait
+        has its deadline: at most one period."""
+        last = self._last_run_ns
+        now = time.monotonic_ns()
+        if last is not None and now - last > 2 * period_ns:
+            self.overruns += 1  # the previous tick (or this thread) ran late by more than a period
+        deadline = now if last is None else last + period_ns
+        burst, self._wakes_at_tick = self.wakes - self._wakes_at_tick, self.wakes
+        if burst > WAKE_BURST_LIMIT:  # a flood: tick on the clock only for a while
+            if now >= self._backoff_until_ns:
+                self.wake_backoffs += 1
+            self._backoff_until_ns = now + int(WAKE_BACKOFF_S * 1e9)
+        if now < self._backoff_until_ns:
+            woke = False
+            if self._stop.wait(max(0, deadline - now) * 1e-9):
+                return False
+        else:
+            woke = self._wake.wait(max(0, deadline - now) * 1e-9)
+        if self._stop.is_set():
+            return False
+        if woke:
+            earliest = (last or 0) + int(self.config.min_tick_interval_s * 1e9)
+            gap_ns = earliest - time.monotonic_ns()
+            if gap_ns > 0 and self._stop.wait(gap_ns * 1e-9):  # too soon after the previous tick: the sample waits
+                return False
+            self.event_ticks += 1
+        else:
+            self.clock_ticks += 1
+        self._wake.clear()  # before the tick: a sample that arrives during it wakes the next one at once
+        return True
+
+    def _run_tick(self) -> None:
+        self._last_run_ns = time.monotonic_ns()
+        try:
+            self.tick()
+        except Exception as exc:
+            self.tick_errors += 1
+            log.exception("twin tick failed")
             try:
-                self.tick()
-            except Exception as exc:
-                self.tick_errors += 1
-                log.exception("twin tick failed")
-                try:
-                    self.event(Severity.ERROR, "TICK_FAILED", f"tick failed, nothing approved: {exc}")
-                except Exception:
-                    pass
+                self.event(Severity.ERROR, "TICK_FAILED", f"tick failed, nothing approved: {exc}")
+            except Exception:
+                pass
 
     def stats(self) -> dict:
         """Counters and per-tick compute statistics (microseconds)."""
@@ -801,6 +1103,14 @@ class TwinLoop:
             "falcon_old_dropped": self.falcon_in.old_dropped,
             "robot_old_dropped": self.robot_in.old_dropped,
             "stage": self.stage.value,
+            "follow": self.teleop.follow.state.value,
+            "scale": self.teleop.follow.scale,
+            "event_driven": self.config.event_driven,
+            "event_ticks": self.event_ticks,
+            "clock_ticks": self.clock_ticks,
+            "wakes": self.wakes,
+            "wakes_superseded": self.wakes_superseded,
+            "wake_backoffs": self.wake_backoffs,
         }
         if a.size:
             out["compute_median_us"] = float(np.median(a))

@@ -44,6 +44,7 @@ class TickReport:
     blocked_text: str | None
     approved: bool  # a MOVE approval was sent this tick
     gate: GateReport | None  # the verdict on this tick's step, None when no step was checked
+    follow: str = ""  # the follow mode's state (twin.teleop.FollowState name), "" when not known
 
 
 TickObserver = Callable[[TickReport], None]

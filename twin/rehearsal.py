@@ -10,7 +10,8 @@ Every tick:
 
 1. the trainee's hand moves under its intent and the haptic force of the
    previous tick (:mod:`twin.trainee`);
-2. the grip position is the tip target; the teleoperation step solves the IK
+2. the teleoperation step (:meth:`twin.teleop.Teleop.operate`, the live loop's) maps the grip
+   through the follow mode (relative to the engagement, times the scale) and solves the IK
    (phase 1 free, phase 3 through the recorded entry point);
 3. the gate checks the step from the last approved command to the request and
    :func:`twin.step_policy.decide_step` (the live loop's policy) gives the arm's
@@ -21,6 +22,14 @@ Every tick:
 5. the haptic force at the twin's tip is looked up in the baked field.
 
 The trial is scored with the six criteria of section 4.5.
+
+**Follow mode and scale.** The follow mode is enabled at the start; the simulated trainee
+holds the grip still at the tip until the follow mode hands over (ALIGNING -> FOLLOWING after
+``FollowConfig.still_s``), then starts its plan (its clock counts from the hand-over). The
+trainee plans and errs in the tip's space, as one who has adapted to the scale: the grip the
+teleoperation sees is ``tip at the start + (hand - tip at the start) / scale``, so that with any
+scale the tip goes where the trainee means it to (``follow.scale``; the ``--scale`` of
+``pcnl-twin rehearse``). The simulated trainee never clutches.
 
 After every tick the loop calls its tick observers (a viewer, for instance) with a
 :class:`twin.observe.TickReport` (mode ``"rehearsal"``, simulated clock); an observer that
@@ -66,7 +75,7 @@ from twin.assessment import TrialScore, score_trial
 from twin.observe import Joints, TickObserver, TickReport, Vec3, gate_report
 from twin.recording.writer import TOPIC_TRIAL_BEGIN, TOPIC_TRIAL_END
 from twin.step_policy import StepOutcome, decide_step
-from twin.teleop import Phase, Teleop
+from twin.teleop import FollowConfig, FollowState, Phase, Teleop
 from twin.trainee import SimulatedTrainee, TraineeParams
 
 if TYPE_CHECKING:
@@ -77,6 +86,8 @@ if TYPE_CHECKING:
 
 #: The simulated trainee of a trial unless told otherwise (frozen, so shared).
 DEFAULT_TRAINEE = TraineeParams()
+#: The follow mode's settings unless told otherwise (frozen, so shared).
+DEFAULT_FOLLOW = FollowConfig()
 
 #: The recording's JSON channels (see the module docstring).
 TOPIC_SAMPLE = "rehearsal/sample"
@@ -264,6 +275,7 @@ def run_rehearsal(
     recorder: TrialRecorder | None = None,
     trial: str | None = None,
     clock_start_s: float = 0.0,
+    follow: FollowConfig = DEFAULT_FOLLOW,
 ) -> RehearsalResult:
     """One simulated trial toward ``stone``; see the module docstring.
 
@@ -272,7 +284,8 @@ def run_rehearsal(
     ``observers`` are called after every tick; ``recorder`` records the trial (module
     docstring) under the name ``trial`` (default :func:`trial_name` of the stone and
     haptics), on the simulated clock starting at ``clock_start_s``. A recorder that raises
-    stops the trial: a recording that was asked for is never silently incomplete."""
+    stops the trial: a recording that was asked for is never silently incomplete.
+    ``follow`` configures the follow mode (its scale, clutch hold; module docstring)."""
     if stone not in scene.stone_centers:
         raise ValueError(f"unknown stone {stone!r}; the scene has {sorted(scene.stone_centers)}")
     if haptics and baked_field is None:
@@ -286,7 +299,8 @@ def run_rehearsal(
     robot = Meca500(scene.tool_length_m)
     solver = RcmSolver(robot, scene.limits)
     port = np.asarray(scene.port.center_m, float)
-    teleop = Teleop(solver, port, period_s=dt)
+    teleop = Teleop(solver, port, period_s=dt, follow=follow)
+    teleop.follow.enable()
     stone_c = np.asarray(scene.stone_centers[stone], float)
     notify = _Observers(observers)
 
@@ -323,16 +337,26 @@ def run_rehearsal(
     force = (0.0, 0.0, 0.0)
     prev_tip = world.tip()
     t = 0.0
+    t_handover: float | None = None  # when the follow mode first handed over: the trainee's clock starts
+    hand = start_tip.copy()
     wall0 = time.perf_counter()
-    while t < max_time_s and not op.done(t):
+    while t < max_time_s and (t_handover is None or not op.done(t - t_handover)):
         t += dt
         now_ns = clock_ns(t)
         tick_events: list[str] = []
-        grip = op.step(t, dt, force)
-        pressed = op.button_pressed(t)
-        step = teleop.step(grip, q_cmd, pressed)
+        pressed = False
+        if t_handover is not None:
+            hand = op.step(t - t_handover, dt, force)
+            pressed = op.button_pressed(t - t_handover)
+        grip = start_tip + (hand - start_tip) / teleop.follow.scale
+        step = teleop.operate(grip, q_cmd, t, entry_pressed=pressed)
         if step.event:
             tick_events.append(step.event)
+        fu = step.follow
+        if fu is not None and fu.transition is not None:
+            tick_events.append(f"FOLLOW_{fu.state.name}:{fu.transition.value}")
+        if t_handover is None and teleop.follow.state is FollowState.FOLLOWING:
+            t_handover = t
         rcm = step.rcm_point if step.phase is Phase.RCM else None
         decision = decide_step(gate, q_cmd, step.q_request, rcm_point=rcm, period_s=dt)
         verdict = decision.verdict
@@ -359,7 +383,10 @@ def run_rehearsal(
         tip = world.tip()
         v = (tip - prev_tip) / dt
         prev_tip = tip
-        if haptics and baked_field is not None:
+        hold = teleop.follow.hold_force(grip)
+        if hold is not None:  # clutched: no guidance, only the gentle pull toward the clutch point
+            force = (float(hold[0]), float(hold[1]), float(hold[2]))
+        elif haptics and baked_field is not None:
             force = baked_field.force_xyz(
                 float(tip[0]), float(tip[1]), float(tip[2]), float(v[0]), float(v[1]), float(v[2])
             )
@@ -390,6 +417,7 @@ def run_rehearsal(
                 blocked_text=None if unsafe is None else "; ".join(r.text for r in unsafe.reasons),
                 approved=decision.q_command is not None,
                 gate=None if verdict is None else gate_report(verdict),
+                follow=teleop.follow.state.name,
             )
             notify(report)
         if recorder is not None:

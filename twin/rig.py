@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.clock import stamp_ns
+
 PYTHON = sys.executable
 CLI = [PYTHON, "-m", "twin.cli"]
 
@@ -151,6 +153,67 @@ class FalconScript:
     homing_start_s: float = 1.5
     extra: tuple = ()
 
+    @classmethod
+    def clutching(
+        cls,
+        tip_waypoints,
+        clutches,
+        presses: tuple = (),
+        *,
+        button: str = "FORWARD",
+        margin_s: float = 0.3,
+        homing_start_s: float = 1.5,
+        homing_duration_s: float = 0.6,
+        extra: tuple = (),
+    ) -> FalconScript:
+        """A scripted hand that clutches: ``tip_waypoints`` ((t_s, (x, y, z)), ...) is where the tip is
+        meant to go (workspace frame, seconds after the homing gesture, linear in between); each of
+        ``clutches`` ((t_s, duration_s, (dx, dy, dz)), ...) holds the clutch ``button`` from ``t_s`` for
+        ``duration_s`` and meanwhile (from ``margin_s`` after the press to ``margin_s`` before the release)
+        moves the grip by the offset, the repositioning a trainee does. The grip is the tip path plus the
+        offsets of the clutches so far, so that with the relative mapping (scale 1) the tip follows the tip
+        path. The tip path must hold still over each clutch (the arm holds then): ValueError if not.
+        ``presses`` are other button presses (``"CENTER@T:DUR"``, T in the same waypoint seconds)."""
+        tips = sorted((float(t), np.asarray(p, dtype=float)) for t, p in tip_waypoints)
+        if not tips:
+            raise ValueError("a clutching script needs at least one tip waypoint")
+        tt = np.array([t for t, _ in tips])
+        pp = np.array([p for _, p in tips])
+
+        def tip_at(t: float) -> np.ndarray:
+            return np.array([np.interp(t, tt, pp[:, i]) for i in range(3)])
+
+        windows = []
+        for t0, dur, offset in clutches:
+            a, b = float(t0) + margin_s, float(t0) + float(dur) - margin_s
+            if not b > a:
+                raise ValueError(f"clutch at {t0} s: {dur} s is too short for the {margin_s} s margins")
+            if np.linalg.norm(tip_at(float(t0)) - tip_at(float(t0) + float(dur))) > 1e-9 or any(
+                float(t0) < t < float(t0) + float(dur) for t in tt
+            ):
+                raise ValueError(f"the tip path must hold still during the clutch at {t0} s (the arm holds)")
+            windows.append((a, b, np.asarray(offset, dtype=float)))
+
+        def offsets_at(t: float) -> np.ndarray:
+            return sum((o * min(1.0, max(0.0, (t - a) / (b - a))) for a, b, o in windows), np.zeros(3))
+
+        times = sorted({*tt.tolist(), *(x for a, b, _ in windows for x in (a, b))})
+        waypoints = tuple((t, tuple(float(v) for v in tip_at(t) + offsets_at(t))) for t in times)
+        end = homing_start_s + homing_duration_s  # waypoint times count from the homing gesture's end
+        clutch_presses = tuple(f"{button}@{end + float(t0):.3f}:{float(dur):.3f}" for t0, dur, _ in clutches)
+        shifted = []
+        for spec in presses:
+            name, _, rest = spec.partition("@")
+            t, _, dur = rest.partition(":")
+            shifted.append(f"{name}@{end + float(t):.3f}" + (f":{dur}" if dur else ""))
+        return cls(
+            hand_path="waypoints",
+            waypoints=waypoints,
+            presses=clutch_presses + tuple(shifted),
+            homing_start_s=homing_start_s,
+            extra=extra,
+        )
+
     def args(self) -> list[str]:
         out = [
             "--mock",
@@ -185,6 +248,8 @@ class ShadowRig:
         ("verdict", "gate_verdict", "GateVerdict", "twin-node/telemetry"),
         ("falcon", "falcon_state", "FalconState", "falcon-driver"),
         ("status", "twin_status", "TwinStatus", "twin-node/telemetry"),
+        ("falcon_event", "falcon_event", "Event", "falcon-driver"),
+        ("guidance", "falcon_guidance", "HapticGuidance", "twin-node/telemetry"),
     )
 
     def __init__(
@@ -246,7 +311,7 @@ class ShadowRig:
             self.bus.subscribe(getattr(self.keys, key_attr), functools.partial(self._add, name, inp))
 
     def _add(self, name: str, inp, raw: bytes) -> None:
-        rec, _ = inp.offer(raw, time.monotonic_ns())
+        rec, _ = inp.offer(raw, stamp_ns())
         if rec is None:
             return
         now = time.monotonic()

@@ -26,6 +26,44 @@ depth) the tool can only be pushed in along its axis; the deeper it is, the
 faster it may pivot. Without this, a tiny sideways motion at the entry would
 ask the arm to swing the whole tool at once (the RCM problem is degenerate
 when the tip is at the entry point).
+
+**Follow mode, clutch and scale** (:class:`FollowMode`, driven through
+:meth:`Teleop.operate`, which both loops call). The operating states are named
+after the CRTK operating states, so that a dVRK user recognises them:
+
+==============  =============  ==================================================
+FollowState     CRTK state     what the arm does
+==============  =============  ==================================================
+``DISABLED``    DISABLED       nothing: no teleoperation motion (the loop may home)
+``ALIGNING``    ENABLED        waits for a still grip (CATCH_UP: moves the tip to it)
+``FOLLOWING``   ENABLED        the tip follows the grip, relative, scaled
+``CLUTCHED``    PAUSED         holds; the trainee repositions the grip
+``FAULT``       FAULT          nothing until :meth:`FollowMode.reset`
+==============  =============  ==================================================
+
+Transitions (:class:`Transition`): ``ENABLE`` (DISABLED -> ALIGNING), ``GRIP_STILL``
+(ALIGNING -> FOLLOWING once the grip has moved less than ``still_m`` for ``still_s``
+and, in ``AlignMode.CATCH_UP``, the tip is within ``align_radius_m`` of the grip's
+expected pose), ``CLUTCH_PRESS`` (ALIGNING or FOLLOWING -> CLUTCHED),
+``CLUTCH_RELEASE`` (CLUTCHED -> FOLLOWING, re-anchored), ``FAULT`` (any -> FAULT),
+``DISABLE`` (any but FAULT -> DISABLED) and ``RESET`` (FAULT -> DISABLED).
+
+Relative mapping: on entering FOLLOWING the grip position ``g0`` and the tip ``t0``
+(the tip of the commanded joints) are recorded; from then on the tip target is
+``t0 + scale * (grip - g0)``. The first target after a hand-over or a clutch release
+is therefore the tip itself: no jump. The scale (``SCALE_MIN`` 0.1 to ``SCALE_MAX``
+2, default 1) can be changed only while CLUTCHED or DISABLED
+(:class:`ScaleChangeRefused` otherwise). While CLUTCHED the haptic field is off and
+the grip feels only a gentle pull toward where the clutch was pressed
+(:func:`clutch_hold_force`).
+
+``AlignMode.CATCH_UP`` (the default): in ALIGNING the tip is brought, under the same
+shaping and speed cap as any target, to the grip's *expected pose* (the grip itself
+before the first engagement, where the Falcon driver's workspace mapping puts it;
+afterwards the last mapping, kept across a disable), so a session whose grip starts
+away from the tip (a scripted mock, a trainee who let go) still hands over where
+the grip is. ``AlignMode.HOLD``: the arm holds in ALIGNING and FOLLOWING starts once
+the grip is still, wherever it is (no catch-up at all).
 """
 
 from __future__ import annotations
@@ -45,6 +83,277 @@ class Phase(Enum):
     RCM = "rcm"
 
 
+#: the motion scale's allowed range (tip metres per grip metre) and default
+SCALE_MIN = 0.1
+SCALE_MAX = 2.0
+DEFAULT_SCALE = 1.0
+
+
+class FollowState(Enum):
+    """The follow mode's operating state (module docstring: the CRTK correspondence)."""
+
+    DISABLED = "disabled"
+    ALIGNING = "aligning"
+    FOLLOWING = "following"
+    CLUTCHED = "clutched"
+    FAULT = "fault"
+
+    @property
+    def crtk(self) -> str:
+        """The CRTK operating state this state corresponds to."""
+        return _CRTK[self]
+
+
+_CRTK = {
+    FollowState.DISABLED: "DISABLED",
+    FollowState.ALIGNING: "ENABLED",
+    FollowState.FOLLOWING: "ENABLED",
+    FollowState.CLUTCHED: "PAUSED",
+    FollowState.FAULT: "FAULT",
+}
+
+
+class Transition(Enum):
+    """The named transitions of :class:`FollowMode` (module docstring)."""
+
+    ENABLE = "enable"
+    GRIP_STILL = "grip_still"
+    CLUTCH_PRESS = "clutch_press"
+    CLUTCH_RELEASE = "clutch_release"
+    FAULT = "fault"
+    DISABLE = "disable"
+    RESET = "reset"
+
+
+class AlignMode(Enum):
+    CATCH_UP = "catch_up"  # the tip is brought to the grip's expected pose, then FOLLOWING
+    HOLD = "hold"  # the arm holds; FOLLOWING once the grip is still, wherever it is
+
+
+class FollowError(ValueError):
+    """Base of the follow mode's errors (each message says what was wrong)."""
+
+
+class FollowConfigError(FollowError):
+    """A follow-mode setting that cannot be used (named in the message)."""
+
+
+class ScaleOutOfRange(FollowError):
+    """A motion scale outside [SCALE_MIN, SCALE_MAX] or not a finite number."""
+
+
+class ScaleChangeRefused(FollowError):
+    """A scale change asked for while the arm follows the grip (only CLUTCHED or DISABLED allow it)."""
+
+    def __init__(self, state: FollowState, scale: float):
+        self.state = state
+        super().__init__(
+            f"the scale cannot change to {scale:g} while {state.name}: clutch (hold the clutch button) "
+            "or disable the follow mode first"
+        )
+
+
+class TransitionRefused(FollowError):
+    """A transition that the current state does not allow (e.g. ENABLE from FAULT before a RESET)."""
+
+
+def check_scale(scale: float) -> float:
+    """``scale`` as a float if it is a finite number in [SCALE_MIN, SCALE_MAX]; else :class:`ScaleOutOfRange`."""
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
+        raise ScaleOutOfRange(f"the motion scale must be a finite number, got {scale!r}")
+    if not SCALE_MIN <= scale <= SCALE_MAX:
+        raise ScaleOutOfRange(f"the motion scale must be in [{SCALE_MIN:g}, {SCALE_MAX:g}], got {scale:g}")
+    return float(scale)
+
+
+@dataclass(frozen=True)
+class FollowConfig:
+    """Settings of the follow mode (SI units)."""
+
+    scale: float = DEFAULT_SCALE
+    align_mode: AlignMode = AlignMode.CATCH_UP
+    still_s: float = 0.1  # the grip must stay within still_m for this long to engage
+    still_m: float = 5e-4
+    align_radius_m: float = 2e-4  # CATCH_UP: the tip within this of the grip's expected pose
+    hold_stiffness_n_m: float = 20.0  # CLUTCHED: the gentle pull toward the clutch point
+    hold_max_n: float = 0.5
+
+    def __post_init__(self) -> None:
+        try:
+            check_scale(self.scale)
+        except ScaleOutOfRange as exc:
+            raise FollowConfigError(str(exc)) from None
+        if not isinstance(self.align_mode, AlignMode):
+            raise FollowConfigError(f"align_mode must be an AlignMode, got {self.align_mode!r}")
+        for name in ("still_s", "still_m", "align_radius_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= 1.0):
+                raise FollowConfigError(f"{name} must be positive, finite and <= 1, got {v!r}")
+        for name in ("hold_stiffness_n_m", "hold_max_n"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 1000.0):
+                raise FollowConfigError(f"{name} must be finite and in [0, 1000], got {v!r}")
+
+
+def clutch_hold_force(
+    grip_m: npt.ArrayLike, clutch_point_m: npt.ArrayLike, stiffness_n_m: float, max_n: float
+) -> np.ndarray:
+    """The force on the grip while clutched (N, the frame of the positions): a spring of
+    ``stiffness_n_m`` toward the clutch point, its magnitude at most ``max_n``. The haptic
+    field is off while clutched; this is all the trainee feels."""
+    f = float(stiffness_n_m) * (np.asarray(clutch_point_m, dtype=float) - np.asarray(grip_m, dtype=float))
+    n = float(np.linalg.norm(f))
+    if not math.isfinite(n):
+        return np.zeros(3)
+    if n > max_n:
+        f = f * (max_n / n) if n > 0 else f
+    return f
+
+
+@dataclass(frozen=True)
+class FollowUpdate:
+    """One tick of the follow mode: the state after it, the tip target (None: hold the arm) and
+    the transition taken this tick, if any."""
+
+    state: FollowState
+    target_m: np.ndarray | None
+    transition: Transition | None = None
+    previous: FollowState | None = None  # the state before the transition (None: no transition)
+
+
+class FollowMode:
+    """The follow-mode state machine and the relative, scaled grip-to-tip mapping (module docstring).
+
+    Pure: no clock of its own (``now_s`` is passed in), no I/O."""
+
+    def __init__(self, config: FollowConfig = FollowConfig()):
+        self.config = config
+        self.state = FollowState.DISABLED
+        self.scale = float(config.scale)
+        self.anchor_grip_m: np.ndarray | None = None  # g0 (None until the first engagement)
+        self.anchor_tip_m: np.ndarray | None = None  # t0
+        self.clutch_point_m: np.ndarray | None = None  # the grip where the clutch was pressed
+        self.last_grip_m: np.ndarray | None = None
+        self.fault_reason = ""
+        self._still_since_s: float | None = None
+        self._still_at_m: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ named transitions
+
+    def _go(self, state: FollowState, transition: Transition) -> FollowUpdate:
+        prev, self.state = self.state, state
+        if state is not FollowState.ALIGNING:
+            self._still_since_s = None
+        return FollowUpdate(state, None, transition, prev)
+
+    def enable(self) -> FollowUpdate | None:
+        """DISABLED -> ALIGNING (None if already enabled); :class:`TransitionRefused` from FAULT."""
+        if self.state is FollowState.FAULT:
+            raise TransitionRefused(f"cannot enable the follow mode in FAULT ({self.fault_reason}): reset it first")
+        if self.state is not FollowState.DISABLED:
+            return None
+        self._still_since_s = None
+        return self._go(FollowState.ALIGNING, Transition.ENABLE)
+
+    def disable(self) -> FollowUpdate | None:
+        """Any state but FAULT -> DISABLED (None if already disabled or in FAULT, which only RESET leaves).
+        The mapping is kept: it gives the grip's expected pose when the follow mode is enabled again."""
+        if self.state in (FollowState.DISABLED, FollowState.FAULT):
+            return None
+        self.clutch_point_m = None
+        return self._go(FollowState.DISABLED, Transition.DISABLE)
+
+    def fault(self, reason: str) -> FollowUpdate | None:
+        """Any state -> FAULT (None if already in FAULT)."""
+        if self.state is FollowState.FAULT:
+            return None
+        self.fault_reason = reason
+        self.clutch_point_m = None
+        return self._go(FollowState.FAULT, Transition.FAULT)
+
+    def reset(self) -> FollowUpdate | None:
+        """FAULT -> DISABLED (None in any other state)."""
+        if self.state is not FollowState.FAULT:
+            return None
+        self.fault_reason = ""
+        return self._go(FollowState.DISABLED, Transition.RESET)
+
+    def set_scale(self, scale: float) -> float:
+        """Change the motion scale: only while CLUTCHED or DISABLED (:class:`ScaleChangeRefused`
+        otherwise; :class:`ScaleOutOfRange` outside [0.1, 2]). The kept mapping is re-anchored at
+        the last grip seen so that the grip's expected pose does not jump."""
+        s = check_scale(scale)
+        if self.state not in (FollowState.CLUTCHED, FollowState.DISABLED):
+            raise ScaleChangeRefused(self.state, s)
+        if self.anchor_grip_m is not None and self.last_grip_m is not None:
+            self.anchor_tip_m = self.expected_tip(self.last_grip_m)
+            self.anchor_grip_m = self.last_grip_m.copy()
+        self.scale = s
+        return s
+
+    # ------------------------------------------------------------------ the mapping
+
+    def expected_tip(self, grip_m: np.ndarray) -> np.ndarray:
+        """Where the mapping puts the tip for ``grip_m``: the grip itself before the first
+        engagement, else ``t0 + scale * (grip - g0)``."""
+        if self.anchor_grip_m is None or self.anchor_tip_m is None:
+            return np.array(grip_m, dtype=float)
+        return self.anchor_tip_m + self.scale * (grip_m - self.anchor_grip_m)
+
+    def _anchor(self, grip_m: np.ndarray, tip_m: np.ndarray) -> None:
+        self.anchor_grip_m = grip_m.copy()
+        self.anchor_tip_m = np.array(tip_m, dtype=float)
+
+    def _still(self, grip_m: np.ndarray, now_s: float) -> bool:
+        if self._still_at_m is None or self._still_since_s is None:
+            self._still_at_m, self._still_since_s = grip_m.copy(), now_s
+        elif float(np.linalg.norm(grip_m - self._still_at_m)) > self.config.still_m:
+            self._still_at_m, self._still_since_s = grip_m.copy(), now_s
+        return now_s - self._still_since_s >= self.config.still_s
+
+    def update(self, grip_m: npt.ArrayLike, tip_m: npt.ArrayLike, clutch_held: bool, now_s: float) -> FollowUpdate:
+        """One tick: ``grip_m`` the grip (workspace frame), ``tip_m`` the tip of the commanded joints,
+        ``clutch_held`` the clutch button's level. Returns the state and the tip target (None: hold)."""
+        grip = np.asarray(grip_m, dtype=float).reshape(3)
+        tip = np.asarray(tip_m, dtype=float).reshape(3)
+        self.last_grip_m = grip.copy()
+        st = self.state
+        if st in (FollowState.DISABLED, FollowState.FAULT):
+            return FollowUpdate(st, None)
+        if st is FollowState.CLUTCHED:
+            if clutch_held:
+                return FollowUpdate(st, None)
+            self._anchor(grip, tip)
+            self.clutch_point_m = None
+            u = self._go(FollowState.FOLLOWING, Transition.CLUTCH_RELEASE)
+            return FollowUpdate(u.state, tip.copy(), u.transition, u.previous)
+        if clutch_held:  # ALIGNING or FOLLOWING
+            self.clutch_point_m = grip.copy()
+            return self._go(FollowState.CLUTCHED, Transition.CLUTCH_PRESS)
+        if st is FollowState.FOLLOWING:
+            return FollowUpdate(st, self.expected_tip(grip))
+        # ALIGNING
+        still = self._still(grip, now_s)
+        if self.config.align_mode is AlignMode.HOLD:
+            if not still:
+                return FollowUpdate(st, None)
+        else:
+            expected = self.expected_tip(grip)
+            if not still or float(np.linalg.norm(expected - tip)) > self.config.align_radius_m:
+                return FollowUpdate(st, expected)
+        self._anchor(grip, tip)
+        u = self._go(FollowState.FOLLOWING, Transition.GRIP_STILL)
+        return FollowUpdate(u.state, tip.copy(), u.transition, u.previous)
+
+    def hold_force(self, grip_m: npt.ArrayLike) -> np.ndarray | None:
+        """The clutch's hold force on the grip while CLUTCHED (:func:`clutch_hold_force`), else None
+        (the loop renders the haptic field as usual)."""
+        if self.state is not FollowState.CLUTCHED or self.clutch_point_m is None:
+            return None
+        c = self.config
+        return clutch_hold_force(grip_m, self.clutch_point_m, c.hold_stiffness_n_m, c.hold_max_n)
+
+
 @dataclass(frozen=True)
 class TeleopStep:
     """One step's outcome. ``q_request`` is None when nothing should be requested."""
@@ -56,6 +365,7 @@ class TeleopStep:
     tip_error_m: float
     rcm_error_m: float
     event: str = ""  # "ENGAGED", "RELEASED", "ENGAGE_REFUSED:<why>", "IK_FAILED"
+    follow: FollowUpdate | None = None  # Teleop.operate: the follow mode's tick (state, target, transition)
 
 
 class Teleop:
@@ -71,6 +381,7 @@ class Teleop:
         period_s: float = 0.002,
         max_tip_speed_m_s: float = 0.05,
         max_pivot_rate_rad_s: float = 0.5,
+        follow: FollowConfig = FollowConfig(),
     ) -> None:
         for name, v in (
             ("period_s", period_s),
@@ -88,6 +399,7 @@ class Teleop:
         self.max_tip_error_m = float(max_tip_error_m)
         self.phase = Phase.FREE
         self.entry: np.ndarray | None = None
+        self.follow = FollowMode(follow)
 
     def _rcm_entry(self) -> np.ndarray:
         """The entry point of the RCM phase (recorded when it was engaged)."""
@@ -95,8 +407,18 @@ class Teleop:
             raise RuntimeError("the RCM phase has no entry point")
         return self.entry
 
-    def step(self, tip_target_m: npt.ArrayLike, q_current: npt.ArrayLike, button_pressed: bool = False) -> TeleopStep:
-        """Advance one loop tick; ``button_pressed`` is the entry button's press edge."""
+    def step(
+        self,
+        tip_target_m: npt.ArrayLike,
+        q_current: npt.ArrayLike,
+        button_pressed: bool = False,
+        dt_s: float | None = None,
+        *,
+        tip_m: np.ndarray | None = None,
+    ) -> TeleopStep:
+        """Advance one loop tick toward an absolute tip target; ``button_pressed`` is the entry
+        button's press edge, ``dt_s`` this tick's time budget (default ``period_s``); ``tip_m`` the tip
+        of ``q_current`` if the caller has it (saves computing it again)."""
         target = np.asarray(tip_target_m, dtype=float)
         q_current = np.asarray(q_current, dtype=float)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
@@ -104,7 +426,7 @@ class Teleop:
         event = ""
         if button_pressed:
             event = self._toggle(q_current)
-        target = self.shape_target(target, q_current)
+        target = self.shape_target(target, q_current, dt_s, tip_m=tip_m)
         if self.phase is Phase.FREE:
             r = self.solver.solve_free(target, q_current)
         else:
@@ -114,18 +436,60 @@ class Teleop:
             return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
         return TeleopStep(self.phase, r.q, self.entry, True, r.tip_error, r.rcm_error, event)
 
-    def shape_target(self, target: np.ndarray, q_current: npt.ArrayLike) -> np.ndarray:
-        """The tip target actually solved for this tick (see the module docstring)."""
+    def operate(
+        self,
+        grip_m: npt.ArrayLike,
+        q_current: npt.ArrayLike,
+        now_s: float,
+        *,
+        entry_pressed: bool = False,
+        clutch_held: bool = False,
+        dt_s: float | None = None,
+    ) -> TeleopStep:
+        """One tick of teleoperation through the follow mode (both loops call this).
+
+        ``grip_m`` is the grip in the workspace frame, ``q_current`` the commanded joints,
+        ``entry_pressed`` the entry button's press edge, ``clutch_held`` the clutch button's level,
+        ``dt_s`` this tick's time budget for the speed caps (default ``period_s``).
+        The follow mode gives the tip target (:meth:`FollowMode.update`); with no target (DISABLED,
+        FAULT, CLUTCHED, or ALIGNING in ``AlignMode.HOLD``) nothing is requested and the loop holds
+        the arm (``q_request`` None, ``ik_converged`` True, no IK_FAILED). The entry button keeps
+        its rules (:meth:`step`) in every state: it depends on the tip only."""
+        grip = np.asarray(grip_m, dtype=float)
+        q_current = np.asarray(q_current, dtype=float)
+        if grip.shape != (3,) or not np.all(np.isfinite(grip)):
+            return TeleopStep(self.phase, None, self.entry, False, math.inf, math.inf, "BAD_TARGET")
+        tip = self.solver.robot.tip(q_current)
+        u = self.follow.update(grip, tip, bool(clutch_held), float(now_s))
+        if u.target_m is None:
+            event = self._toggle(q_current) if entry_pressed else ""
+            return TeleopStep(self.phase, None, self.entry, True, 0.0, 0.0, event, u)
+        s = self.step(u.target_m, q_current, entry_pressed, dt_s, tip_m=tip)
+        return TeleopStep(s.phase, s.q_request, s.rcm_point, s.ik_converged, s.tip_error_m, s.rcm_error_m, s.event, u)
+
+    def shape_target(
+        self,
+        target: np.ndarray,
+        q_current: npt.ArrayLike,
+        dt_s: float | None = None,
+        *,
+        tip_m: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The tip target actually solved for this tick (see the module docstring); ``dt_s`` is the
+        tick's time budget (default ``period_s``), ``tip_m`` the tip of ``q_current`` if known."""
+        dt = self.period_s if dt_s is None else float(dt_s)
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt_s must be positive and finite, got {dt_s}")
         robot = self.solver.robot
-        tip = robot.tip(q_current)
+        tip = robot.tip(q_current) if tip_m is None else tip_m
         delta = target - tip
-        step_max = self.max_tip_speed_m_s * self.period_s
+        step_max = self.max_tip_speed_m_s * dt
         if self.phase is Phase.RCM:
             axis = robot.tool_axis(q_current)  # toward the tip, i.e. into the body
             along = float(np.dot(delta, axis))
             perp = delta - along * axis
             depth = max(0.0, float(np.dot(tip - self._rcm_entry(), axis)))
-            perp_max = self.max_pivot_rate_rad_s * depth * self.period_s
+            perp_max = self.max_pivot_rate_rad_s * depth * dt
             n = float(np.linalg.norm(perp))
             if n > perp_max:
                 perp = perp * (perp_max / n)

@@ -11,7 +11,7 @@ from bench.__main__ import available
 
 
 def test_there_are_benchmarks():
-    assert {"gate", "ik", "faults", "recording", "viewer", "network", "session_overhead"} <= set(available())
+    assert {"gate", "ik", "faults", "recording", "viewer", "network", "session_overhead", "haptics"} <= set(available())
 
 
 @pytest.mark.parametrize("name", available())

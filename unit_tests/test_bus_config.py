@@ -31,7 +31,7 @@ from drivers.bus_config import (
     role_config,
     role_config_text,
 )
-from drivers.zenoh_acl import allowed_puts, common_name_for, lab_acl
+from drivers.zenoh_acl import ROLES, allowed_puts, common_name_for, lab_acl
 from twin.cli import main as cli_main
 from twin.lab.certs import (
     CertificateError,
@@ -317,6 +317,12 @@ def test_the_lab_acl_lets_each_role_put_only_on_its_own_keys():
     zenoh.Config().insert_json5("access_control", json.dumps(acl))  # Zenoh accepts it
 
 
+def test_only_the_twin_and_the_router_may_put_haptic_guidance():
+    acl = lab_acl(KEYS, approvers=["twin"], operators=["operator"], extra_subjects=["viewer-2"])
+    allowed = {cn for cn in (*ROLES, "viewer-2", "intruder") if KEYS.falcon_guidance in allowed_puts(acl, cn)}
+    assert allowed == {"twin", "router"}
+
+
 def test_approvers_and_operators_are_the_labs_choice():
     acl = lab_acl(KEYS, approvers=["twin-b"], operators=["nurse", "surgeon"])
     assert KEYS.approved_command in allowed_puts(acl, "twin-b")
@@ -460,7 +466,7 @@ def test_every_node_takes_the_bus_options():
         p = argparse.ArgumentParser()
         importlib.import_module(module).add_arguments(p)
         options = {o for a in p._actions for o in a.option_strings}
-        assert {"--listen", "--connect", "--zenoh-config", "--insecure-network"} <= options, module
+        assert {"--listen", "--connect", "--zenoh-config", "--insecure-network", "--time-base"} <= options, module
 
 
 def test_role_files_refuse_mixed_layouts_and_set_a_bounded_wait_for_the_router(certs):
@@ -474,3 +480,73 @@ def test_role_files_refuse_mixed_layouts_and_set_a_bounded_wait_for_the_router(c
         role_config("router", certs.directory, router="tls/10.0.0.2:7447")
     with pytest.raises(BusConfigError, match="unknown role"):
         role_config("robot", certs.directory)
+
+
+# ----------------------------------------------------------------------------- the time base
+
+
+@pytest.fixture
+def _restore_time_base():
+    from drivers import clock
+
+    yield
+    clock.set_time_base("monotonic")
+
+
+def test_the_time_base_is_the_option_else_the_files_metadata_else_monotonic(tmp_path, certs):
+    from drivers.clock import TimeBase
+
+    assert plan_from_args(_args([]), "falcon").time_base is TimeBase.MONOTONIC
+    assert plan_from_args(_args(["--time-base", "synced"]), "falcon").time_base is TimeBase.SYNCED
+    f = tmp_path / "falcon.json5"
+    f.write_text(
+        role_config_text(
+            "falcon", role_config("falcon", certs.directory, router="tls/127.0.0.1:7447", time_base="synced")
+        )
+    )
+    assert "// pcnl_time_base: what record stamps are" in f.read_text()
+    plan = plan_bus("falcon", config_file=f)
+    assert plan.time_base is TimeBase.SYNCED and "time base synced" in plan.describe()
+    assert plan_from_args(_args(["--zenoh-config", str(f), "--time-base", "synced"]), "falcon").time_base.value == (
+        "synced"
+    )
+    with pytest.raises(BusConfigError, match="contradicts the file's metadata.pcnl_time_base synced"):
+        plan_from_args(_args(["--zenoh-config", str(f), "--time-base", "monotonic"]), "falcon")
+    bad = tmp_path / "bad.json5"
+    bad.write_text(json.dumps({"metadata": {"pcnl_time_base": "gps"}}))
+    with pytest.raises(BusConfigError, match=r"metadata.pcnl_time_base: unknown time base 'gps'"):
+        plan_bus("falcon", config_file=bad)
+    with pytest.raises(BusConfigError, match="unknown time base"):
+        role_config("falcon", certs.directory, time_base="gps")
+    assert "metadata" not in role_config("falcon", certs.directory)
+
+
+def test_a_nodes_bus_sets_the_process_time_base_before_it_opens(_restore_time_base):
+    from drivers import clock
+
+    key = AuthKey.generate()
+    bus = bus_from_args(_args(["--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--time-base", "synced"]), "falcon")
+    try:
+        assert clock.time_base() is clock.TimeBase.SYNCED
+        rec = wire.decode(wire.Encoder("x", key).encode(wire.FalconForce((0.0, 0.0, 0.0))), key)
+        assert rec.flags & wire.RecordFlags.SYNCED_TIME
+    finally:
+        bus.close()
+    # a test's or a bench's own bus (open_bus) keeps the process's time base
+    clock.set_time_base("monotonic")
+    from drivers.bus_config import open_bus
+
+    with open_bus(plan_bus("falcon", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"], time_base="synced")):
+        assert clock.time_base() is clock.TimeBase.MONOTONIC
+
+
+def test_zenoh_config_writes_the_synced_time_base_for_a_lab_unless_told(tmp_path, certs, capsys):
+    from drivers.clock import TimeBase
+
+    out = tmp_path / "twin.json5"
+    args = ["zenoh-config", "--role", "twin", "--tls-dir", str(certs.directory), "--router", "tls/10.0.0.5:7447"]
+    assert cli_main([*args, "--out", str(out)]) == 0
+    assert "time base synced" in capsys.readouterr().out
+    assert plan_bus("twin", config_file=out).time_base is TimeBase.SYNCED
+    assert cli_main([*args, "--out", str(out), "--force", "--time-base", "monotonic"]) == 0
+    assert plan_bus("twin", config_file=out).time_base is TimeBase.MONOTONIC

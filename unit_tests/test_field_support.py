@@ -33,6 +33,21 @@ def line_field(**kw) -> PotentialField:
     return PotentialField.from_demonstrations([straight_path()], GEOMETRY, **kw)
 
 
+def baked_vertical_field(stiffness_n_per_m: float = 600.0, x_m: float = 0.18):
+    """A small baked field (with a content hash) pulling toward a vertical expert path at (x_m, 0)
+    through the default Falcon workspace: for the tests of the haptics rendered beside the Falcon."""
+    from haptics import GridSpec, bake_field
+
+    s = np.linspace(0.0, 0.08, 161)
+    pts = np.stack([np.full_like(s, x_m), np.zeros_like(s), 0.20 - s], axis=1)
+    field = PotentialField(pts, stiffness_n_per_m, 1.5e-3, -0.15 * s, 2.0)
+    field.provenance = {
+        "demo_checksums": ("vertical", f"{x_m:.4f}"),
+        "params": {"sigma_m": 1.5e-3, "profile": {"port_n_per_m": stiffness_n_per_m}},
+    }
+    return bake_field(field, GridSpec.covering((0.15, -0.03, 0.10), (0.21, 0.03, 0.22), 0.002))
+
+
 def random_field(
     rng: np.random.Generator, n: int, spread_m: float = 0.01, per_point: bool = True, **kw
 ) -> PotentialField:

@@ -87,6 +87,21 @@ def prime_warm_start(solver: RcmSolver, ups) -> np.ndarray:
 joint_fraction = st.floats(0.02, 0.98)
 
 
+@settings(max_examples=25, deadline=None)
+@given(
+    limits=st.sampled_from(sorted(LIMITS)),
+    fractions=st.lists(joint_fraction, min_size=6, max_size=6),
+    dc=st.floats(0.0, 0.15),
+)
+def test_cold_solves_with_restarts_agree_with_the_python_loop(needs_kernel, limits, fractions, dc):
+    lim = LIMITS[limits]
+    q_true = lim.lower_array + np.array(fractions) * (lim.upper_array - lim.lower_array)
+    robot = Meca500()
+    tip, c = robot.tip(q_true), robot.point_on_tool(q_true, dc)
+    sc, sp = pair(lim)
+    assert_same(sc.solve_cold(tip, c, np.zeros(6), max_restarts=4), sp.solve_cold(tip, c, np.zeros(6), max_restarts=4))
+
+
 @settings(max_examples=80, deadline=None)
 @given(
     limits=st.sampled_from(sorted(LIMITS)),

@@ -68,6 +68,51 @@ def test_cold_solve_from_the_zero_pose_mostly_succeeds_thanks_to_the_step_bound(
     assert ok > ok_unbounded
 
 
+def test_a_cold_solve_from_zero_with_restarts_reaches_at_least_99_percent_of_targets(robot, solver):
+    """As bench/bench_ik.py defines cold (q = 0, tip and the tool point 80 mm from frame 6 of a random
+    in-limit configuration), with other targets than the bench's: solve_cold restarts from its seeds."""
+    rng = np.random.default_rng(14)
+    n, ok, single = 300, 0, 0
+    for _ in range(n):
+        q = random_q_in_limits(rng, margin_fraction=0.1)
+        tip, c = robot.tip(q), robot.point_on_tool(q, 0.08)
+        single += solver.solve(tip, c, np.zeros(6)).converged
+        r = solver.solve_cold(tip, c, np.zeros(6))
+        if r.converged:
+            ok += 1
+            assert np.linalg.norm(robot.tip(r.q) - tip) < 1e-6 and shaft_distance(robot, r.q, c) < 1e-6
+            assert DEFAULT_LIMITS.contains(r.q, strict=True)
+    assert ok >= 0.99 * n, f"{ok}/{n} cold solves converged"
+    assert ok > single  # the restarts are what makes the difference
+
+
+def test_a_cold_solve_that_converges_from_its_start_is_the_plain_solve(robot):
+    a, b = RcmSolver(robot), RcmSolver(robot)
+    q = np.array([0.2, 0.3, -0.2, 0.1, 0.4, 0.0])
+    tip, c = robot.tip(q), robot.point_on_tool(q, 0.08)
+    ra, rb = a.solve(tip, c, q + 0.05), b.solve_cold(tip, c, q + 0.05)
+    assert ra.converged and rb.converged and ra.iterations == rb.iterations
+    assert np.array_equal(ra.q, rb.q)
+
+
+def test_a_cold_solve_of_an_unreachable_target_tries_every_seed_and_returns_its_best_effort(solver):
+    far = [1.0, 1.0, 1.0]
+    r = solver.solve_cold(far, [0.95, 0.95, 0.97], max_restarts=3, max_iterations=50)
+    assert not r.converged and r.iterations == 4 * 50
+    assert DEFAULT_LIMITS.contains(r.q, strict=True)
+    plain = solver.solve(far, [0.95, 0.95, 0.97], np.zeros(6), max_iterations=50)
+    assert r.tip_error**2 + r.rcm_error**2 <= plain.tip_error**2 + plain.rcm_error**2
+
+
+def test_the_seed_configurations_are_fixed_and_inside_the_limits():
+    from ik.rcm import COLD_SEEDS, seed_configurations
+
+    seeds = seed_configurations(MODIFIED_LIMITS)
+    assert len(seeds) == COLD_SEEDS and seeds == seed_configurations(MODIFIED_LIMITS)
+    assert all(MODIFIED_LIMITS.contains(np.array(q), strict=True) for q in seeds)
+    assert len({tuple(q) for q in seeds}) == COLD_SEEDS
+
+
 def test_tracking_one_millimetre_steps_converges_in_a_few_iterations(robot, solver):
     start = ENTRY - [0.0, 0.0, 0.01]  # 10 mm inserted: the two task points are well apart
     q = solver.solve(start, ENTRY, solver.solve_free(ENTRY + [0, 0, 0.01], UPRIGHT_GUESS_Q).q).q

@@ -225,6 +225,86 @@ def test_records_after_close_are_refused_loudly(tmp_path):
         r.record_json("x", {}, 1)
 
 
+def test_records_offered_after_a_write_error_are_each_counted_as_lost(tmp_path):
+    r = open_session(tmp_path, flush_interval_s=0.05)
+    full = os.open("/dev/full", os.O_WRONLY)
+    try:
+        os.dup2(full, r._fh.fileno())
+    finally:
+        os.close(full)
+    deadline = time.monotonic() + 10.0
+    while r.error is None and time.monotonic() < deadline:
+        r.record_bus("k", b"x" * 1000, 1, 1)
+        time.sleep(0.01)
+    assert r.error is not None
+    before = r.lost
+    for i in range(50):
+        r.record_bus("k", b"y", i, i)
+        r.record_tick(report(i))
+    r.record_bus_batch("k", [b"a", b"b", b"c"], 7)
+    assert r.lost == before + 103  # counted on the caller's thread, none queued and forgotten
+    assert r.close().lost == before + 103
+
+
+def test_a_record_that_cannot_be_encoded_is_lost_and_reported_and_the_writer_goes_on(tmp_path):
+    problems = []
+    r = open_session(tmp_path, on_problem=lambda code, text: problems.append((code, text)))
+    r.record_bus("k", b"first", 1, 1)
+    r.record_bus("k", None, 2, 2)  # type: ignore[arg-type]  # a caller's bug: not bytes
+    r.record_json("x", {"bad": float("nan")}, 3)  # not JSON
+    r.record_bus("k", b"last", 4, 4)
+    stats = r.close()
+    assert stats.error is None and stats.lost == 2
+    assert [code for code, _ in problems].count("RECORDING_LOST") >= 2, problems
+    assert [data for _, _, _, data in open_recording(r.path).messages(["k"])] == [b"first", b"last"]
+
+
+def test_the_writer_thread_hands_the_gil_over_with_a_real_sleep_between_short_slices(tmp_path, monkeypatch):
+    import twin.recording.writer as writer_mod
+
+    pauses: list[float] = []
+    real_sleep = time.sleep
+
+    class _Time:  # the writer module's view of `time`: the same clock, its sleeps noted
+        def __getattr__(self, name):
+            return getattr(time, name)
+
+        @staticmethod
+        def sleep(s: float) -> None:
+            pauses.append(s)
+            real_sleep(s)
+
+    monkeypatch.setattr(writer_mod, "WRITER_SLICE_S", 0.0)  # every slice ends at once: a pause per 4 records
+    monkeypatch.setattr(writer_mod, "time", _Time())
+    r = open_session(tmp_path)
+    for i in range(400):
+        r.record_bus("k", b"x" * 100, i, i)
+    stats = r.close()
+    assert stats.lost == 0 and stats.records == 400
+    # sleep(0) would keep the GIL on this thread (it takes it back before the waiting one runs)
+    assert len(pauses) >= 50 and all(s > 0 for s in pauses), pauses[:5]
+
+
+def test_a_recording_bus_whose_recorder_is_closed_still_delivers_everything(tmp_path):
+    from drivers.bus import LocalBus
+    from twin.recording.bus import RecordingBus
+
+    r = open_session(tmp_path)
+    r.close()
+    got = []
+    with LocalBus() as inner:
+        bus = RecordingBus(inner, r)
+        box = bus.mailbox("a", 8)
+        bus.subscribe("b", got.append)
+        bus.publish("a", b"to the mailbox")
+        bus.publish("b", b"to the subscriber")
+        inner.flush()
+        assert box.drain() == [b"to the mailbox"]
+        assert got == [b"to the subscriber"]
+    # two publishes, one drain, one delivery: each refused by the closed recorder, counted
+    assert bus.record_errors == 4
+
+
 # ------------------------------------------------------------------ crash safety
 
 CHILD = textwrap.dedent(

@@ -1,12 +1,33 @@
-"""Teleoperation phases (section 4.4) and the sheath-like shaping of the operator's target."""
+"""Teleoperation phases (section 4.4), the sheath-like shaping of the operator's target, and the follow
+mode (CRTK-style states, clutch, relative scaled mapping)."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ik import RcmSolver
-from twin.teleop import Phase, Teleop
+from twin.teleop import (
+    SCALE_MAX,
+    SCALE_MIN,
+    AlignMode,
+    FollowConfig,
+    FollowConfigError,
+    FollowMode,
+    FollowState,
+    Phase,
+    ScaleChangeRefused,
+    ScaleOutOfRange,
+    Teleop,
+    Transition,
+    TransitionRefused,
+    clutch_hold_force,
+)
 from twin.trainee import SimulatedTrainee, TraineeParams
 
 
@@ -97,3 +118,245 @@ def test_the_simulated_trainee_presses_once_and_is_pushed_by_the_haptic_force():
         xa = a.step(i * dt, dt, (0.0, 0.0, 0.0))
         xb = b.step(i * dt, dt, (2.0, 0.0, 0.0))
     assert xb[0] - xa[0] == pytest.approx(2.0 / TraineeParams().hand_stiffness_n_m, rel=0.1)
+
+
+# --------------------------------------------------------------------------- follow mode, clutch and scale
+
+finite_m = st.floats(-0.5, 0.5, allow_nan=False, allow_infinity=False)
+point = st.tuples(finite_m, finite_m, finite_m).map(np.array)
+DT = 0.002
+
+
+def followed(config: FollowConfig | None = None, grip=(0.0, 0.0, 0.0), tip=(0.1, 0.0, 0.1)) -> FollowMode:
+    """A follow mode handed over with the grip at ``grip`` and the tip at ``tip`` (HOLD: no catch-up)."""
+    f = FollowMode(dataclasses.replace(config or FollowConfig(), align_mode=AlignMode.HOLD))
+    f.enable()
+    t = 0.0
+    while f.state is FollowState.ALIGNING:
+        f.update(grip, tip, False, t)
+        t += DT
+        assert t < 1.0
+    return f
+
+
+def test_the_states_are_named_after_the_crtk_operating_states():
+    assert {s.name: s.crtk for s in FollowState} == {
+        "DISABLED": "DISABLED",
+        "ALIGNING": "ENABLED",
+        "FOLLOWING": "ENABLED",
+        "CLUTCHED": "PAUSED",
+        "FAULT": "FAULT",
+    }
+
+
+def test_every_transition_of_the_follow_mode():
+    f = FollowMode(FollowConfig(align_mode=AlignMode.HOLD, still_s=0.1))
+    tip, grip = np.array([0.1, 0.0, 0.1]), np.zeros(3)
+    assert f.state is FollowState.DISABLED and f.update(grip, tip, False, 0.0).target_m is None
+    u = f.enable()
+    assert (u.previous, u.state, u.transition) == (FollowState.DISABLED, FollowState.ALIGNING, Transition.ENABLE)
+    assert f.enable() is None  # already enabled
+    transitions = [f.update(grip, tip, False, k * DT).transition for k in range(60)]
+    assert transitions.count(Transition.GRIP_STILL) == 1 and f.state is FollowState.FOLLOWING
+    u = f.update(grip, tip, True, 1.0)
+    assert (u.previous, u.state, u.transition) == (FollowState.FOLLOWING, FollowState.CLUTCHED, Transition.CLUTCH_PRESS)
+    u = f.update(grip, tip, False, 1.1)
+    assert (u.state, u.transition) == (FollowState.FOLLOWING, Transition.CLUTCH_RELEASE)
+    u = f.disable()
+    assert (u.previous, u.state, u.transition) == (FollowState.FOLLOWING, FollowState.DISABLED, Transition.DISABLE)
+    assert f.disable() is None
+    f.enable()
+    u = f.update(grip, tip, True, 2.0)  # the clutch pressed while aligning
+    assert (u.previous, u.state, u.transition) == (FollowState.ALIGNING, FollowState.CLUTCHED, Transition.CLUTCH_PRESS)
+    u = f.fault("the measured arm diverged")
+    assert (u.previous, u.state, u.transition) == (FollowState.CLUTCHED, FollowState.FAULT, Transition.FAULT)
+    assert f.fault("again") is None and f.disable() is None  # only RESET leaves FAULT
+    with pytest.raises(TransitionRefused, match="reset it first"):
+        f.enable()
+    assert f.update(grip, tip, True, 3.0).target_m is None and f.state is FollowState.FAULT
+    u = f.reset()
+    assert (u.previous, u.state, u.transition) == (FollowState.FAULT, FollowState.DISABLED, Transition.RESET)
+    assert f.reset() is None
+
+
+@pytest.mark.parametrize("state", [FollowState.DISABLED, FollowState.ALIGNING, FollowState.FOLLOWING])
+def test_a_fault_is_reached_from_every_state(state):
+    f = followed() if state is FollowState.FOLLOWING else FollowMode()
+    if state is FollowState.ALIGNING:
+        f.enable()
+    assert f.state is state
+    assert f.fault("x").state is FollowState.FAULT
+
+
+def test_aligning_waits_for_a_still_grip():
+    f = FollowMode(FollowConfig(align_mode=AlignMode.HOLD, still_s=0.1, still_m=5e-4))
+    f.enable()
+    tip = np.array([0.1, 0.0, 0.1])
+    for k in range(200):  # the grip moves 10 mm/s: 2e-5 m per tick, but it never stays within 0.5 mm for 0.1 s
+        assert f.update([k * 2e-5 * 2, 0.0, 0.0], tip, False, k * DT).target_m is None
+    assert f.state is FollowState.ALIGNING
+
+
+def test_catch_up_alignment_brings_the_tip_to_the_grip_before_it_hands_over():
+    f = FollowMode(FollowConfig())  # CATCH_UP, the default
+    f.enable()
+    grip, tip = np.array([0.2, 0.0, 0.15]), np.array([0.18, 0.0, 0.16])
+    u = f.update(grip, tip, False, 0.0)
+    np.testing.assert_allclose(u.target_m, grip)  # before the first hand-over: the grip itself
+    for k in range(1, 200):
+        assert f.update(grip, tip, False, k * DT).state is FollowState.ALIGNING  # the tip is not there yet
+    u = f.update(grip, grip + 1e-4, False, 1.0)
+    assert u.transition is Transition.GRIP_STILL
+    np.testing.assert_allclose(u.target_m, grip + 1e-4)  # the first target is the tip: no jump
+
+
+@settings(max_examples=200, deadline=None)
+@given(g0=point, t0=point, moves=st.lists(point, min_size=1, max_size=5), scale=st.floats(SCALE_MIN, SCALE_MAX))
+def test_following_is_relative_to_the_engagement_and_scaled(g0, t0, moves, scale):
+    f = followed(FollowConfig(scale=scale), grip=g0, tip=t0)
+    assert f.state is FollowState.FOLLOWING
+    for g in moves:
+        u = f.update(g, t0 + 0.01, False, 5.0)  # wherever the tip is now: the target is the mapping's
+        np.testing.assert_allclose(u.target_m, t0 + scale * (g - g0), atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(g0=point, t0=point, g_clutch=point, g_release=point, tip_release=point, after=point)
+def test_a_clutch_holds_and_its_release_re_anchors_with_no_jump(g0, t0, g_clutch, g_release, tip_release, after):
+    f = followed(grip=g0, tip=t0)
+    u = f.update(g_clutch, t0, True, 5.0)
+    assert u.state is FollowState.CLUTCHED and u.target_m is None
+    np.testing.assert_allclose(f.clutch_point_m, g_clutch)
+    assert f.update(g_release, t0, True, 5.1).target_m is None  # the grip repositions, the arm holds
+    u = f.update(g_release, tip_release, False, 5.2)
+    assert u.transition is Transition.CLUTCH_RELEASE
+    np.testing.assert_allclose(u.target_m, tip_release)  # the first target after the release is the tip
+    u = f.update(after, tip_release, False, 5.3)
+    np.testing.assert_allclose(u.target_m, tip_release + (after - g_release), atol=1e-12)
+
+
+def test_the_scale_changes_only_while_clutched_or_disabled():
+    f = FollowMode()
+    assert f.set_scale(0.5) == 0.5  # DISABLED
+    f.enable()
+    with pytest.raises(ScaleChangeRefused, match="ALIGNING"):
+        f.set_scale(1.0)
+    f = followed()
+    with pytest.raises(ScaleChangeRefused, match="FOLLOWING") as e:
+        f.set_scale(0.5)
+    assert e.value.state is FollowState.FOLLOWING and f.scale == 1.0
+    f.update([0.0, 0.0, 0.0], [0.1, 0.0, 0.1], True, 5.0)
+    assert f.set_scale(0.25) == 0.25  # CLUTCHED
+    u = f.update([0.01, 0.0, 0.0], [0.1, 0.0, 0.1], False, 5.1)  # release: re-anchored at the new scale
+    u = f.update([0.03, 0.0, 0.0], [0.1, 0.0, 0.1], False, 5.2)
+    np.testing.assert_allclose(u.target_m, [0.1 + 0.25 * 0.02, 0.0, 0.1])
+    f.fault("x")
+    with pytest.raises(ScaleChangeRefused, match="FAULT"):
+        f.set_scale(1.0)
+
+
+@pytest.mark.parametrize("bad", [0.09, 2.01, 0.0, -1.0, math.nan, math.inf, True, "1"])
+def test_a_scale_out_of_range_is_refused_in_every_state(bad):
+    with pytest.raises(ScaleOutOfRange):
+        FollowMode().set_scale(bad)
+    with pytest.raises(FollowConfigError, match="scale"):
+        FollowConfig(scale=bad)
+
+
+def test_a_scale_change_while_disabled_keeps_the_expected_pose_of_the_last_grip():
+    f = followed(grip=(0.0, 0.0, 0.0), tip=(0.1, 0.0, 0.1))
+    f.update([0.02, 0.0, 0.0], [0.12, 0.0, 0.1], False, 5.0)
+    f.disable()
+    before = f.expected_tip(np.array([0.02, 0.0, 0.0]))
+    f.set_scale(2.0)
+    np.testing.assert_allclose(f.expected_tip(np.array([0.02, 0.0, 0.0])), before)
+
+
+@settings(max_examples=200, deadline=None)
+@given(grip=point, clutch=point, k=st.floats(0.0, 100.0), fmax=st.floats(0.0, 2.0))
+def test_the_clutch_hold_force_pulls_toward_the_clutch_point_and_is_bounded(grip, clutch, k, fmax):
+    f = clutch_hold_force(grip, clutch, k, fmax)
+    assert np.linalg.norm(f) <= fmax + 1e-12
+    assert np.dot(f, clutch - grip) >= 0.0
+    np.testing.assert_allclose(clutch_hold_force(clutch, clutch, k, fmax), 0.0)
+
+
+def test_while_clutched_the_field_is_off_and_only_the_gentle_hold_is_felt():
+    f = followed(FollowConfig(hold_stiffness_n_m=20.0, hold_max_n=0.5))
+    assert f.hold_force([0.0, 0.0, 0.0]) is None  # following: the loop renders the field
+    f.update([0.0, 0.0, 0.0], [0.1, 0.0, 0.1], True, 5.0)
+    np.testing.assert_allclose(f.hold_force([0.01, 0.0, 0.0]), [-0.2, 0.0, 0.0])
+    np.testing.assert_allclose(np.linalg.norm(f.hold_force([0.1, 0.0, 0.0])), 0.5)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [dict(still_s=0.0), dict(still_m=math.nan), dict(align_radius_m=-1.0), dict(hold_max_n=-0.1), dict(align_mode="x")],
+)
+def test_bad_follow_settings_are_refused_by_name(bad):
+    with pytest.raises(FollowConfigError, match=next(iter(bad))):
+        FollowConfig(**bad)
+
+
+def handed_over(teleop, q, t=0.0):
+    """Operate with the grip held at the tip until the follow mode hands over; returns the time."""
+    teleop.follow.enable()
+    tip = teleop.solver.robot.tip(q)
+    while teleop.follow.state is not FollowState.FOLLOWING:
+        s = teleop.operate(tip, q, t)
+        assert s.q_request is not None or s.follow.transition is not None
+        t += DT
+        assert t < 1.0
+    return t
+
+
+def operate_to(teleop, q, grip, t, ticks, clutch=False, press_at=None):
+    for i in range(ticks):
+        s = teleop.operate(grip, q, t, entry_pressed=(i == press_at), clutch_held=clutch)
+        t += DT
+        if s.q_request is not None:
+            q = s.q_request
+    return q, t
+
+
+@pytest.mark.parametrize("phase", [Phase.FREE, Phase.RCM])
+def test_a_clutch_in_each_phase_holds_the_arm_and_the_release_hands_back_without_a_jump(teleop, default_scene, phase):
+    robot = default_scene.robot()
+    port = default_scene.port.center_m
+    q = walk(teleop, default_scene.home_q, port, 600)  # to the port (the absolute path of the procedure)
+    if phase is Phase.RCM:
+        q = walk(teleop, q, port, 1, press_at=0)
+    assert teleop.phase is phase
+    t = handed_over(teleop, q)
+    axis = robot.tool_axis(q)
+    grip0 = robot.tip(q)
+    q, t = operate_to(teleop, q, grip0 + 0.004 * axis, t, 100)  # 4 mm along the tool (in, or down outside)
+    tip_clutch = robot.tip(q)
+    s = teleop.operate(grip0 + 0.004 * axis, q, t, clutch_held=True)
+    assert s.follow.state is FollowState.CLUTCHED and s.q_request is None and s.ik_converged and not s.event
+    for k in range(50):  # the grip goes back 20 mm while clutched: nothing is requested
+        s = teleop.operate(grip0 - 0.02 * axis * k / 49, q, t + k * DT, clutch_held=True)
+        assert s.q_request is None
+    t += 50 * DT
+    s = teleop.operate(grip0 - 0.02 * axis, q, t, clutch_held=False)
+    assert s.follow.transition is Transition.CLUTCH_RELEASE
+    np.testing.assert_allclose(robot.tip(s.q_request), tip_clutch, atol=1e-4)  # no jump at the release
+    q, t = operate_to(teleop, s.q_request, grip0 - 0.02 * axis + 0.003 * axis, t + DT, 100)
+    np.testing.assert_allclose(robot.tip(q), tip_clutch + 0.003 * axis, atol=2e-4)  # relative to the release
+    assert teleop.phase is phase  # the procedure's phase is the clutch's business no more than before
+
+
+def test_the_entry_button_keeps_its_rule_while_the_follow_mode_holds(teleop, default_scene):
+    port = default_scene.port.center_m
+    q = walk(teleop, default_scene.home_q, port, 600)
+    teleop.follow.enable()
+    s = teleop.operate(port, q, 0.0, entry_pressed=True, clutch_held=True)
+    assert s.event == "ENGAGED" and teleop.phase is Phase.RCM and s.q_request is None
+
+
+def test_a_tick_shorter_than_the_period_moves_the_tip_proportionally_less(teleop, default_scene):
+    robot = default_scene.robot()
+    q = default_scene.home_q
+    tip = robot.tip(q)
+    s = teleop.step(tip + [0.05, 0, 0], q, dt_s=0.001)
+    assert np.linalg.norm(robot.tip(s.q_request) - tip) == pytest.approx(teleop.max_tip_speed_m_s * 0.001, abs=1e-6)

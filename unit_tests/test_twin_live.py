@@ -7,6 +7,7 @@ records carry real CLOCK_MONOTONIC stamps (or stamps set in the past for stalene
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -25,6 +26,8 @@ from drivers.wire import (
     FalconForce,
     FalconState,
     GateVerdict,
+    GuidanceMode,
+    HapticGuidance,
     Keys,
     OperatorCommand,
     OperatorOp,
@@ -32,9 +35,12 @@ from drivers.wire import (
     RobotState,
     TwinStatus,
 )
+from haptics.field_file import baked_content_hash
 from twin.live import LiveConfig, LiveConfigError, Stage, TwinLoop
 from twin.meshtools import inside
 from twin.teleop import Phase
+
+from .test_field_support import baked_vertical_field
 
 READY = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.ARMED)
 KEY = AuthKey.generate()
@@ -52,13 +58,15 @@ class Rig:
 
     opened: list[Rig] = []
 
-    def __init__(self, scene, gate, world, **config):
+    def __init__(self, scene, gate, world, field=None, **config):
+        field = StubField() if field is None else field
         self.bus = LocalBus()
         Rig.opened.append(self)
         self.keys = Keys("livetest")
         config.setdefault("go_home", False)
+        config.setdefault("haptics_at", "twin")  # the stub field is evaluated by the twin (where it was is the test)
         self.loop = TwinLoop(
-            self.bus, scene, LiveConfig(**config), key=KEY, keys=self.keys, gate=gate, world=world, field=StubField()
+            self.bus, scene, LiveConfig(**config), key=KEY, keys=self.keys, gate=gate, world=world, field=field
         )
         self.falcon_enc, self.robot_enc = Encoder("falcon-driver", KEY), Encoder("meca500-driver", KEY)
         self.operator_enc = Encoder("operator", KEY)
@@ -356,6 +364,55 @@ def test_no_guidance_force_while_approvals_are_blocked(default_scene, safety_gat
     assert rig.forces[-1].force_workspace_n == pytest.approx(tuple(tip), abs=1e-6)
 
 
+def falcon_rendered_rig(default_scene, safety_gate, world, **config):
+    """A rig whose guidance is rendered by the Falcon driver, listening to the guidance records too."""
+    rig = Rig(default_scene, safety_gate, world, field=baked_vertical_field(), haptics_at="falcon", **config)
+    rig.guidance = []
+    dec = Decoder(HapticGuidance, KEY)
+    rig.bus.subscribe(rig.keys.falcon_guidance, lambda b: rig.guidance.append(dec.decode(b).message))
+    return rig
+
+
+def test_with_haptics_at_the_falcon_the_twin_names_its_field_and_sends_no_guidance_force(
+    default_scene, safety_gate, world
+):
+    rig = falcon_rendered_rig(default_scene, safety_gate, world)
+    q = np.asarray(default_scene.home_q)
+    tip = default_scene.robot().tip(q)
+    rig.arm(q)
+    rig.falcon(tip)
+    rig.tick()
+    assert rig.guidance and rig.guidance[-1].field_hash == baked_content_hash(rig.loop.field)
+    for _ in range(3):
+        rig.arm(q)
+        rig.falcon(tip)
+        result = rig.tick()
+    assert rig.loop.stage is Stage.TELEOP
+    last = rig.guidance[-1]
+    assert last.mode == int(GuidanceMode.FIELD)
+    assert rig.forces[-1].force_workspace_n == (0.0, 0.0, 0.0)  # the constraint force only: none
+    # what the observers are shown is what the driver renders: the field at the mapped grip
+    point = np.asarray(last.anchor_tip_m) + last.scale * (np.asarray(tip) - np.asarray(last.anchor_grip_m))
+    expected = rig.loop.field.force_xyz(*point, 0.0, 0.0, 0.0)
+    assert result.force_n == pytest.approx(tuple(expected), abs=1e-9)
+
+
+def test_with_haptics_at_the_falcon_guidance_is_off_while_blocked(default_scene, safety_gate, world):
+    rig = falcon_rendered_rig(default_scene, safety_gate, world)
+    q = np.asarray(default_scene.home_q)
+    rig.falcon(default_scene.robot().tip(q))
+    rig.arm(q, flags=READY & ~int(RobotFlags.ARMED))
+    assert rig.tick().blocked == "ROBOT_DISARMED"
+    assert rig.guidance[-1].mode == int(GuidanceMode.OFF)
+
+
+def test_haptics_at_the_falcon_need_a_field_with_a_content_hash(default_scene, safety_gate, world):
+    with pytest.raises(LiveConfigError, match="content hash"):
+        Rig(default_scene, safety_gate, world, haptics_at="falcon")
+    with pytest.raises(LiveConfigError, match="haptics_at"):
+        LiveConfig(haptics_at="somewhere")
+
+
 def test_verdicts_are_rate_limited_when_ok(rig, default_scene):
     rig.arm(default_scene.home_q)
     for _ in range(50):  # 0.1 s of ticks at 500 Hz, run faster than real time
@@ -632,3 +689,290 @@ def test_the_twin_publishes_its_status_for_the_console(rig, default_scene):
     rig.falcon(tip_above_home(default_scene))
     rig.tick()
     assert rig.status and rig.status[-1].blocked == "ROBOT_DISARMED" and "operator" in rig.status[-1].detail
+
+
+# --------------------------------------------------------------------------- follow mode, clutch, scale, event-driven
+
+
+class SimClock:
+    """The loop's time for a test: records are stamped and ticks run on it, 2 ms a tick by default."""
+
+    def __init__(self) -> None:
+        self.ns = time.monotonic_ns()
+
+    def advance(self, dt_s: float = 0.002) -> int:
+        self.ns += int(round(dt_s * 1e9))
+        return self.ns
+
+
+def drive(rig, clock, grip, ticks, buttons=0, q0=None, dt_s=0.002):
+    """``ticks`` ticks with the grip at ``grip`` (buttons held) and a perfect arm; the TickResults."""
+    out = []
+    for _ in range(ticks):
+        t = clock.advance(dt_s)
+        rig.arm(rig.approved[-1].q if rig.approved else q0, t_ns=t)
+        rig.falcon(grip, pressed=buttons, t_ns=t)
+        out.append(rig.tick(t))
+    return out
+
+
+def follow_kinds(rig) -> list[str]:
+    return [k for k in rig.kinds() if k.startswith("FOLLOW_")]
+
+
+def test_teleoperation_aligns_then_follows_the_grip_relative_to_the_hand_over(default_scene, safety_gate, world):
+    rig, clock = Rig(default_scene, safety_gate, world), SimClock()
+    robot, home = default_scene.robot(), np.asarray(default_scene.home_q)
+    grip = tip_above_home(default_scene, 0.002)
+    drive(rig, clock, grip, 5, q0=home)
+    assert rig.loop.teleop.follow.state.name == "ALIGNING"  # catching up with the grip, not yet still long enough
+    drive(rig, clock, grip, 60, q0=home)
+    assert rig.loop.teleop.follow.state.name == "FOLLOWING"
+    tip0 = robot.tip(np.array(rig.approved[-1].q))
+    np.testing.assert_allclose(tip0, grip, atol=3e-4)  # the default alignment brought the tip to the grip
+    drive(rig, clock, grip + [0.0, 0.003, 0.0], 100)
+    np.testing.assert_allclose(robot.tip(np.array(rig.approved[-1].q)), tip0 + [0.0, 0.003, 0.0], atol=2e-4)
+    drive(rig, clock, grip + [0.0, 0.003, 0.0], 1, dt_s=0.5)  # the next reports are due
+    assert follow_kinds(rig)[:1] == ["FOLLOW_ALIGNING"] and "FOLLOW_FOLLOWING" in follow_kinds(rig)
+    assert rig.status[-1].follow == "following" and rig.status[-1].scale == 1.0
+
+
+def test_the_clutch_button_holds_the_arm_and_its_release_re_anchors_without_a_jump(default_scene, safety_gate, world):
+    rig, clock = Rig(default_scene, safety_gate, world, clutch_mask=Buttons.FORWARD), SimClock()
+    robot, home = default_scene.robot(), np.asarray(default_scene.home_q)
+    grip = robot.tip(home)
+    drive(rig, clock, grip, 60, q0=home)
+    assert rig.loop.teleop.follow.state.name == "FOLLOWING"
+    q_held = np.array(rig.approved[-1].q)
+    drive(rig, clock, grip, 1, buttons=Buttons.FORWARD)
+    n = len(rig.approved)
+    for k in range(50):  # clutched: the grip goes 10 mm aside, the arm holds
+        drive(rig, clock, grip + [0.0, 0.01 * k / 49, 0.0], 1, buttons=Buttons.FORWARD)
+    assert rig.loop.teleop.follow.state.name == "CLUTCHED"
+    assert all(np.allclose(a.q, q_held, atol=1e-9) for a in rig.approved[n:])  # held, and re-approved
+    assert rig.loop.holds >= 50
+    # while clutched: no field force (the stub field would give the tip), only the gentle hold toward the clutch point
+    clutch_point = np.asarray(grip)
+    f = np.array(rig.forces[-1].force_workspace_n)
+    assert np.linalg.norm(f) <= rig.loop.config.clutch_hold_max_n + 1e-9 and f[1] < 0 and np.dot(f, clutch_point) < 1
+    moved = grip + [0.0, 0.01, 0.0]
+    drive(rig, clock, moved, 1)  # released
+    assert rig.loop.teleop.follow.state.name == "FOLLOWING"
+    np.testing.assert_allclose(rig.approved[-1].q, q_held, atol=1e-6)  # the first target is the tip: no jump
+    drive(rig, clock, moved + [0.0, 0.0, 0.002], 60)
+    np.testing.assert_allclose(robot.tip(np.array(rig.approved[-1].q)), robot.tip(q_held) + [0, 0, 0.002], atol=2e-4)
+    assert rig.loop.teleop.phase is Phase.FREE  # the clutch is not the entry button
+
+
+def test_the_entry_button_cannot_be_the_clutch():
+    with pytest.raises(LiveConfigError, match="must not be the entry button"):
+        LiveConfig(button_mask=Buttons.CENTER, clutch_mask=Buttons.CENTER)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(scale=2.5),
+        dict(scale=0.05),
+        dict(clutch_mask=3),
+        dict(align_mode="sideways"),
+        dict(min_tick_interval_s=0.1),
+    ],
+)
+def test_bad_follow_settings_are_refused_by_name(bad):
+    with pytest.raises(LiveConfigError, match=next(iter(bad)).split("_")[0]):
+        LiveConfig(**bad)
+
+
+def test_the_operators_scale_is_refused_while_following_and_applied_while_clutched(default_scene, safety_gate, world):
+    rig, clock = Rig(default_scene, safety_gate, world), SimClock()
+    robot, home = default_scene.robot(), np.asarray(default_scene.home_q)
+    grip = robot.tip(home)
+    drive(rig, clock, grip, 60, q0=home)
+    assert rig.loop.teleop.follow.state.name == "FOLLOWING"
+
+    def set_scale(value: float) -> None:
+        cmd = OperatorCommand(int(OperatorOp.SET_SCALE), "pytest", value)
+        rig.bus.publish(rig.keys.robot_operator, rig.operator_enc.encode(cmd))
+
+    set_scale(0.5)
+    drive(rig, clock, grip, 1)
+    refused = [e for e in rig.events if e.kind == "SCALE_REFUSED"]
+    assert refused and "FOLLOWING" in refused[-1].text and rig.loop.teleop.follow.scale == 1.0
+    drive(rig, clock, grip, 1, buttons=Buttons.FORWARD)
+    set_scale(0.5)
+    drive(rig, clock, grip, 1, buttons=Buttons.FORWARD)
+    assert [e.kind for e in rig.events].count("SCALE_SET") == 1 and rig.loop.teleop.follow.scale == 0.5
+    set_scale(7.0)
+    drive(rig, clock, grip, 1, buttons=Buttons.FORWARD)
+    assert "[0.1, 2]" in [e for e in rig.events if e.kind == "SCALE_REFUSED"][-1].text
+    drive(rig, clock, grip, 1)  # released: re-anchored at 0.5
+    tip0 = robot.tip(np.array(rig.approved[-1].q))
+    drive(rig, clock, grip + [0.0, 0.004, 0.0], 60)
+    np.testing.assert_allclose(robot.tip(np.array(rig.approved[-1].q)), tip0 + [0.0, 0.002, 0.0], atol=2e-4)
+    drive(rig, clock, grip + [0.0, 0.004, 0.0], 1, dt_s=0.5)
+    assert rig.status[-1].scale == 0.5
+
+
+def test_a_block_disables_the_follow_mode_and_a_latch_faults_it_until_the_operator_resets(
+    default_scene, safety_gate, world
+):
+    rig, clock = Rig(default_scene, safety_gate, world), SimClock()
+    home = np.asarray(default_scene.home_q)
+    grip = default_scene.robot().tip(home)
+    drive(rig, clock, grip, 60, q0=home)
+    follow = rig.loop.teleop.follow
+    assert follow.state.name == "FOLLOWING"
+    t = clock.advance()
+    rig.arm(home, t_ns=t)
+    rig.falcon(grip, homing=3, t_ns=t)
+    assert rig.tick(t).blocked == "FALCON_NOT_HOMED" and follow.state.name == "DISABLED"
+    drive(rig, clock, grip, 1)
+    assert follow.state.name == "ALIGNING"  # enabled again: the grip must be still (and aligned) to follow
+    t = clock.advance()
+    rig.arm(home + 0.2, t_ns=t)  # the measured arm far from the approved command
+    rig.falcon(grip, t_ns=t)
+    assert rig.tick(t).blocked == "DIVERGED" and follow.state.name == "FAULT"
+    assert follow_kinds(rig)[-1] == "FOLLOW_FAULT"  # at once, never held back
+    rig.arm(home, t_ns=clock.advance())
+    rig.operator(OperatorOp.RESET_ERROR)
+    drive(rig, clock, grip, 1, q0=home)
+    assert follow.state.name == "ALIGNING"  # FAULT -> DISABLED by the reset, then enabled
+
+
+def test_follow_events_are_rate_limited_and_count_what_they_held_back(default_scene, safety_gate, world):
+    rig, clock = Rig(default_scene, safety_gate, world), SimClock()
+    home = np.asarray(default_scene.home_q)
+    grip = default_scene.robot().tip(home)
+    drive(rig, clock, grip, 60, q0=home)
+    n0 = len(follow_kinds(rig))
+    for _ in range(20):  # the clutch flickers: 40 changes in 80 ms
+        drive(rig, clock, grip, 1, buttons=Buttons.FORWARD)
+        drive(rig, clock, grip, 1)
+    drive(rig, clock, grip, 1, dt_s=0.5)
+    new = [e for e in rig.events if e.kind.startswith("FOLLOW_")][n0:]
+    assert 1 <= len(new) <= 2 and new[-1].code > 1 and "changes since the last report" in new[-1].text
+
+
+def test_a_tick_sooner_than_the_period_gets_a_proportionally_smaller_step(default_scene, safety_gate, world):
+    """Event-driven ticks come at any time: the tip's speed cap holds per second, not per tick."""
+    rig, clock = Rig(default_scene, safety_gate, world), SimClock()
+    robot, home = default_scene.robot(), np.asarray(default_scene.home_q)
+    drive(rig, clock, robot.tip(home), 60, q0=home)
+    tips = [robot.tip(np.array(rig.approved[-1].q))]
+    for _ in range(20):
+        drive(rig, clock, robot.tip(home) + [0.0, 0.0, 0.02], 1, dt_s=0.001)
+        tips.append(robot.tip(np.array(rig.approved[-1].q)))
+    steps = np.linalg.norm(np.diff(tips, axis=0), axis=1)
+    assert steps.max() <= rig.loop.teleop.max_tip_speed_m_s * 0.001 + 2e-6
+    assert steps.min() > 0.5 * rig.loop.teleop.max_tip_speed_m_s * 0.001  # it does move
+
+
+def held_second_event_tick(default_scene, safety_gate, world, burst: int):
+    """A 2 Hz loop (the clock alone ticks twice a second): one sample, then a second one whose event tick
+    is held (a tick observer) while ``burst`` more samples arrive, then released. Returns the rig and the
+    clock ticks counted at the release."""
+    rig = Rig(default_scene, safety_gate, world, rate_hz=2.0, verdict_rate_hz=2.0)
+    home = np.asarray(default_scene.home_q)
+    grip = default_scene.robot().tip(home)
+    in_tick, release = threading.Event(), threading.Event()
+
+    def observer(report) -> None:  # holds the loop's second event tick until the test has sent its burst
+        if rig.loop.event_ticks == 2 and not release.is_set():
+            in_tick.set()
+            release.wait(10.0)
+
+    rig.loop.add_tick_observer(observer)
+    rig.arm(home)
+    rig.loop.start()
+    try:
+        rig.falcon(grip)
+        assert wait_for(lambda: rig.loop.event_ticks >= 1), rig.loop.stats()
+
+        def second() -> bool:  # a sample that lands just as a tick clears its wake is served by that tick: resend
+            if rig.loop.event_ticks < 2:
+                rig.arm(home)
+                rig.falcon(grip)
+            return in_tick.wait(0.005)
+
+        assert wait_for(second), rig.loop.stats()
+        for _ in range(burst):
+            rig.falcon(grip)
+        rig.bus.flush()
+        clock_ticks = rig.loop.clock_ticks
+        release.set()
+    except BaseException:
+        release.set()
+        rig.loop.stop()
+        raise
+    return rig, clock_ticks
+
+
+def test_a_new_falcon_sample_wakes_the_loop_and_at_most_one_tick_is_pending(default_scene, safety_gate, world):
+    """A tick that follows a sample is an event tick, not a clock tick. A burst that arrives while a tick
+    runs leaves one pending tick; the rest is counted as superseded."""
+    rig, _ = held_second_event_tick(default_scene, safety_gate, world, burst=5)
+    try:
+        assert wait_for(lambda: rig.loop.event_ticks >= 3), rig.loop.stats()
+    finally:
+        rig.loop.stop()
+    stats = rig.loop.stats()
+    assert stats["wakes_superseded"] >= 4, stats  # one pending tick for the whole burst
+    assert stats["event_ticks"] == 3 and stats["wake_backoffs"] == 0, stats
+
+
+def test_a_flood_of_samples_cannot_make_the_loop_tick_faster_than_its_clock(default_scene, safety_gate, world):
+    rig, clock_ticks = held_second_event_tick(default_scene, safety_gate, world, burst=50)
+    try:
+        assert wait_for(lambda: rig.loop.clock_ticks > clock_ticks), rig.loop.stats()
+    finally:
+        rig.loop.stop()
+    stats = rig.loop.stats()
+    assert stats["wake_backoffs"] == 1 and stats["event_ticks"] == 2, stats  # the next tick came on the clock
+
+
+def wait_for(predicate, timeout_s: float = 10.0) -> bool:
+    """Wait on a condition (polled), with a timeout; True if it held."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.002)
+    return bool(predicate())
+
+
+def test_clock_only_never_wakes_on_samples(default_scene, safety_gate, world):
+    rig = Rig(default_scene, safety_gate, world, event_driven=False, rate_hz=200.0)
+    rig.arm(default_scene.home_q)
+    rig.loop.start()
+    try:
+        for _ in range(5):
+            rig.falcon(tip_above_home(default_scene))
+        assert wait_for(lambda: rig.loop.clock_ticks >= 3)
+    finally:
+        rig.loop.stop()
+    assert rig.loop.wakes == 0 and rig.loop.event_ticks == 0
+
+
+def test_the_console_sets_the_scale_and_the_twin_answers(default_scene, safety_gate, world):
+    from twin.console import ConsoleError, OperatorConsole
+
+    rig = Rig(default_scene, safety_gate, world)
+    console = OperatorConsole(rig.bus, KEY, rig.keys, name="operator")
+    rig.loop.start()  # no robot state: blocked, the follow mode DISABLED, so the scale may change
+    try:
+        result = console.set_scale(0.5, timeout_s=10.0)
+        assert result.ok and result.kind == "SCALE_SET" and "0.5" in result.text
+        with pytest.raises(ConsoleError, match=r"\[0.1, 2\]"):
+            console.set_scale(2.5)
+    finally:
+        rig.loop.stop()
+    assert rig.loop.teleop.follow.scale == 0.5
+
+
+def test_the_operator_command_line_takes_a_value_for_scale_only(capsys):
+    from twin.cli import main
+
+    assert main(["operator", "scale"]) == 2
+    assert main(["operator", "reset", "0.5"]) == 2
+    assert "'scale' takes one value" in capsys.readouterr().err

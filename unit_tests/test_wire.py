@@ -50,10 +50,12 @@ messages = st.one_of(
     st.builds(RobotState, finite, vec(6), vec(6), u32, i32, u64),
     st.builds(JointRequest, vec(6), u8, vec(3)),
     st.builds(ApprovedCommand, vec(6), u64, finite, u8),
-    st.builds(OperatorCommand, st.integers(0, 65535), text(32)),
+    st.builds(OperatorCommand, st.integers(0, 65535), text(32), finite),
     st.builds(Event, u8, i32, text(32), text(wire.TEXT_BYTES)),
     st.builds(GateVerdict, u64, u8, finite, finite, finite, text(wire.TEXT_BYTES)),
-    st.builds(wire.TwinStatus, text(16), text(32), text(wire.TEXT_BYTES), text(16), u64, u64, u64, u64),
+    st.builds(
+        wire.TwinStatus, text(16), text(32), text(wire.TEXT_BYTES), text(16), u64, u64, u64, u64, text(16), finite
+    ),
     st.builds(FalconState, vec(3), vec(3), vec(3), u8, u8, u8, u8, u32),
     st.builds(FalconForce, vec(3)),
 )

@@ -6,7 +6,9 @@ Each cycle (:meth:`FalconDevice.step`):
    homed and GREEN after; motor commands from the latest force only when the
    device is homed, the force is fresh (younger than ``stale_force_s``,
    default 20 ms) and the grip position is known; zero torque otherwise
-   (and always on the first cycles and at close);
+   (and always on the first cycles and at close); plus, when a ``guidance`` hook is set
+   (:class:`drivers.falcon.haptics.LocalGuidance`), the guidance force it computes from the
+   grip's position and velocity, every cycle; the sum is limited to ``max_force_n``;
 2. write the 16-byte frame and wait (at most ``reply_timeout_s``) for the reply,
    reassembling split, merged or broken frames (:class:`~drivers.falcon.codec.FrameReader`);
 3. decode encoders, buttons and homing bits; forward kinematics (warm-started,
@@ -82,6 +84,7 @@ class GripSample:
     force_device_n: np.ndarray  # force those commands were computed for
     force_fresh: bool
     reply_ok: bool
+    guidance_device_n: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the guidance part of the force
 
 
 @dataclass
@@ -97,6 +100,7 @@ class DeviceStats:
     late_replies: int = 0
     fk_failures: int = 0
     force_failures: int = 0
+    guidance_failures: int = 0
     stale_zeroings: int = 0
     overruns: int = 0
     counts: dict = field(default_factory=dict)
@@ -141,6 +145,9 @@ class FalconDevice:
         self.on_sample = on_sample
         self.on_fault = on_fault
         self.clock_ns = clock_ns
+        #: guidance(position_device_m, velocity_device_m_s, now_ns) -> force (N, device frame), called every
+        #: cycle once homed (drivers.falcon.haptics.LocalGuidance.force_device); added to the force command
+        self.guidance: Callable[[np.ndarray, np.ndarray, int], np.ndarray] | None = None
         self.stats = DeviceStats()
         self._log = _RateLimitedLog(log, config.log_interval_s)
         self._reader = codec.FrameReader()
@@ -210,14 +217,25 @@ class FalconDevice:
             )
         self._was_fresh = fresh
         cmds, applied = (0, 0, 0), np.zeros(3)
-        if fresh and self._homed and self._position is not None and np.any(f):
+        guide = np.zeros(3)
+        if self.guidance is not None and self._homed and self._position is not None:
             try:
-                mc = kin.motor_commands(self._position, f, self.config.max_force_n, self.config.max_command)
+                g = np.asarray(self.guidance(self._position, self._velocity, now_ns), dtype=float).reshape(-1)
+                if g.shape != (3,) or not np.all(np.isfinite(g)):
+                    raise ForceCommandError(f"guidance force must be 3 finite newtons, got {g!r}")
+                guide = g
+            except Exception as exc:  # a broken guidance must not stop the haptic loop: no guidance force
+                self.stats.guidance_failures += 1
+                self._fault(logging.WARNING, "guidance", f"guidance force not applied: {exc!r}")
+        total = f + guide if fresh else guide
+        if self._homed and self._position is not None and np.any(total):
+            try:
+                mc = kin.motor_commands(self._position, total, self.config.max_force_n, self.config.max_command)
                 cmds, applied = mc.commands, mc.force_n
             except kin.KinematicsError as exc:
                 self.stats.force_failures += 1
                 self._fault(logging.WARNING, "force_mapping", f"force not applied: {exc}")
-        return cmds, int(flags), applied, fresh
+        return cmds, int(flags), applied, fresh, guide
 
     def _exchange(self, frame: bytes):
         """Write one command, return the newest reply (or None)."""
@@ -284,7 +302,7 @@ class FalconDevice:
     def step(self) -> GripSample:
         """Run one lockstep cycle. Raises :class:`DeviceGone` when the device vanished."""
         now = self.clock_ns()
-        cmds, flags, applied, fresh = self._command(now)
+        cmds, flags, applied, fresh, guide = self._command(now)
         reply = self._exchange(codec.encode_command(cmds, flags))
         self.stats.cycles += 1
         pressed = released = 0
@@ -349,6 +367,7 @@ class FalconDevice:
             applied,
             fresh,
             reply is not None,
+            guide,
         )
         self.latest = sample
         if self.on_sample is not None:

@@ -6,9 +6,13 @@ robot workspace (:class:`~drivers.falcon.mapping.WorkspaceMapping`), workspace
 velocity, buttons with pressed/released edges, per-arm homing bits and the
 cycle counter. Subscribes to :class:`drivers.wire.FalconForce` on
 ``Keys.falcon_force`` (newtons, workspace frame; mapped back to the device
-frame; stale after 20 ms by default). Publishes :class:`drivers.wire.Event`
-on ``Keys.falcon_event`` for homing, button edges, rejected force records
-and a lost device.
+frame; stale after 20 ms by default) and to :class:`drivers.wire.HapticGuidance` on
+``Keys.falcon_guidance``: the guidance force is computed here, every device cycle, from the
+baked field named by its content hash (``--field FILE`` or ``--field-dir DIR``) at the point
+the grip maps to (:mod:`drivers.falcon.haptics`), and added to the force record's (same
+sender, same staleness rule). Publishes :class:`drivers.wire.Event` on ``Keys.falcon_event``
+for homing, button edges, rejected force and guidance records, unknown or mismatched fields,
+stale guidance and a lost device.
 
 CLI: ``pcnl-twin falcon-driver --mock --listen tcp/127.0.0.1:7447`` (a
 simulated Falcon with a hand model) or ``pcnl-twin falcon-driver --firmware
@@ -31,6 +35,7 @@ from drivers import wire
 from drivers.auth import AuthKey, KeyFileError, resolve_key_file
 from drivers.bus import Bus
 from drivers.bus_config import add_bus_arguments, bus_from_args
+from drivers.clock import stamp_ns
 from drivers.guard import Binding, StreamGuard
 from drivers.stop_signal import StopRequest
 from drivers.throttle import Throttle
@@ -38,6 +43,7 @@ from drivers.throttle import Throttle
 from . import firmware as fw
 from .codec import Buttons
 from .device import DeviceConfig, FalconDevice, ForceCommandError, GripSample
+from .haptics import FieldStore, FieldStoreError, LocalGuidance
 from .mapping import DEFAULT_MAPPING, MappingError, WorkspaceMapping, parse_axes
 
 if TYPE_CHECKING:
@@ -60,6 +66,7 @@ class FalconNode:
         keys: wire.Keys = wire.Keys(),
         name: str = NODE_NAME,
         force_sender: str = "twin-node/telemetry",
+        fields: FieldStore | None = None,
     ) -> None:
         self.bus = bus
         self.device = device
@@ -77,9 +84,27 @@ class FalconNode:
         )
         self.rejected_forces = 0
         self._reject_throttle = Throttle(1.0)
+        # guidance: the same sender and rules as the force records (it replaces the field's share of them)
+        self.guidance_decoder = wire.Decoder(wire.HapticGuidance, key)
+        self.guidance_guard = StreamGuard(
+            "haptic guidance",
+            binding=Binding.FOLLOW,
+            senders=frozenset({wire.sender_id_for(force_sender)}),
+            rebind_after_s=device.config.stale_force_s,
+        )
+        self.rejected_guidance = 0
+        self._guidance_reject_throttle = Throttle(1.0)
+        self.fields = fields if fields is not None else FieldStore()
+        if self.fields.on_event is None:
+            self.fields.on_event = lambda severity, kind, text: self.event(severity, kind, text)
+        self.guidance = LocalGuidance(
+            device.mapping, self.fields, device.config.stale_force_s, on_event=self._guidance_event
+        )
+        device.guidance = self.guidance.force_device
         device.on_sample = self._on_sample
         device.on_fault = self._on_fault
         bus.subscribe(keys.falcon_force, self._on_force)
+        bus.subscribe(keys.falcon_guidance, self._on_guidance)
 
     def event(self, severity: wire.Severity, kind: str, text: str, code: int = 0) -> None:
         msg = wire.Event(int(severity), int(code), wire.clip_utf8(kind, 32), wire.clip_utf8(text, wire.TEXT_BYTES))
@@ -95,6 +120,28 @@ class FalconNode:
         if n is not None:
             log.warning("force command rejected (%d since the last report): %s", n, text)
             self.event(wire.Severity.WARNING, "BAD_FORCE_RECORD", f"{n} force commands rejected; last: {text}", n)
+
+    def _guidance_event(self, severity: wire.Severity, kind: str, text: str, count: int) -> None:
+        self.event(severity, kind, f"{text} ({count} since the last report)" if count > 1 else text, count)
+
+    def _reject_guidance(self, text: str) -> None:
+        self.rejected_guidance += 1
+        n = self._guidance_reject_throttle.report(time.monotonic())
+        if n is not None:
+            log.warning("guidance record rejected (%d since the last report): %s", n, text)
+            self.event(wire.Severity.WARNING, "BAD_GUIDANCE_RECORD", f"{n} guidance records rejected; last: {text}", n)
+
+    def _on_guidance(self, payload: bytes) -> None:
+        rec = self.guidance_decoder.decode(payload)
+        if rec is None:
+            self._reject_guidance(self.guidance_decoder.last_error or "undecodable record")
+            return
+        now = self.device.clock_ns()
+        verdict = self.guidance_guard.check(rec, now)
+        if not verdict.ok:
+            self._reject_guidance(verdict.text)
+            return
+        self.guidance.offer(rec.message, rec.t_mono_ns, now)
 
     def _on_force(self, payload: bytes) -> None:
         rec = self.force_decoder.decode(payload)
@@ -251,6 +298,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="zero the torque when the force stream is older than this (default %(default)s)",
     )
     loop.add_argument("--max-force", type=float, default=8.0, help="force magnitude limit, N (default %(default)s)")
+    hap = p.add_argument_group("haptic guidance (rendered here at the device rate)")
+    hap.add_argument(
+        "--field",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a baked field file (pcnl-twin field build, or the twin's cache) the twin may name by its content "
+        "hash (repeatable)",
+    )
+    hap.add_argument(
+        "--field-dir",
+        default=None,
+        metavar="DIR",
+        help="a folder of field files named field-<hash>.npz, searched for the field the twin names (default "
+        "without --field: the user cache's fields folder, where the twin on this machine keeps its fields, if it "
+        "exists); every file is checked against the hash it is asked for",
+    )
     net.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
     p.add_argument(
         "--duration-s", type=float, default=0.0, help="stop after this many seconds (0: run until SIGINT/SIGTERM)"
@@ -326,12 +390,23 @@ def run(args: argparse.Namespace) -> int:
         log.info(
             "firmware: %s", "already running" if report.already_running else f"loaded in {report.attempts} attempt(s)"
         )
+        field_dir, required = args.field_dir, True
+        if field_dir is None and not args.field:
+            import assets
+
+            field_dir, required = assets.cache_dir("fields"), False  # filled by the twin on this machine
+        fields = FieldStore(args.field, field_dir, require_directory=required)
+        log.info(
+            "haptic guidance: fields %s%s",
+            ", ".join(h[:12] for h in fields.hashes) or "none loaded",
+            f", more found by hash in {field_dir}" if field_dir is not None else "",
+        )
         bus = bus_from_args(args, "falcon")
-    except (fw.FirmwareError, MappingError, KeyFileError, ValueError, OSError) as exc:
+    except (fw.FirmwareError, MappingError, KeyFileError, FieldStoreError, ValueError, OSError) as exc:
         print(f"falcon-driver: error: {exc}", file=sys.stderr)
         return 2
-    device = FalconDevice(transport, config, mapping)
-    node = FalconNode(bus, device, key, keys)
+    device = FalconDevice(transport, config, mapping, clock_ns=stamp_ns)
+    node = FalconNode(bus, device, key, keys, fields=fields)
     stop = StopRequest().install()  # SIGTERM/SIGINT
     if mock_falcon is not None:
         mock_falcon.restart_clock()  # scripted gestures count from the loop's start
@@ -348,10 +423,13 @@ def run(args: argparse.Namespace) -> int:
     device.close()
     log.info(
         "falcon-driver stopped: zero torque sent, transport closed "
-        "(%d cycles, %d missed replies, %d rejected force records)",
+        "(%d cycles, %d missed replies, %d rejected force records, %d rejected guidance records, "
+        "%d cycles with guidance rendered)",
         device.stats.cycles,
         device.stats.missed_replies,
         node.rejected_forces,
+        node.rejected_guidance,
+        node.guidance.stats.rendered,
     )
     bus.close()
     return 1 if failed else 0

@@ -43,6 +43,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+from drivers.clock import future_sentence_s, stale_sentence_s
 from drivers.guard import Binding, StreamGuard
 from drivers.wire import ApprovalAction, ApprovedCommand, Record, Severity
 from ik.params import DEFAULT_LIMITS, JOINT_SPEED_LIMITS_RAD_S, N_JOINTS, JointLimits
@@ -181,10 +182,10 @@ class MotionSupervisor:
             return self._reject("bad_validity", f"valid_for_s must be positive, got {msg.valid_for_s}")
         age_s = (now_ns - record.t_mono_ns) * 1e-9
         if age_s < -self.future_tolerance_s:
-            return self._reject("from_future", f"approval is stamped {-age_s * 1e3:.1f} ms in the future")
+            return self._reject("from_future", "approval " + future_sentence_s(-age_s, self.future_tolerance_s))
         window_s = min(self.staleness_s, msg.valid_for_s)
         if age_s > window_s:
-            return self._reject("stale", f"approval is {age_s * 1e3:.1f} ms old, limit {window_s * 1e3:.1f} ms")
+            return self._reject("stale", "approval " + stale_sentence_s(age_s, window_s))
         if msg.action == ApprovalAction.STOP:
             step = self.halt(
                 "STOPPED_BY_TWIN", 0, "the twin stopped the arm (a fault on its side); the operator must resume"

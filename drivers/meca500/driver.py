@@ -39,6 +39,7 @@ from typing import Any
 
 from drivers.auth import AuthKey
 from drivers.bus import Bus
+from drivers.clock import stamp_ns
 from drivers.guard import Binding, StreamGuard
 from drivers.meca500.controller import ControllerConfig, ErrorReport, EventSpec, Mode, MotionSupervisor, Step
 from drivers.meca500.send_guard import MotionSendGuard, guarded_robot_class
@@ -141,7 +142,7 @@ class Meca500Driver:
         self.bus = bus
         self.keys = Keys(config.prefix)
         #: checks each velocity command's approval deadline when its bytes are written (see send_guard)
-        self.send_guard = MotionSendGuard()
+        self.send_guard = MotionSendGuard(clock_ns=stamp_ns)
         self._send_drops_seen = 0
         self._send_drop_throttle = Throttle(0.2)
         if robot_factory is None:
@@ -315,7 +316,7 @@ class Meca500Driver:
     # ------------------------------------------------------------------ bus inputs
 
     def _on_approved(self, payload: bytes) -> None:
-        now = time.monotonic_ns()
+        now = stamp_ns()
         rec = self.approved_decoder.decode(payload)
         if rec is None:
             self._reject_event("undecodable", self.approved_decoder.last_error or "bad record")
@@ -351,7 +352,7 @@ class Meca500Driver:
         if rec is None:
             self._reject_operator(self.operator_decoder.last_error or "bad record")
             return
-        verdict = self.operator_guard.check(rec, time.monotonic_ns())
+        verdict = self.operator_guard.check(rec, stamp_ns())
         if not verdict.ok:
             self._reject_operator(verdict.text)
             return
@@ -360,6 +361,8 @@ class Meca500Driver:
         except ValueError:
             self._reject_operator(f"unknown operator op {rec.message.op}")
             return
+        if op is OperatorOp.SET_SCALE:
+            return  # the twin's (its motion scale), not the driver's: no answer from here
         if op in (OperatorOp.STOP, OperatorOp.PAUSE_MOTION):
             # a stop never waits behind other operator work
             with self._lock:
@@ -456,7 +459,7 @@ class Meca500Driver:
     def _carry_out(self, step: Step) -> None:
         """Send what the supervisor decided (call with self._lock held or from the loop)."""
         if step.kind == "move" and self._connected:
-            if time.monotonic_ns() > self.supervisor.expires_ns:
+            if stamp_ns() > self.supervisor.expires_ns:
                 return  # the approval ran out while this step was made (e.g. the process was frozen): send nothing
             self._send_velocity(step.qd, self.supervisor.expires_ns)
             self.commands_sent += 1
@@ -567,7 +570,7 @@ class Meca500Driver:
         elif status.pause_motion_status and self.supervisor.mode is Mode.TRACKING:
             self._fault("ROBOT_PAUSED", 0, "the robot paused motion on its own; motion stopped")
         with self._lock:
-            step = self.supervisor.tick(time.monotonic_ns(), q)
+            step = self.supervisor.tick(stamp_ns(), q)
             if step.kind == "move" and now - self._last_rt_change > self.config.hold_sample_age_s:
                 # the P law on an old sample would keep the last velocity going: command rest until samples come
                 step = dataclasses.replace(step, qd=(0.0,) * 6)

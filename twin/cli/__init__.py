@@ -56,8 +56,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "twin.cli.router",
         "run the lab's Zenoh router (star layout; it enforces the access control on every link)",
     ),
+    "clock-check": (
+        "twin.cli.clock_check",
+        "how far each node's clock is from this machine's, from its records (a lab's time sync; read-only)",
+    ),
     "record": ("twin.cli.record", "record a running system from outside into an MCAP file (read-only)"),
     "replay": ("twin.cli.replay", "replay a recorded session through a fresh twin loop and gate; criteria, plots"),
+    "demos": ("twin.cli.demos", "expert demonstrations: record one from a session (or the bus), check a folder"),
+    "report": ("twin.cli.report", "a trainee's (or the cohort's) HTML report from the training database"),
+    "study": ("twin.cli.study", "the paper's three-group study on a simulated trainee cohort calibrated to Table 3"),
 }
 
 

@@ -5,9 +5,10 @@
     pcnl-twin operator ... reset         # reset a robot error and the twin's latches (divergence, unsafe pose)
     pcnl-twin operator ... stop          # stop the arm now
     pcnl-twin operator ... home          # home the robot
+    pcnl-twin operator ... scale 0.5     # the twin's motion scale (0.1 to 2), only while clutched or disabled
 
-Connect to every node that must hear the command (the Meca500 driver for all of them, the twin
-for ``reset``): Zenoh peers do not forward for each other. Exit status: 0 done, 1 refused or
+Connect to every node that must hear the command (the Meca500 driver for all but ``scale``, the
+twin for ``reset`` and ``scale``): Zenoh peers do not forward for each other. Exit status: 0 done, 1 refused or
 failed (the driver's sentence is printed), 2 bad arguments, key or no answer.
 """
 
@@ -23,7 +24,8 @@ from drivers.wire import DEFAULT_PREFIX
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from twin.console import VERBS
 
-    p.add_argument("action", choices=["status", *VERBS], help="what to do")
+    p.add_argument("action", choices=["status", *VERBS, "scale"], help="what to do")
+    p.add_argument("value", nargs="?", type=float, default=None, help="scale: the new motion scale (0.1 to 2)")
     add_bus_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix (default %(default)s)")
     p.add_argument("--key-file", default=None, help="the deployment key (default $PCNL_KEY_FILE); required")
@@ -41,6 +43,9 @@ def run(args: argparse.Namespace) -> int:
     from drivers.wire import Keys
     from twin.console import VERBS, ConsoleError, OperatorConsole
 
+    if (args.action == "scale") != (args.value is not None):
+        print("operator: 'scale' takes one value (e.g. 'scale 0.5'); the other actions take none", file=sys.stderr)
+        return 2
     try:
         key = resolve_key_file(args.key_file)
         bus = bus_from_args(args, "operator")
@@ -57,7 +62,10 @@ def run(args: argparse.Namespace) -> int:
             for line in console.status_lines():
                 print(line)
             return 0 if console.robot is not None else 1
-        result = console.send(VERBS[args.action], timeout_s=args.timeout_s)
+        if args.action == "scale":
+            result = console.set_scale(args.value, timeout_s=args.timeout_s)
+        else:
+            result = console.send(VERBS[args.action], timeout_s=args.timeout_s)
         print(f"{args.action}: {'done' if result.ok else 'refused'}: {result.kind}: {result.text}")
         return 0 if result.ok else 1
     except ConsoleError as exc:

@@ -43,6 +43,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--trainees", type=int, default=1, help="simulated trainees (seeds seed, seed+1, ...); each does every trial"
     )
+    p.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        help="follow mode's motion scale, tip metres per grip metre, 0.1 to 2 (default %(default)s); "
+        "the simulated trainee moves its hand by 1/scale for the motion it means",
+    )
+    p.add_argument(
+        "--clutch-button",
+        choices=("PLUS", "FORWARD", "MINUS"),
+        default="FORWARD",
+        help="the Falcon button that clutches (as twin-node's; default %(default)s); recorded with the session: "
+        "the simulated trainee never clutches",
+    )
     p.add_argument("--out", type=Path, default=Path("out/rehearsal"), help="output directory (summary and figure)")
     p.add_argument(
         "--sessions-dir",
@@ -154,12 +168,14 @@ def run(args: argparse.Namespace) -> int:
     from twin.recording.writer import RecordingError, SessionRecorder
     from twin.rehearsal import run_rehearsal, trial_name
     from twin.scene import SceneError, load_scene
+    from twin.teleop import FollowConfig, FollowError
     from twin.trainee import TraineeParams
     from twin.world import TwinWorld
 
     try:
+        follow = FollowConfig(scale=args.scale)
         scene = load_scene(args.scene)
-    except SceneError as exc:
+    except (SceneError, FollowError) as exc:
         print(f"pcnl-twin rehearse: {exc}", file=sys.stderr)
         return 2
     stones = args.stone or sorted(scene.stone_centers)
@@ -215,6 +231,8 @@ def run(args: argparse.Namespace) -> int:
                         "trainees": str(args.trainees),
                         "first_seed": str(args.seed),
                         "rate_hz": repr(float(args.rate_hz)),
+                        "scale": repr(follow.scale),
+                        "clutch_button": args.clutch_button,
                     },
                 )
             except RecordingError as exc:
@@ -240,6 +258,7 @@ def run(args: argparse.Namespace) -> int:
                         recorder=recorder,
                         trial=tag,
                         clock_start_s=clock_s,
+                        follow=follow,
                     )
                     clock_s = math.ceil(clock_s + float(r.t_s[-1])) + 1.0
                     results.append(r)

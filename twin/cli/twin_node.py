@@ -2,7 +2,7 @@
 
     pcnl-twin twin-node --scene assets/scene.toml --listen tcp/127.0.0.1:7447 --key-file lab.key \\
         [--rate-hz 500] [--no-haptics] [--falcon-stale-ms 20] [--robot-stale-ms 25] [--duration-s T] \\
-        [--sessions-dir sessions] [--no-record]
+        [--sessions-dir sessions] [--no-record] [--scale 1.0] [--clutch-button FORWARD] [--clock-only]
 
 Loads the scene, the safety gate, the pybullet twin (DIRECT, headless) and the baked
 haptic field, then runs :class:`twin.live.TwinLoop` on a :class:`drivers.bus.ZenohBus`
@@ -79,7 +79,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="CENTER",
         help="Falcon button that toggles the entry/RCM (default %(default)s)",
     )
-    p.add_argument("--no-haptics", action="store_true", help="publish zero force")
+    p.add_argument(
+        "--clutch-button",
+        choices=sorted(b.name for b in Buttons if b),
+        default="FORWARD",
+        help="Falcon button that clutches while held: the arm holds, the grip repositions, the release "
+        "re-anchors (default %(default)s; not the --button)",
+    )
+    p.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        help="motion scale, tip metres per grip metre, 0.1 to 2 (default %(default)s); the operator's "
+        "'scale' command changes it while clutched",
+    )
+    p.add_argument(
+        "--clock-only",
+        action="store_true",
+        help="tick on the clock only (a new Falcon sample does not wake the loop; for comparison)",
+    )
+    p.add_argument("--no-haptics", action="store_true", help="no haptic guidance (zero force)")
+    p.add_argument(
+        "--haptics-at",
+        choices=("falcon", "twin"),
+        default="falcon",
+        help="where the guidance field is rendered: 'falcon' (the Falcon driver, every device cycle, from the "
+        "field file it finds by hash: --field/--field-dir there, or this machine's cache) or 'twin' (the twin "
+        "evaluates it each tick and sends the force: a round trip; default %(default)s)",
+    )
     p.add_argument(
         "--stone",
         default=None,
@@ -140,6 +167,10 @@ def run(args: argparse.Namespace) -> int:
             haptics=not args.no_haptics,
             go_home=not args.no_home,
             home_speed_rad_s=args.home_speed_rad_s,
+            scale=args.scale,
+            clutch_mask=int(Buttons[args.clutch_button]),
+            event_driven=not args.clock_only,
+            haptics_at=args.haptics_at,
         )
         if not (math.isfinite(args.duration_s) and args.duration_s >= 0):
             raise LiveConfigError(f"--duration-s must be >= 0, got {args.duration_s}")

@@ -48,6 +48,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="CN",
         help="certificate allowed to send operator commands, repeatable (default operator)",
     )
+    p.add_argument(
+        "--time-base",
+        choices=("monotonic", "synced"),
+        default="synced",
+        help="the lab's record time base, written as metadata.pcnl_time_base (default %(default)s: machines "
+        "synchronised by chrony or PTP; monotonic: every node on one machine)",
+    )
     p.add_argument("--out", type=Path, default=None, help="file to write (default ROLE.json5 here)")
     p.add_argument("--force", action="store_true", help="replace an existing file")
 
@@ -62,7 +69,15 @@ def run(args: argparse.Namespace) -> int:
         if out.exists() and not args.force:
             raise BusConfigError(f"{out} already exists (pass --force to replace it)")
         config = role_config(
-            args.role, args.tls_dir, args.listen, args.connect, args.router, args.prefix, approvers, operators
+            args.role,
+            args.tls_dir,
+            args.listen,
+            args.connect,
+            args.router,
+            args.prefix,
+            approvers,
+            operators,
+            time_base=args.time_base,
         )
         text = role_config_text(args.role, config, header=[f"Made by `pcnl-twin zenoh-config --role {args.role}`."])
         out.write_text(text)

@@ -69,6 +69,17 @@ structures within ``clearance_horizon_m`` (found by one boolean collide with a s
 inflated by the horizon, then per-structure AABB bounds); when nothing is that near the
 value is ``clearance_horizon_m`` itself, meaning "at least this". 0.0 on contact.
 
+Exact shortcuts (no verdict changes; ``SafetyGate(scene, reference=True)`` takes none of them and
+is kept as the slower reference the differential tests ``unit_tests/test_gate_differential.py`` and
+``bench/bench_gate.py`` compare with). A pair is handed to fcl only if no cheaper bound proves it
+more than 1 um apart (fcl's own tolerances stay its business): beyond the bounding spheres and axis
+capsules, ``parts.solid_segment_gap`` bounds the distance from a part's axis capsule (or the shaft)
+to a box or a cylinder exactly; the no-go query is skipped when the shaft's horizon capsule misses
+every structure's own box. And the robot's contact checks (table, phantom, self, shaft against the
+links) depend on q alone: when every pair at a configuration q* was proved apart by at least m*, a
+configuration q with ``2 sum_i R_i |q_i - q*_i| + 1 um < m*`` (the swept-motion bound below) needs
+none of them (``SafetyGate._robot_contacts``).
+
 Known limits (by design, say so to users): the gate is stateless, so ``q_from`` must be the
 robot's real state or the last approved command; the region rule judges each sub-sample's
 shaft line, so a *lateral* sweep of the tip through kidney tissue (e.g. from one calyx into

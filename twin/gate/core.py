@@ -38,14 +38,22 @@ if TYPE_CHECKING:
     from ..scene import Scene
 
 _TISSUE, _KIDNEY, _CS = 0, 1, 2
+#: The exact separation bounds hand a pair to fcl unless they prove it more than this apart, so
+#: that a pair fcl's own tolerances (GJK, 1e-6) might still call touching is always asked of fcl.
+_SKIP_SLACK_M = 1e-6
 _SURFACE_NAMES = ("tissue block", "kidney", "collecting system")
 
 
 class SafetyGate:
     """Checks joint-space steps of the Meca500 against the scene; see the package docstring."""
 
-    def __init__(self, scene: Scene, config: GateConfig | None = None) -> None:
+    def __init__(self, scene: Scene, config: GateConfig | None = None, *, reference: bool = False) -> None:
         self.config = cfg = config or GateConfig()
+        #: True: none of the exact shortcuts (the solid separation bounds, the per-structure no-go
+        #: boxes, the robot-contact certificate of _robot_contacts) is taken: the slower gate the
+        #: differential tests and the benchmark compare this one with (same verdicts, reasons and
+        #: sentences: unit_tests/test_gate_differential.py).
+        self.reference = bool(reference)
         self.scene = scene
         self.limits = scene.limits
         self._lo = tuple(float(v) for v in scene.limits.lower)
@@ -142,6 +150,8 @@ class SafetyGate:
         self.substep_m = (t_min / 2.0 + r) / 2.0
         self.reach_m = self._joint_reach()
         self._kin = KinCache(256)
+        #: (q*, m*) of :meth:`_robot_contacts`: every robot pair proved more than m* apart at q*
+        self._robot_cert: tuple[tuple[float, ...], float] | None = None
         self._req = fcl.CollisionRequest()
         self._req_contact = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
         self._dreq = fcl.DistanceRequest()
@@ -185,6 +195,10 @@ class SafetyGate:
             a, b, rcm, period = self._parse(q_from, q_to, rcm_point, period_s)
         except BadInput as e:
             return Verdict(False, (Reason("BAD_INPUT", str(e)),), math.nan, None, time.perf_counter() - t0, 0)
+        return self._check_closed(a, b, rcm, period, t0)
+
+    def _check_closed(self, a, b, rcm, period, t0) -> Verdict:
+        """:meth:`_check` of parsed input, failing closed."""
         try:
             return self._check(a, b, rcm, period, t0)
         except Exception as e:  # fail closed: any internal error rejects the command
@@ -207,15 +221,17 @@ class SafetyGate:
         """The farthest point along q_from -> q_to up to which the whole motion is safe, and the
         full step's verdict. The returned point's own step verdict is re-checked (ok), else the
         loop holds at q_from. Never raises."""
-        full = self.check(q_from, q_to, rcm_point, period_s)
+        t0 = time.perf_counter()
         try:
             a, b, rcm, period = self._parse(q_from, q_to, rcm_point, period_s)
-        except BadInput:
+        except BadInput as e:  # what check() says, then the fallback
+            full = Verdict(False, (Reason("BAD_INPUT", str(e)),), math.nan, None, time.perf_counter() - t0, 0)
             try:
                 a = self._vec(q_from, N_JOINTS, "q_from")
             except BadInput:
                 return LimitResult(None, 0.0, full, None)
             return LimitResult(np.array(a), 0.0, full, None)
+        full = self._check_closed(a, b, rcm, period, t0)  # = check(q_from, q_to, rcm_point, period_s), parsed once
         if full.ok:
             return LimitResult(np.array(b), 1.0, full, full)
         try:
@@ -356,9 +372,7 @@ class SafetyGate:
         reasons: list[Reason] = []
         self._joint_limits(q, reasons)
         pose = Placement(self._kin.get(q), self._shaft, self.tool_length_m, self._link_c)
-        self._table_contacts(pose, reasons)
-        self._phantom_contacts(pose, reasons)
-        self._self_contacts(pose, reasons)
+        self._robot_contacts(q, pose, reasons)
         self._port_collar_cut(pose, reasons)
         clearance = self._nogo_contacts(pose, reasons)
         angle = None
@@ -370,6 +384,38 @@ class SafetyGate:
         if rcm is not None:
             self._rcm_drift(pose, rcm, reasons)
         return ConfigurationCheck(reasons, clearance, angle)
+
+    def _robot_contacts(self, q, pose: Placement, reasons: list[Reason]) -> None:
+        """Check 2 but the port collar: the robot's parts against the table, the phantom and each other.
+
+        These depend on q alone, and each pair the broad phase dismisses is proved apart by a
+        separation (a lower bound of the distance between the two inflated solids). When every pair
+        at a configuration q* was dismissed so, the smallest such separation m* is kept with q*: at
+        another q every robot point is within ``D = sum_i R_i |q_i - q*_i|`` of where it was (the bound
+        of "Swept motion" in the package docstring), so two parts (or a part and a static obstacle)
+        come at most 2 D closer, and when 2 D + 1 um < m* no pair can touch: the reference would find
+        nothing (its fcl calls, if any, would all say apart), so nothing is checked. The reference
+        gate (``reference=True``) never uses this certificate."""
+        cert = self._robot_cert
+        if cert is not None:
+            qc, m = cert
+            R = self.reach_m
+            D = (
+                R[0] * abs(q[0] - qc[0])
+                + R[1] * abs(q[1] - qc[1])
+                + R[2] * abs(q[2] - qc[2])
+                + R[3] * abs(q[3] - qc[3])
+                + R[4] * abs(q[4] - qc[4])
+                + R[5] * abs(q[5] - qc[5])
+            )
+            if 2.0 * D + _SKIP_SLACK_M < m:
+                return
+        n = len(reasons)
+        proved = self._table_contacts(pose, reasons)
+        proved = min(proved, self._phantom_contacts(pose, reasons))
+        proved = min(proved, self._self_contacts(pose, reasons))
+        if not self.reference and len(reasons) == n and proved > _SKIP_SLACK_M:
+            self._robot_cert = (q, proved)
 
     def _joint_limits(self, q, reasons: list[Reason]) -> None:
         """Check 1: JOINT_LIMIT."""
@@ -383,66 +429,120 @@ class SafetyGate:
                     )
                 )
 
-    def _table_contacts(self, pose: Placement, reasons: list[Reason]) -> None:
-        """Check 2: COLLISION_TABLE, for links 2-6, the holder and the shaft."""
+    def _table_contacts(self, pose: Placement, reasons: list[Reason]) -> float:
+        """Check 2: COLLISION_TABLE, for links 2-6, the holder and the shaft. Returns the smallest
+        separation the bounds proved (0.0 when a pair needed fcl; see :meth:`_robot_contacts`)."""
         tb = self._table
         link_c, link_r = pose.link_centres, self._link_r
         req, collide, Result = self._req, fcl.collide, fcl.CollisionResult
         margin_mm = self.config.link_margin_m * 1e3
+        proved = math.inf
         for j in range(2, 7):
-            if sphere_aabb_gap(link_c[j], link_r[j], tb.lo, tb.hi) <= 0.0:
-                for p in self._link_parts[j]:
-                    if sphere_aabb_gap(pose.centre(p), p.r_env, tb.lo, tb.hi) <= 0.0:
-                        p.env.setTransform(pose.transform(p))
-                        if collide(p.env, tb.obj, req, Result()):
-                            text = f"{p.name} would come within {margin_mm:.3g} mm of the table"
-                            reasons.append(Reason("COLLISION_TABLE", text))
+            gap = sphere_aabb_gap(link_c[j], link_r[j], tb.lo, tb.hi)
+            if gap > 0.0:
+                proved = gap if gap < proved else proved
+                continue
+            for p in self._link_parts[j]:
+                gap = sphere_aabb_gap(pose.centre(p), p.r_env, tb.lo, tb.hi)
+                if gap > 0.0:
+                    proved = gap if gap < proved else proved
+                    continue
+                proved = 0.0
+                p.env.setTransform(pose.transform(p))
+                if collide(p.env, tb.obj, req, Result()):
+                    text = f"{p.name} would come within {margin_mm:.3g} mm of the table"
+                    reasons.append(Reason("COLLISION_TABLE", text))
         shaft = self._shaft
-        if segment_aabb_gap(pose.root, pose.tip, shaft.seg_r_env, tb.lo, tb.hi) <= 0.0:
+        gap = segment_aabb_gap(pose.root, pose.tip, shaft.seg_r_env, tb.lo, tb.hi)
+        if gap > 0.0:
+            proved = gap if gap < proved else proved
+        else:
+            proved = 0.0
             shaft.env.setTransform(pose.transform(shaft))
             if collide(shaft.env, tb.obj, req, Result()):
                 text = f"tool_shaft would come within {margin_mm:.3g} mm of the table"
                 reasons.append(Reason("COLLISION_TABLE", text))
+        return proved
 
-    def _phantom_contacts(self, pose: Placement, reasons: list[Reason]) -> None:
-        """Check 2: COLLISION_PHANTOM, the links and the holder against the tissue block and the collar mesh."""
+    def _phantom_contacts(self, pose: Placement, reasons: list[Reason]) -> float:
+        """Check 2: COLLISION_PHANTOM, the links and the holder against the tissue block and the collar mesh.
+        Returns the smallest separation the bounds proved (0.0 when a pair needed fcl)."""
         plo, phi = self._phantom_lo, self._phantom_hi
         link_c, link_r = pose.link_centres, self._link_r
         req, collide, Result = self._req, fcl.collide, fcl.CollisionResult
+        proved = math.inf
         for j in range(1, 7):
-            if sphere_aabb_gap(link_c[j], link_r[j], plo, phi) <= 0.0:
-                for p in self._link_parts[j]:
-                    c = pose.centre(p)
-                    for st in self._phantom:
-                        if sphere_aabb_gap(c, p.r_env, st.lo, st.hi) <= 0.0:
-                            p.env.setTransform(pose.transform(p))
-                            if collide(p.env, st.obj, req, Result()):
-                                margin_mm = self.config.link_margin_m * 1e3
-                                text = f"{p.name} would come within {margin_mm:.3g} mm of the {st.name}"
-                                reasons.append(Reason("COLLISION_PHANTOM", text))
+            gap = sphere_aabb_gap(link_c[j], link_r[j], plo, phi)
+            if gap > 0.0:
+                proved = gap if gap < proved else proved
+                continue
+            for p in self._link_parts[j]:
+                c = pose.centre(p)
+                for st in self._phantom:
+                    gap = sphere_aabb_gap(c, p.r_env, st.lo, st.hi)
+                    if gap > 0.0:
+                        proved = gap if gap < proved else proved
+                        continue
+                    proved = 0.0
+                    p.env.setTransform(pose.transform(p))
+                    if collide(p.env, st.obj, req, Result()):
+                        margin_mm = self.config.link_margin_m * 1e3
+                        text = f"{p.name} would come within {margin_mm:.3g} mm of the {st.name}"
+                        reasons.append(Reason("COLLISION_PHANTOM", text))
+        return proved
 
-    def _self_contacts(self, pose: Placement, reasons: list[Reason]) -> None:
-        """Check 2: COLLISION_SELF, non-adjacent links against each other, then the shaft against the links."""
+    def _self_contacts(self, pose: Placement, reasons: list[Reason]) -> float:
+        """Check 2: COLLISION_SELF, non-adjacent links against each other, then the shaft against the links.
+
+        Broad phase: link and part bounding spheres, then the parts' axis capsules; then (unless the
+        gate is the reference) the exact solid bound of ``parts.solid_segment_gap`` between a part's
+        axis capsule and a box or cylinder: a pair it proves apart is never handed to fcl. Returns the
+        smallest separation the bounds proved (0.0 when a pair needed fcl)."""
         link_c, link_r = pose.link_centres, self._link_r
         req, collide, Result = self._req, fcl.collide, fcl.CollisionResult
         margin_mm = self.config.self_margin_m * 1e3
+        fast = not self.reference
+        slack = _SKIP_SLACK_M
+        proved = math.inf
         for ja, jb in self._link_pairs:
             ca, cb = link_c[ja], link_c[jb]
             dx, dy, dz = ca[0] - cb[0], ca[1] - cb[1], ca[2] - cb[2]
             rr = link_r[ja] + link_r[jb]
-            if dx * dx + dy * dy + dz * dz > rr * rr:
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > rr * rr:
+                gap = math.sqrt(d2) - rr
+                proved = gap if gap < proved else proved
                 continue
             for pa in self._link_parts[ja]:
                 for pb in self._link_parts[jb]:
                     ca, cb = pose.centre(pa), pose.centre(pb)
                     dx, dy, dz = ca[0] - cb[0], ca[1] - cb[1], ca[2] - cb[2]
                     rr = pa.r_self + pb.r_self
-                    if dx * dx + dy * dy + dz * dz > rr * rr:
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 > rr * rr:
+                        gap = math.sqrt(d2) - rr
+                        proved = gap if gap < proved else proved
                         continue
                     if pa.seg is not None and pb.seg is not None:
                         (a0, a1), (b0, b1) = pose.segment(pa), pose.segment(pb)
-                        if segment_segment_distance(a0, a1, b0, b1) > pa.seg_r_self + pb.seg_r_self:
+                        gap = segment_segment_distance(a0, a1, b0, b1) - (pa.seg_r_self + pb.seg_r_self)
+                        if gap > 0.0:
+                            proved = gap if gap < proved else proved
                             continue
+                    if fast:
+                        if pa.seg is not None and pb.dims_self is not None:
+                            a0, a1 = pose.segment(pa)
+                            gap = pose.solid_gap(pb, a0, a1, pb.dims_self) - pa.seg_r_self - slack
+                            if gap > 0.0:
+                                proved = gap if gap < proved else proved
+                                continue
+                        if pb.seg is not None and pa.dims_self is not None:
+                            b0, b1 = pose.segment(pb)
+                            gap = pose.solid_gap(pa, b0, b1, pa.dims_self) - pb.seg_r_self - slack
+                            if gap > 0.0:
+                                proved = gap if gap < proved else proved
+                                continue
+                    proved = 0.0
                     pa.self_obj.setTransform(pose.transform(pa))
                     pb.self_obj.setTransform(pose.transform(pb))
                     if collide(pa.self_obj, pb.self_obj, req, Result()):
@@ -452,20 +552,28 @@ class SafetyGate:
         root, tip = pose.root, pose.tip
         reach = shaft.seg_r_self
         for j in self._shaft_links:
-            if point_to_segment_distance(link_c[j], root, tip) > link_r[j] + reach:
+            gap = point_to_segment_distance(link_c[j], root, tip) - (link_r[j] + reach)
+            if gap > 0.0:
+                proved = gap if gap < proved else proved
                 continue
             for p in self._link_parts[j]:
-                # Two conservative bounds (bounding sphere, axis capsule); both must say "near".
-                near = point_to_segment_distance(pose.centre(p), root, tip) <= p.r_self + reach
-                if near and p.seg is not None:
+                # Conservative bounds (bounding sphere, axis capsule, solid); any one proving "apart" decides.
+                gap = point_to_segment_distance(pose.centre(p), root, tip) - (p.r_self + reach)
+                if gap <= 0.0 and p.seg is not None:
                     a0, a1 = pose.segment(p)
-                    near = segment_segment_distance(a0, a1, root, tip) <= p.seg_r_self + reach
-                if near:
-                    p.self_obj.setTransform(pose.transform(p))
-                    shaft.self_obj.setTransform(pose.transform(shaft))
-                    if collide(p.self_obj, shaft.self_obj, req, Result()):
-                        text = f"{p.name} and tool_shaft would come within {margin_mm:.3g} mm of each other"
-                        reasons.append(Reason("COLLISION_SELF", text))
+                    gap = segment_segment_distance(a0, a1, root, tip) - (p.seg_r_self + reach)
+                if gap <= 0.0 and fast and p.dims_self is not None:
+                    gap = pose.solid_gap(p, root, tip, p.dims_self) - reach - slack
+                if gap > 0.0:
+                    proved = gap if gap < proved else proved
+                    continue
+                proved = 0.0
+                p.self_obj.setTransform(pose.transform(p))
+                shaft.self_obj.setTransform(pose.transform(shaft))
+                if collide(p.self_obj, shaft.self_obj, req, Result()):
+                    text = f"{p.name} and tool_shaft would come within {margin_mm:.3g} mm of each other"
+                    reasons.append(Reason("COLLISION_SELF", text))
+        return proved
 
     def _port_collar_cut(self, pose: Placement, reasons: list[Reason]) -> None:
         """Check 2: COLLISION_PORT, the shaft against the port collar's material (exact; the bore is free)."""
@@ -482,6 +590,14 @@ class SafetyGate:
         req = self._req
         reach = self._horizon_reach_m
         if self._nogo_all is not None and segment_aabb_gap(root, tip, reach, self._nogo_lo, self._nogo_hi) <= 0.0:
+            if not self.reference:
+                # The horizon capsule beyond every structure's own box: the union collide below can only
+                # say "apart", and the clearance stays at the horizon.
+                for st in self._nogo:
+                    if segment_aabb_gap(root, tip, reach, st.lo, st.hi) <= _SKIP_SLACK_M:
+                        break
+                else:
+                    return clearance
             ts = pose.transform(self._shaft)
             self._shaft_horizon.setTransform(ts)
             if fcl.collide(self._shaft_horizon, self._nogo_all, req, fcl.CollisionResult()):

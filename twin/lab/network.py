@@ -42,10 +42,12 @@ class LabNetwork:
         router_port: int | None = None,
         direct: Mapping[str, Sequence[str]] | None = None,
         roles: Sequence[str] = ROLES,
+        time_base: str | None = None,
     ) -> LabNetwork:
         """Make the lab in ``directory``: the star layout around a router on ``router_port`` (a free
         port by default), or, with ``direct`` (role -> the roles it dials), direct links between
-        roles that each listen on a free loopback port."""
+        roles that each listen on a free loopback port. ``time_base`` (if given) is declared in every
+        role's file (``metadata.pcnl_time_base``): the nodes started with them stamp in it."""
         from twin.rig import free_tcp_port
 
         d = Path(directory)
@@ -60,14 +62,16 @@ class LabNetwork:
         for role in roles:
             if direct is None:
                 if role == ROUTER_ROLE:
-                    cfg = role_config(role, certs.directory, listen=[router or ""], prefix=prefix)
+                    cfg = role_config(role, certs.directory, listen=[router or ""], prefix=prefix, time_base=time_base)
                 else:
-                    cfg = role_config(role, certs.directory, router=router, prefix=prefix)
+                    cfg = role_config(role, certs.directory, router=router, prefix=prefix, time_base=time_base)
             elif role == ROUTER_ROLE:
                 continue
             else:
                 dials = [listens[r] for r in direct.get(role, ())]
-                cfg = role_config(role, certs.directory, listen=[listens[role]], connect=dials, prefix=prefix)
+                cfg = role_config(
+                    role, certs.directory, listen=[listens[role]], connect=dials, prefix=prefix, time_base=time_base
+                )
             path = d / f"{role}.json5"
             path.write_text(role_config_text(role, cfg, header=["Made by twin.lab.network.LabNetwork."]))
             configs[role] = path

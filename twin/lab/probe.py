@@ -9,21 +9,44 @@ Falcon record with the new target to its arrival here (and to the approval's own
 :meth:`ShadowProbe.start_pings` times a raw round trip of a record-sized payload to an echo
 (:func:`run_echo`, another process on the same kind of link) and back, at 100 Hz, while the steps
 run. The Falcon and the arm may be two buses (two certificates under the lab's ACL) or one.
-Every process involved shares CLOCK_MONOTONIC (one machine). Used by ``bench/bench_network.py``.
+Stamps and arrivals are on this process's stamp clock (:func:`drivers.clock.stamp_ns`); across
+machines run every node, and this process, in the ``synced`` time base. Used by
+``bench/bench_network.py``.
+
+**How far apart are the lab's clocks?** :class:`ClockWatch` listens to every record of a running
+system (read-only) and keeps, per sender, the smallest *receive time minus stamp* it saw: the
+fastest one-way trip plus (our clock minus the sender's). With the link's round trip
+(:meth:`ShadowProbe.start_pings`, or ``ping``), :class:`ClockOffset` bounds the offset: ``min
+delay - round trip <= ours - theirs <= min delay`` (a one-way trip takes between 0 and a round
+trip), and :meth:`ClockOffset.advice` says whether the guards' tolerance holds and what to do
+when it does not. :meth:`ShadowProbe.clock_offset` does the same for the twin node it drives.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from drivers import clock
 from drivers.auth import AuthKey
 from drivers.bus import Bus
-from drivers.wire import ApprovedCommand, Decoder, Encoder, FalconState, Keys, RobotFlags, RobotState
+from drivers.wire import (
+    ApprovedCommand,
+    Decoder,
+    Encoder,
+    FalconState,
+    Keys,
+    RobotFlags,
+    RobotState,
+    peek_header,
+    sender_id_for,
+    time_base_of,
+)
 
 #: ping payloads start with this (so that an echo or a probe ignores anything else on its keys)
 PING_MAGIC = b"PCNLPING"
@@ -67,7 +90,7 @@ class ShadowProbe:
         robot_bus.subscribe(keys.approved_command, self._on_approved)
 
     def _on_approved(self, payload: bytes) -> None:
-        t = time.monotonic_ns()
+        t = clock.stamp_ns()
         rec = self._dec.decode(payload)
         if rec is not None and isinstance(rec.message, ApprovedCommand) and rec.message.action == 1:
             with self._lock:
@@ -95,7 +118,7 @@ class ShadowProbe:
                     p, gen = self._target["p"].copy(), self._target["gen"]
                 device = tuple(float(v) for v in self._mapping.to_device(p))
                 msg = FalconState(device, tuple(float(v) for v in p), (0.0, 0.0, 0.0), 0, 0, 0, 7)
-                t = time.monotonic_ns()
+                t = clock.stamp_ns()
                 self._falcon_bus.publish(self.keys.falcon_state, self._falcon_enc.encode(msg, t))
                 with self._lock:
                     if self._target["stamped_gen"] != gen:
@@ -187,7 +210,128 @@ class ShadowProbe:
             lat_stamp.append((stamp - t_step) * 1e-9)
         return lat_recv, lat_stamp
 
+    def clock_offset(self) -> ClockOffset:
+        """The twin node's clock against ours, from every approval so far and the pings' round trip."""
+        with self._lock:
+            delays = [arr - stamp for arr, stamp, _ in self.approvals]
+            rtt = min(self.round_trips_s) if self.round_trips_s else None
+        return ClockOffset(
+            "twin-node", len(delays), min(delays) * 1e-9 if delays else float("nan"), rtt, clock.time_base()
+        )
+
     def close(self) -> None:
         self._stop.set()
         for th in self._threads:
             th.join(timeout=2.0)
+
+
+# ----------------------------------------------------------------------------- clock offsets
+
+#: the node names whose sender ids a report can name (others are shown as hex ids)
+KNOWN_SENDERS = (
+    "twin-node",
+    "twin-node/telemetry",
+    "twin-node/request",
+    "meca500-driver",
+    "falcon-driver",
+    "operator",
+)
+#: what the guards tolerate of a peer's clock running ahead (StreamGuard's default future tolerance)
+DEFAULT_TOLERANCE_S = 0.005
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """What one sender's records say about its clock against this process's (see the module docstring)."""
+
+    sender: str
+    records: int
+    min_delay_s: float  # min over its records of (receive time - stamp)
+    round_trip_s: float | None  # the link's (smallest) raw round trip, if measured
+    time_base: clock.TimeBase
+
+    @property
+    def bounds_s(self) -> tuple[float | None, float]:
+        """(lower, upper) bounds of (our clock - the sender's); lower is None without a round trip."""
+        lower = None if self.round_trip_s is None else self.min_delay_s - self.round_trip_s
+        return lower, self.min_delay_s
+
+    @property
+    def worst_offset_s(self) -> float | None:
+        """The largest clock offset the bounds allow (None without a round trip: unbounded below)."""
+        lower, upper = self.bounds_s
+        return None if lower is None else max(abs(lower), abs(upper))
+
+    def within(self, tolerance_s: float = DEFAULT_TOLERANCE_S) -> bool:
+        worst = self.worst_offset_s
+        return worst is not None and worst <= tolerance_s
+
+    def advice(self, tolerance_s: float = DEFAULT_TOLERANCE_S) -> str:
+        """One sentence for people: the bound, and what to do when it exceeds ``tolerance_s``."""
+        lower, upper = self.bounds_s
+        span = (
+            f"ours - theirs <= {upper * 1e3:+.3f} ms"
+            if lower is None
+            else f"{lower * 1e3:+.3f} ms <= ours - theirs <= {upper * 1e3:+.3f} ms"
+        )
+        head = f"{self.sender} ({self.records} records, {self.time_base.value} time base): {span}"
+        if self.within(tolerance_s):
+            return f"{head}: within the {tolerance_s * 1e3:.1f} ms the guards tolerate"
+        if lower is None:
+            return f"{head}: measure the round trip to bound the offset from below (start_pings, or ping)"
+        if self.time_base is not clock.TimeBase.SYNCED:
+            return (
+                f"{head}: beyond the {tolerance_s * 1e3:.1f} ms the guards tolerate; in the monotonic time base "
+                "only nodes of one machine agree: run every node with --time-base synced across machines"
+            )
+        return (
+            f"{head}: beyond the {tolerance_s * 1e3:.1f} ms the guards tolerate: its records will be refused "
+            "(from_future when its clock is ahead) or eat into the staleness limits (when behind). Check the "
+            "synchronisation on both machines (chronyc tracking: 'System time' and 'Root dispersion' well under "
+            "1 ms; chronyc sources; with PTP the ptp4l/phc2sys offsets), fix it, then restart the nodes there"
+        )
+
+
+class ClockWatch:
+    """Per sender, the smallest receive-time-minus-stamp of its records (read-only; thread-safe).
+
+    Feed it payloads with :meth:`on_payload` (e.g. ``bus.subscribe(f"{prefix}/**", watch.on_payload)``).
+    A record is counted only if it verifies under ``key`` and is stamped in this process's time base
+    (others are counted in ``other_base``: their stamps say nothing about our clock)."""
+
+    def __init__(self, key: AuthKey, clock_ns: Callable[[], int] = clock.stamp_ns, names: Iterable[str] = ()) -> None:
+        self._decoder = Decoder(None, key)
+        self._clock_ns = clock_ns
+        self._names = {sender_id_for(n): n for n in (*KNOWN_SENDERS, *names)}
+        self._min_ns: dict[int, int] = {}
+        self._count: dict[int, int] = {}
+        self.other_base = 0
+        self._lock = threading.Lock()
+
+    def on_payload(self, payload: bytes) -> None:
+        t = self._clock_ns()
+        h = peek_header(payload)
+        if h is None:
+            return
+        if time_base_of(h.flags) is not clock.time_base():
+            with self._lock:
+                self.other_base += 1
+            return
+        rec = self._decoder.decode(payload)
+        if rec is None:
+            return
+        d = t - rec.t_mono_ns
+        with self._lock:
+            self._count[rec.sender_id] = self._count.get(rec.sender_id, 0) + 1
+            if rec.sender_id not in self._min_ns or d < self._min_ns[rec.sender_id]:
+                self._min_ns[rec.sender_id] = d
+
+    def offsets(self, round_trip_s: float | None = None) -> list[ClockOffset]:
+        """One :class:`ClockOffset` per sender heard, by name."""
+        with self._lock:
+            items = [(sid, self._min_ns[sid], self._count[sid]) for sid in self._min_ns]
+        base = clock.time_base()
+        out = [
+            ClockOffset(self._names.get(sid, f"0x{sid:08x}"), n, d * 1e-9, round_trip_s, base) for sid, d, n in items
+        ]
+        return sorted(out, key=lambda o: o.sender)

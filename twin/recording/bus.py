@@ -14,10 +14,10 @@ Recording never changes what the bus does: a recorder that fails or is closed is
 from __future__ import annotations
 
 import functools
-import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from drivers import clock as _clock
 from drivers.bus import Bus, Callback, Mailbox, Subscription
 from drivers.wire import HEADER, SCHEMAS, Keys, WireError, peek_header
 from twin.recording.writer import TOPIC_EVENT, TOPIC_VERDICT, SessionRecorder
@@ -96,17 +96,18 @@ def default_decode_keys(keys: Keys) -> dict[str, str]:
 
 
 class _RecordingMailbox:
+    # drain() runs on the loop's thread every tick: one call into the recorder, nothing else
     def __init__(self, inner: Mailbox, key: str, owner: RecordingBus):
-        self._inner, self._key, self._owner = inner, key, owner
+        self._inner_drain, self._key, self._owner = inner.drain, key, owner
+        self._record_batch, self._clock_ns = owner.recorder.record_bus_batch, owner.clock_ns
 
     def drain(self) -> list[bytes]:
-        payloads = self._inner.drain()
+        payloads = self._inner_drain()
         if payloads:
-            owner = self._owner
             try:
-                owner.recorder.record_bus_batch(self._key, payloads, owner.clock_ns(), "received")
+                self._record_batch(self._key, payloads, self._clock_ns(), "received")
             except Exception:
-                owner.record_errors += 1
+                self._owner.record_errors += 1
         return payloads
 
 
@@ -117,7 +118,7 @@ class RecordingBus:
         self,
         inner: Bus,
         recorder: SessionRecorder,
-        clock_ns: Callable[[], int] = time.monotonic_ns,
+        clock_ns: Callable[[], int] = _clock.stamp_ns,
         decode_keys: Mapping[str, str] | None = None,
     ):
         self.inner = inner
@@ -125,6 +126,9 @@ class RecordingBus:
         self.clock_ns = clock_ns
         self.decode_keys = dict(decode_keys or {})
         self.record_errors = 0
+        # bound once: publish() runs on the loop's thread several times per tick
+        self._inner_publish = inner.publish
+        self._record_bus = recorder.record_bus
 
     @property
     def closed(self) -> bool:
@@ -138,11 +142,13 @@ class RecordingBus:
 
     def publish(self, key: str, payload: bytes) -> None:
         t = self.clock_ns()
-        self.inner.publish(key, payload)
-        self._record(key, payload, t, "sent")
-        topic = self.decode_keys.get(key)
-        if topic is not None:
-            self._record_decoded(topic, key, payload, t)
+        self._inner_publish(key, payload)
+        try:
+            self._record_bus(key, payload, t, None, "sent")  # the stamp is read on the writer thread
+        except Exception:
+            self.record_errors += 1
+        if key in self.decode_keys:
+            self._record_decoded(self.decode_keys[key], key, payload, t)
 
     def _record_decoded(self, topic: str, key: str, payload: bytes, t: int) -> None:
         schema = EVENT_SCHEMA if topic == TOPIC_EVENT else VERDICT_SCHEMA if topic == TOPIC_VERDICT else None

@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivers import clock as _clock
 from drivers.bus import ZenohBus
 from drivers.stop_signal import StopRequest
 from twin.recording.bus import stamp_ns
@@ -66,7 +67,7 @@ def record_system(
     try:
 
         def on_sample(sample) -> None:
-            t = time.monotonic_ns()
+            t = _clock.stamp_ns()
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
             recorder.record_bus(key, payload, t, stamp_ns(payload, t), "received")

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers import clock as _clock
 from drivers.auth import AuthKey
 from drivers.wire import HEADER, Keys, peek_header
 from twin.recording.bus import TAG_BYTES, unpack_unverified
@@ -435,7 +436,8 @@ def replay_recording(
 ) -> ReplayResult:
     """Replay ``rec`` through a fresh twin loop and compare (module docstring). :class:`ReplayError`
     if it cannot be replayed here; a difference is in :attr:`ReplayResult.mismatch`."""
-    with tempfile.TemporaryDirectory(prefix="pcnl-replay-") as tmp:
+    base = rec.info.get("time_base", "monotonic")  # the guards judge the records in the base they were stamped in
+    with _clock.time_base_as(base), tempfile.TemporaryDirectory(prefix="pcnl-replay-") as tmp:
         r = _Replayer(rec, Path(tmp), verify_key=verify_key, gate_overrides=gate_overrides)
         try:
             return r.run(realtime=realtime, on_tick=on_tick)

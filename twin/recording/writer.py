@@ -8,6 +8,12 @@ silently. Chunks are small (``chunk_size_bytes``) and the file is flushed to the
 about every ``flush_interval_s``: a ``kill -9`` of the recording process loses at most the last
 second; :func:`twin.recording.reader.open_recording` reads a file whose summary was never written.
 
+``writer_process=True`` moves the MCAP writing (framing, chunking, compression, the file) into a
+child process (:mod:`twin.recording.child`): the writer thread then only encodes the JSON records
+and hands bytes over a pipe, so that the MCAP writer's pure-Python work no longer holds the GIL of
+the twin's process. Same file, same readers; a child that dies or stops reading is
+``RECORDING_FAILED``, never an exception in the caller; the child ends when the process dies.
+
 What a session file holds (the channel list is in ``docs/TEAM-NOTES.md``, "Session recordings"):
 
 - MCAP profile ``pcnl-twin``; metadata ``pcnl-twin`` (format, its version, the software version,
@@ -46,6 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers import clock as _clock
 from twin.observe import TickReport
 
 PROFILE = "pcnl-twin"
@@ -73,6 +80,12 @@ TIP_FRAME = "tool_tip"
 DEFAULT_QUEUE_CAPACITY = 200_000
 DEFAULT_MIN_FREE_BYTES = 64 * 1024 * 1024
 DEFAULT_CHUNK_SIZE_BYTES = 256 * 1024
+#: the writer thread holds the GIL for at most about this long before it sleeps briefly, so that the
+#: loop thread, waking for its next tick, never waits for the writer (a ``time.sleep(0)`` does not hand
+#: the GIL over: the releasing thread takes it back before the waiting one runs)
+WRITER_SLICE_S = 200e-6
+#: how long the writer sleeps between two slices (the kernel rounds it up to its timer slack)
+WRITER_PAUSE_S = 20e-6
 
 _MODE_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
 _PERMISSIVE = {"type": "object"}
@@ -279,6 +292,7 @@ class SessionRecorder:
         viz_rate_hz: float = 50.0,
         on_problem: Callable[[str, str], None] | None = None,
         overwrite: bool = False,
+        writer_process: bool = False,
     ):
         from mcap.writer import CompressionType, Writer
 
@@ -297,6 +311,7 @@ class SessionRecorder:
         self._flush_interval_s = float(flush_interval_s)
         self._viz_period_ns = int(1e9 / viz_rate_hz) if viz_rate_hz > 0 else None
         self._queue: deque = deque()
+        self._accepting = True  # False once closed or failed: every record offered then is refused or lost
         self._lost = 0
         self._lost_reported = 0
         self._lost_lock = threading.Lock()
@@ -323,7 +338,8 @@ class SessionRecorder:
             "wire_version": "2",
             "mode": mode,
             "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-            "monotonic_to_utc_ns": str(time.time_ns() - time.monotonic_ns()),
+            "monotonic_to_utc_ns": str(time.time_ns() - _clock.stamp_ns()),
+            "time_base": _clock.time_base().value,  # what the records' stamps and log times are (drivers.clock)
             "host": socket.gethostname(),
             "field_id": field_id or "",
         }
@@ -345,12 +361,24 @@ class SessionRecorder:
                 self._urdf_text = data.decode("utf-8", "replace")
         except OSError as exc:
             raise RecordingError(f"cannot read a file to attach to the recording: {exc}") from None
+        self._fh: Any = None
+        self._child: Any = None  # twin.recording.child.ChildWriter when writer_process
+        self._writer: Any = None  # mcap.writer.Writer, or the ChildWriter that has its methods
         try:
             self._fh = open(self.path, "wb")
+            if writer_process:  # the child opens it again: the file exists, it is ours, it is writable
+                self._fh.close()
+                self._fh = None
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot create the recording: {exc.strerror or exc}") from None
         try:
-            self._writer = Writer(self._fh, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD)
+            if writer_process:
+                from twin.recording.child import ChildWriter
+
+                self._child = ChildWriter(self.path, chunk_size=chunk_size_bytes)
+                self._writer = self._child
+            else:
+                self._writer = Writer(self._fh, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD)
             self._writer.start(profile=PROFILE, library=f"pcnl-twin {meta['software_version']}")
             self._writer.add_metadata("pcnl-twin", meta)
             if extra_metadata:
@@ -366,8 +394,7 @@ class SessionRecorder:
             self._wire_schema = self._writer.register_schema(
                 WIRE_SCHEMA_NAME, WIRE_SCHEMA_ENCODING, _wire_schema_data()
             )
-            self._writer.flush()
-            os.fsync(self._fh.fileno())
+            self._sync()
         except OSError as exc:
             self._close_quietly()
             raise RecordingError(f"{self.path}: cannot write the recording: {exc.strerror or exc}") from None
@@ -377,11 +404,27 @@ class SessionRecorder:
         self._thread = threading.Thread(target=self._run, name="session-recorder", daemon=True)
         self._thread.start()
 
+    def _sync(self) -> None:
+        """Everything written so far to the file, fsynced."""
+        if self._child is not None:
+            self._child.sync()
+        else:
+            self._writer.flush()
+            os.fsync(self._fh.fileno())
+
     def _close_quietly(self) -> None:
         try:
-            self._fh.close()
+            if self._child is not None:
+                self._child.close()  # the child writes what it was handed and exits
+            else:
+                self._fh.close()
         except OSError:
             pass  # the buffered tail cannot be written either: the error being raised says why
+
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's pid (``writer_process=True``), None when the writer is a thread."""
+        return None if self._child is None else self._child.pid
 
     @classmethod
     def open_session(
@@ -430,14 +473,21 @@ class SessionRecorder:
 
     # ------------------------------------------------------------------ the caller's side (never blocks)
 
-    def _put(self, item: tuple) -> None:
+    # The record_* methods run on the loop's thread, several times per tick: each is one test and one
+    # deque append (a tuple the writer thread decodes); everything else happens on the writer thread.
+
+    def _refuse(self, n: int) -> None:
+        """A record that cannot be queued: an error after close(), else ``n`` records lost (counted)."""
         if self._closed:
             raise RecordingError(f"{self.path}: the recorder is closed")
-        if self._error is not None or len(self._queue) >= self._capacity:
-            with self._lost_lock:
-                self._lost += 1
-            return
-        self._queue.append(item)
+        with self._lost_lock:
+            self._lost += n
+
+    def _put(self, item: tuple) -> None:
+        if self._accepting and len(self._queue) < self._capacity:
+            self._queue.append(item)
+        else:
+            self._refuse(1)
 
     def record_bus(
         self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None, direction: str = "received"
@@ -445,17 +495,17 @@ class SessionRecorder:
         """A bus record, byte for byte, on the channel of ``key`` (and ``direction``: ``received`` or ``sent``).
         ``publish_time_ns`` None: the record's own stamp (its header's ``t_mono_ns``, read on the writer
         thread; the log time for a payload without a wire-2 header)."""
-        self._put(("bus", key, direction, payload, log_time_ns, publish_time_ns))
+        if self._accepting and len(self._queue) < self._capacity:
+            self._queue.append(("bus", key, direction, payload, log_time_ns, publish_time_ns))
+        else:
+            self._refuse(1)
 
     def record_bus_batch(self, key: str, payloads: list[bytes], log_time_ns: int, direction: str = "received") -> None:
         """Several records of one key received at one time (a drained mailbox), each with its own stamp."""
-        if self._closed:
-            raise RecordingError(f"{self.path}: the recorder is closed")
-        if self._error is not None or len(self._queue) >= self._capacity:
-            with self._lost_lock:
-                self._lost += len(payloads)
-            return
-        self._queue.append(("batch", key, direction, payloads, log_time_ns))
+        if self._accepting and len(self._queue) < self._capacity:
+            self._queue.append(("batch", key, direction, payloads, log_time_ns))
+        else:
+            self._refuse(len(payloads))
 
     def record_json(self, topic: str, obj: dict, log_time_ns: int, schema: dict | None = None) -> None:
         """``obj`` as JSON on ``topic``; the channel's JSON schema is the ``schema`` given with the
@@ -473,7 +523,10 @@ class SessionRecorder:
 
     def record_tick(self, report: TickReport) -> None:
         """A tick report on ``pcnl-twin/tick`` (every tick), and the Foxglove channels at ``viz_rate_hz``."""
-        self._put(("tick", report))
+        if self._accepting and len(self._queue) < self._capacity:
+            self._queue.append(("tick", report))
+        else:
+            self._refuse(1)
 
     @property
     def lost(self) -> int:
@@ -497,6 +550,7 @@ class SessionRecorder:
         """Write what is queued, the summary and the footer; close the file. Idempotent."""
         if not self._closed:
             self._closed = True
+            self._accepting = False
             self._wake.set()
             self._thread.join(timeout_s)
             if self._thread.is_alive():
@@ -626,10 +680,19 @@ class SessionRecorder:
     def _fail(self, exc: BaseException) -> None:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         self._error = f"{self.path}: recording stopped: {reason}"
-        with self._lost_lock:
-            self._lost += len(self._queue)
-        self._queue.clear()
+        self._accepting = False
+        self._drop_queued()
         self._problem("RECORDING_FAILED", self._error)
+
+    def _drop_queued(self) -> None:
+        """Count what is still queued as lost (after a write error: it can no longer be written)."""
+        n = 0
+        while self._queue:
+            item = self._queue.popleft()
+            n += len(item[3]) if item[0] == "batch" else 1
+        if n:
+            with self._lost_lock:
+                self._lost += n
 
     def _run(self) -> None:
         last_flush = time.monotonic()
@@ -637,24 +700,28 @@ class SessionRecorder:
         while True:
             closing = self._closed
             n = 0
+            slice_end = time.perf_counter() + WRITER_SLICE_S
             while self._queue and self._error is None:
                 item = self._queue.popleft()
                 try:
                     self._write(item)
-                except (OSError, ValueError) as exc:  # disk full, file gone; a bad JSON value is the caller's bug
-                    if isinstance(exc, ValueError) and item[0] in ("json", "call"):
-                        with self._lost_lock:
-                            self._lost += 1
-                        self._problem("RECORDING_LOST", f"{self.path}: a {item[1]} record could not be encoded: {exc}")
-                        continue
+                except OSError as exc:  # disk full, file gone: the recording stops
                     self._fail(exc)
                     break
+                except Exception as exc:  # noqa: BLE001 - one bad record (the caller's bug) never stops the writer
+                    with self._lost_lock:
+                        self._lost += len(item[3]) if item[0] == "batch" else 1
+                    what = item[1] if item[0] in ("json", "call", "bus", "batch") else item[0]
+                    text = f"{self.path}: a {what} record could not be encoded: {type(exc).__name__}: {exc}"
+                    self._problem("RECORDING_LOST", text)
+                    continue
                 last_log_ns = (
                     item[4] if item[0] in ("bus", "batch") else item[1].now_ns if item[0] == "tick" else item[3]
                 )
                 n += 1
-                if n % 32 == 0:
-                    time.sleep(0)  # let the loop thread have the GIL between small batches
+                if n % 4 == 0 and time.perf_counter() >= slice_end:
+                    time.sleep(WRITER_PAUSE_S)  # a real sleep: the GIL goes to the loop thread if it waits
+                    slice_end = time.perf_counter() + WRITER_SLICE_S
                     if time.monotonic() - last_flush >= self._flush_interval_s:
                         break
             if self._error is None and (closing or time.monotonic() - last_flush >= self._flush_interval_s):
@@ -666,6 +733,7 @@ class SessionRecorder:
                     self._fail(exc)
                 last_flush = time.monotonic()
             elif self._error is not None:
+                self._drop_queued()  # offered between the error and the refusal: lost, counted
                 self._report_lost(None)
             if closing and not self._queue:
                 break
@@ -675,8 +743,9 @@ class SessionRecorder:
         try:
             if self._error is None:
                 self._writer.finish()
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
+                if self._child is None:
+                    self._fh.flush()
+                    os.fsync(self._fh.fileno())
         except OSError as exc:
             self._fail(exc)
         finally:

@@ -26,7 +26,6 @@ from __future__ import annotations
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -34,6 +33,7 @@ import numpy as np
 
 from drivers.auth import AuthKey
 from drivers.bus import Bus, BusClosedError
+from drivers.clock import stamp_ns
 from drivers.guard import Binding, InputStream, StreamGuard
 from drivers.wire import (
     Decoder,
@@ -99,7 +99,7 @@ class BusSource:
         twin_sender: str = "twin-node",
         robot_sender: str = "meca500-driver",
         falcon_sender: str = "falcon-driver",
-        clock_ns: Callable[[], int] = time.monotonic_ns,
+        clock_ns: Callable[[], int] = stamp_ns,
     ):
         if not isinstance(key, AuthKey):
             raise TypeError("the viewer needs the deployment key (drivers.auth.AuthKey) to verify what it reads")

@@ -3,7 +3,8 @@
 The texts are made by pure functions of a :class:`twin.observe.TickReport` (tested without a
 browser); :class:`Panel` puts them in viser widgets and sends a text only when it changed:
 
-- the stage (waiting, homing, vertical, engaged), the mode and the loop's clock;
+- the stage (waiting, homing, vertical, engaged), the follow mode's state (aligning, following,
+  clutched, ...), the mode and the loop's clock;
 - approvals: flowing, or blocked with the code and the loop's sentence;
 - the last gate verdict: accepted, or rejected with its reason codes and sentence; the minimum
   clearance to the no-go structures and the kidney-surface angle; the last rejection seen;
@@ -43,7 +44,9 @@ def _code(code: str) -> str:
 def stage_text(report: TickReport | None) -> str:
     if report is None:
         return "**Stage** waiting for the twin's first tick"
-    return f"**Stage** {md_escape(report.stage.lower())} &nbsp;·&nbsp; {md_escape(report.mode)}, t = {report.t_s:.2f} s"
+    follow = f" &nbsp;·&nbsp; **Follow** {md_escape(report.follow.lower())}" if report.follow else ""
+    stage = md_escape(report.stage.lower())
+    return f"**Stage** {stage}{follow} &nbsp;·&nbsp; {md_escape(report.mode)}, t = {report.t_s:.2f} s"
 
 
 def approval_text(report: TickReport | None) -> str:

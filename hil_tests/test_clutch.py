@@ -1,0 +1,163 @@
+"""The clutch end to end: a mock-Falcon hand that clutches twice while it reaches a stone.
+
+Four processes on loopback (:class:`twin.rig.ShadowRig`, as in ``test_shadow_mode.py``). The scripted
+hand (:meth:`twin.rig.FalconScript.clutching`) means the tip to go from the home pose down to the port,
+engage the rcm there (CENTER), and go in to the lower stone. It clutches twice (the FORWARD button held
+1.6 s): once outside, in the vertical phase, and once inside, through the rcm; each time it moves the
+grip 15 mm while the button is held, as a trainee repositions the hand. With the follow mode's relative
+mapping the arm holds during each clutch, does not move when the clutch is released (the mapping
+re-anchors: no jump, no catch-up toward where the grip now is), and still reaches the stone, while the
+grip ends 21 mm away from it.
+
+Timing: the waypoints count from the Falcon's homing gesture (1.5 s + 0.6 s of mock time); the hand
+rests at the tip's home position for 12 s, long enough for the operator's resume and the twin's homing
+move (3.1 s at 0.5 rad/s from q = 0) on a loaded machine. The stale limits are relaxed as in
+``test_shadow_mode.py`` (this module is about the clutch, not fault timing).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from drivers.falcon.codec import Buttons
+from drivers.wire import RobotFlags
+from twin.rig import FalconScript, ShadowRig
+from twin.scene import load_scene
+
+pytestmark = pytest.mark.hil
+
+T = 30.0  # seconds: the timeout of the waits
+SCENE = load_scene()
+ROBOT = SCENE.robot()
+HOME_TIP = tuple(float(v) for v in ROBOT.tip(SCENE.home_q))
+PORT = tuple(float(v) for v in SCENE.port.center_m)
+STONE = tuple(float(v) for v in SCENE.stone_centers["stone_lower"])
+MID = tuple(float(a + 0.5 * (b - a)) for a, b in zip(PORT, STONE, strict=True))
+OFFSET_OUTSIDE = (0.0, 0.015, 0.0)  # the grip's repositioning during the first clutch (vertical phase)
+OFFSET_INSIDE = (0.0, 0.0, 0.015)  # ... and during the second (rcm engaged)
+TIP_PATH = (  # where the tip is meant to be, seconds after the homing gesture
+    (0.0, HOME_TIP),
+    (12.0, HOME_TIP),
+    (14.0, HOME_TIP),  # clutch 1 from 12.0 to 13.6
+    (16.0, PORT),
+    (18.0, PORT),  # CENTER at 17.0: the rcm engages
+    (21.0, MID),
+    (23.5, MID),  # clutch 2 from 21.5 to 23.1
+    (26.5, STONE),
+)
+CLUTCHES = ((12.0, 1.6, OFFSET_OUTSIDE), (21.5, 1.6, OFFSET_INSIDE))
+GOAL_RADIUS_M = 0.002  # twin.assessment's: the stone is reached
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    script = FalconScript.clutching(TIP_PATH, CLUTCHES, presses=("CENTER@17.0:0.3",), extra=("--duration-s", "90"))
+    rig = ShadowRig(
+        tmp_path_factory.mktemp("clutch"),
+        falcon=script,
+        twin_args=("--rate-hz", "500", "--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
+        driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"),
+    )
+    try:
+        rig.start_mock_robot()
+        rig.start_twin()
+        rig.start_driver()
+        rig.wait(lambda: (s := rig.last("state")) is not None and s.flags & RobotFlags.HOMED, "a homed robot", T)
+        t_start = time.monotonic()
+        rig.start_falcon()
+        rig.wait(lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator", T)
+        rig.arm()
+        last_recovery = [0.0]
+
+        def reached() -> bool:
+            st = rig.last("state")
+            if st is not None and not st.flags & RobotFlags.ARMED and time.monotonic() - last_recovery[0] > 1.0:
+                last_recovery[0] = time.monotonic()  # a node descheduled past a staleness limit: re-arm
+                rig.arm()
+            return st is not None and np.linalg.norm(ROBOT.tip(np.array(st.q)) - STONE) < GOAL_RADIUS_M
+
+        rig.wait(reached, "the tip at the stone", 60.0)
+        t_end = time.monotonic()
+        rig.wait(lambda: time.monotonic() - t_end > 0.3, "a moment at the stone", T)
+        yield rig, t_start
+    finally:
+        rig.close()
+
+
+def clutch_windows(rig, t_start: float) -> list[tuple[float, float]]:
+    """(press, release) of the clutch button as the Falcon stream showed it (this process's clock)."""
+    windows, down = [], None
+    for t, r in rig.get("falcon", t_start):
+        held = bool(r.message.buttons & Buttons.FORWARD)
+        if held and down is None:
+            down = t
+        elif not held and down is not None:
+            windows.append((down, t))
+            down = None
+    return windows
+
+
+def tip_path(rig, t_start: float) -> tuple[np.ndarray, np.ndarray]:
+    """(times, tips) of the mock robot's own motion record."""
+    record = rig.motion_record(t_start)
+    return np.array([t for t, _ in record]), np.array([ROBOT.tip(q) for _, q in record])
+
+
+def test_the_twin_hands_over_then_the_hand_clutches_twice_once_in_each_phase(run):
+    rig, t_start = run
+    kinds = rig.events("twin_event", t_start)
+    assert "FOLLOW_FOLLOWING" in kinds and kinds.count("FOLLOW_CLUTCHED") == 2, kinds
+    assert kinds.index("FOLLOW_FOLLOWING") < kinds.index("FOLLOW_CLUTCHED") < kinds.index("ENGAGED")
+    assert kinds.index("ENGAGED") < len(kinds) - 1 - kinds[::-1].index("FOLLOW_CLUTCHED")  # the second: in the rcm
+    assert len(clutch_windows(rig, t_start)) == 2
+
+
+def test_the_arm_holds_while_clutched_and_does_not_move_when_the_clutch_is_released(run):
+    rig, t_start = run
+    times, tips = tip_path(rig, t_start)
+    falcon = rig.get("falcon", t_start)
+    for press, release in clutch_windows(rig, t_start):
+        grips = np.array([r.message.position_workspace_m for t, r in falcon if press <= t <= release])
+        assert np.linalg.norm(grips[-1] - grips[0]) > 0.014, "the grip did not reposition during the clutch"
+        during = tips[(times >= press + 0.1) & (times <= release)]
+        after = tips[(times >= release) & (times <= release + 0.25)]
+        assert len(during) > 20 and len(after) > 5
+        moved_during = np.linalg.norm(during - during[0], axis=1).max()
+        moved_after = np.linalg.norm(after - after[0], axis=1).max()
+        before = tips[(times >= press - 0.2) & (times <= press)]
+        settling = np.linalg.norm(before[-1] - before[0]) if len(before) > 1 else float("nan")
+        text = (
+            f"clutch at {press - t_start:.2f} s: the tip moved {moved_during * 1e3:.2f} mm while clutched, "
+            f"{moved_after * 1e3:.2f} mm in the 0.25 s after the release ({settling * 1e3:.2f} mm in the 0.2 s "
+            "before the press)"
+        )
+        print(text)
+        # the grip moved 15 mm; an absolute mapping would drive the tip toward it at 50 mm/s (12 mm in 0.25 s)
+        assert moved_during < 1e-3, text  # held (the arm settles onto the held command)
+        assert moved_after < 5e-4, text  # no jump, no catch-up at the release
+
+
+def test_the_arm_path_has_no_jump_and_the_trial_reaches_the_stone_away_from_the_grip(run):
+    rig, t_start = run
+    times, tips = tip_path(rig, t_start)
+    teleop = [t for t, r in rig.get("twin_event", t_start) if r.message.kind == "STAGE_TELEOP"]
+    assert teleop
+    sel = times >= teleop[0]
+    t, p = times[sel], tips[sel]
+    # over every 50 ms window the tip moves no farther than the speed cap allows (50 mm/s), with 1 mm to spare
+    j = np.searchsorted(t, t + 0.05)
+    ok = j < len(t)
+    steps = np.linalg.norm(p[j[ok]] - p[ok], axis=1)
+    assert steps.max() < 0.05 * 0.05 + 1e-3, f"a jump of {steps.max() * 1e3:.1f} mm in 50 ms"
+    assert np.linalg.norm(tips[-1] - STONE) < GOAL_RADIUS_M
+    grip = np.array(rig.last("falcon").position_workspace_m)
+    assert np.linalg.norm(grip - STONE) > 0.015  # the grip ended elsewhere: the tip went where the hand meant
+    drift = [
+        np.linalg.norm(np.cross(ROBOT.tip(q) - ROBOT.flange(q)[:3, 3], np.asarray(PORT) - ROBOT.flange(q)[:3, 3]))
+        / ROBOT.tool_length
+        for q in (q for tt, q in rig.motion_record(t_start) if tt > times[-1] - 0.2)
+    ]
+    assert max(drift) < SCENE.port.radius_m  # at the stone the shaft still passes through the port
