@@ -50,14 +50,30 @@ class KeyFileError(ValueError):
 class AuthKey:
     """A deployment secret. ``tag(data)`` is the record tag; ``verify`` compares in constant time."""
 
-    __slots__ = ("_mac_key", "key_id")
+    __slots__ = ("_mac_key", "_base", "key_id")
 
     def __init__(self, secret: bytes):
         if not isinstance(secret, (bytes, bytearray)) or len(secret) != KEY_BYTES:
             raise KeyFileError(f"a deployment key is {KEY_BYTES} bytes")
         # a derived key: the secret itself never touches a record
-        self._mac_key = hmac.digest(bytes(secret), _DOMAIN, "sha256")
+        self._init(hmac.digest(bytes(secret), _DOMAIN, "sha256"))
         self.key_id = hashlib.sha256(b"pcnl-twin key id" + bytes(secret)).hexdigest()[:12]
+
+    def _init(self, mac_key: bytes) -> None:
+        self._mac_key = mac_key
+        # Each tag copies this keyed HMAC and feeds it the record. Not hmac.digest(): CPython's one-shot
+        # HMAC releases the GIL around every call, and taking it back waits for whichever thread took it
+        # (up to the 5 ms switch interval): with any other busy thread in the process a 1.6 us tag cost
+        # about 2 ms (bench_session_overhead, unit_tests/test_auth.py). copy/update/digest of a short
+        # record keep the GIL and cost the same 1.7 us alone.
+        self._base = hmac.new(mac_key, digestmod="sha256")
+
+    def __getstate__(self) -> tuple[bytes, str]:
+        return (self._mac_key, self.key_id)
+
+    def __setstate__(self, state: tuple[bytes, str]) -> None:
+        self._init(state[0])
+        self.key_id = state[1]
 
     @classmethod
     def generate(cls) -> AuthKey:
@@ -65,10 +81,12 @@ class AuthKey:
         return cls(secrets.token_bytes(KEY_BYTES))
 
     def tag(self, data: bytes) -> bytes:
-        return hmac.digest(self._mac_key, data, "sha256")
+        h = self._base.copy()
+        h.update(data)
+        return h.digest()
 
     def verify(self, data: bytes, tag: bytes) -> bool:
-        return hmac.compare_digest(hmac.digest(self._mac_key, data, "sha256"), tag)
+        return hmac.compare_digest(self.tag(data), tag)
 
     def __repr__(self) -> str:
         return f"AuthKey(id={self.key_id})"

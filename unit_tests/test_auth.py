@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import os
+import pickle
+import sys
+import threading
+import time
 
 import pytest
 
@@ -87,3 +91,42 @@ def test_keygen_command_writes_a_key_and_prints_only_its_id(tmp_path, capsys):
 def test_two_generated_keys_do_not_verify_each_others_tags():
     a, b = AuthKey.generate(), AuthKey.generate()
     assert not b.verify(b"x", a.tag(b"x")) and a.key_id != b.key_id
+
+
+def test_tagging_a_record_keeps_the_gil_so_another_busy_thread_cannot_stall_it():
+    """CPython's one-shot hmac.digest releases the GIL on every call; getting it back waits for the
+    thread that took it (up to the switch interval: ~2 ms per tag beside a busy thread, measured).
+    With a 1 s switch interval, a spinning thread can only run while the tagging thread lets go of
+    the GIL: its counter must not move across the tags."""
+    key = AuthKey.generate()
+    counter = [0]
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            counter[0] += 1
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1.0)
+    spinner = threading.Thread(target=spin, daemon=True)
+    try:
+        spinner.start()
+        deadline = time.monotonic() + 10.0
+        while counter[0] == 0 and time.monotonic() < deadline:
+            time.sleep(0.001)  # hands the GIL to the spinner until it is forced to give it back
+        assert counter[0] > 0, "the spinning thread never ran"
+        before = counter[0]
+        for i in range(3):
+            key.tag(b"record %d" % i)
+        assert counter[0] == before
+    finally:
+        stop.set()
+        sys.setswitchinterval(old)
+        spinner.join(timeout=10.0)
+
+
+def test_a_key_survives_pickling_with_the_same_tags():
+    key = AuthKey.generate()
+    copy = pickle.loads(pickle.dumps(key))
+    assert copy.key_id == key.key_id and copy.tag(b"x") == key.tag(b"x")
+    assert copy.verify(b"x", key.tag(b"x")) and not copy.verify(b"y", key.tag(b"x"))
