@@ -174,7 +174,7 @@ class FollowConfig:
     align_mode: AlignMode = AlignMode.CATCH_UP
     still_s: float = 0.1  # the grip must stay within still_m for this long to engage
     still_m: float = 5e-4
-    align_radius_m: float = 2e-4  # CATCH_UP: the tip within this of the grip's expected pose
+    align_radius_m: float = 2e-5  # CATCH_UP: the tip this close to the grip's expected pose (the mapping keeps it)
     hold_stiffness_n_m: float = 20.0  # CLUTCHED: the gentle pull toward the clutch point
     hold_max_n: float = 0.5
 

@@ -205,9 +205,10 @@ def test_catch_up_alignment_brings_the_tip_to_the_grip_before_it_hands_over():
     np.testing.assert_allclose(u.target_m, grip)  # before the first hand-over: the grip itself
     for k in range(1, 200):
         assert f.update(grip, tip, False, k * DT).state is FollowState.ALIGNING  # the tip is not there yet
-    u = f.update(grip, grip + 1e-4, False, 1.0)
+    assert f.update(grip, grip + 1e-4, False, 0.99).state is FollowState.ALIGNING  # 0.17 mm off: not yet
+    u = f.update(grip, grip + 1e-5, False, 1.0)
     assert u.transition is Transition.GRIP_STILL
-    np.testing.assert_allclose(u.target_m, grip + 1e-4)  # the first target is the tip: no jump
+    np.testing.assert_allclose(u.target_m, grip + 1e-5)  # the first target is the tip: no jump
 
 
 @settings(max_examples=200, deadline=None)
