@@ -33,6 +33,7 @@ Key expressions live under a configurable prefix (default ``pcnl``); see
 from __future__ import annotations
 
 import math
+import re
 import secrets
 import struct
 import threading
@@ -215,11 +216,20 @@ class Message:
     VERSION: ClassVar[int] = 1
     LAYOUT: ClassVar[tuple[tuple[str, str, int], ...]]
     _struct: ClassVar[struct.Struct]
+    _unpack_plan: ClassVar[tuple[tuple[str, int, int, int], ...]]
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
         fmt = "<" + "".join(f"{n}{c}" if n > 1 or c == "s" else c for _, c, n in cls.LAYOUT)
         cls._struct = struct.Struct(fmt)
+        # unpack_payload's plan: (name, kind, start, stop) into the flat struct values; kind 0 a
+        # number, 1 a tuple, 2 a text
+        plan, i = [], 0
+        for name, code, count in cls.LAYOUT:
+            kind, width = (2, 1) if code == "s" else ((1, count) if count > 1 else (0, 1))
+            plan.append((name, kind, i, i + width))
+            i += width
+        cls._unpack_plan = tuple(plan)
 
     def validate(self) -> None:
         for name, code, count in self.LAYOUT:
@@ -256,21 +266,16 @@ class Message:
             raise WireError("bad_size", f"{cls.__name__} payload is {len(payload)} bytes, expected {cls._struct.size}")
         flat = cls._struct.unpack(payload)
         kwargs: dict[str, Any] = {}
-        i = 0
-        for name, code, count in cls.LAYOUT:
-            if code == "s":
-                raw = flat[i].rstrip(b"\0")
+        for name, kind, i, j in cls._unpack_plan:
+            if kind == 0:
+                kwargs[name] = flat[i]
+            elif kind == 1:
+                kwargs[name] = flat[i:j]
+            else:
                 try:
-                    kwargs[name] = raw.decode("utf-8")
+                    kwargs[name] = flat[i].rstrip(b"\0").decode("utf-8")
                 except UnicodeDecodeError as exc:
                     raise WireError("bad_text", f"{cls.__name__}.{name} is not UTF-8") from exc
-                i += 1
-            elif count > 1:
-                kwargs[name] = tuple(flat[i : i + count])
-                i += count
-            else:
-                kwargs[name] = flat[i]
-                i += 1
         msg = cls(**kwargs)
         msg.validate()
         return msg
@@ -468,6 +473,9 @@ class GuidanceMode(IntEnum):
     HOLD = 2  # a spring of hold_stiffness_n_per_m toward anchor_grip_m (the clutch point), at most hold_max_n
 
 
+_GUIDANCE_MODES = frozenset(int(m) for m in GuidanceMode)
+_HEX64 = re.compile("[0-9a-f]{64}")
+
 #: the largest relative scale a :class:`HapticGuidance` may carry (tip metres per grip metre)
 GUIDANCE_MAX_SCALE = 10.0
 #: the stiffest hold spring a :class:`HapticGuidance` may ask for, N/m
@@ -509,11 +517,9 @@ class HapticGuidance(Message):
 
     def validate(self) -> None:
         super().validate()
-        if self.mode not in tuple(GuidanceMode):
+        if self.mode not in _GUIDANCE_MODES:
             raise WireError("bad_field", f"HapticGuidance.mode {self.mode!r} is not a GuidanceMode")
-        if self.field_hash and (
-            len(self.field_hash) != 64 or any(c not in "0123456789abcdef" for c in self.field_hash)
-        ):
+        if self.field_hash and _HEX64.fullmatch(self.field_hash) is None:
             raise WireError("bad_field", "HapticGuidance.field_hash must be 64 lower-case hex digits (or empty)")
         if not 0.0 < self.scale <= GUIDANCE_MAX_SCALE:
             raise WireError("bad_field", f"HapticGuidance.scale must be in (0, {GUIDANCE_MAX_SCALE}], got {self.scale}")
@@ -557,9 +563,12 @@ class RecordFlags(IntFlag):
     SYNCED_TIME = 2  # the stamp is in the synced time base (drivers.clock), else the sender machine's CLOCK_MONOTONIC
 
 
+_SYNCED_TIME = int(RecordFlags.SYNCED_TIME)
+
+
 def time_base_of(flags: int) -> _clock.TimeBase:
     """The time base a record's (or header's) ``flags`` say its stamp is in."""
-    return _clock.TimeBase.SYNCED if flags & RecordFlags.SYNCED_TIME else _clock.TimeBase.MONOTONIC
+    return _clock.TimeBase.SYNCED if int(flags) & _SYNCED_TIME else _clock.TimeBase.MONOTONIC
 
 
 _process_flags = 0
@@ -646,12 +655,14 @@ def encode(
     t_mono_ns: int | None = None,
     flags: int = 0,
     time_base: _clock.TimeBase | None = None,
+    payload: bytes | None = None,
 ) -> bytes:
     """Encode and tag one record. Raises :class:`WireError` for a message that cannot go on the wire.
 
     ``t_mono_ns`` None: now on this process's stamp clock (:func:`drivers.clock.stamp_ns`).
     ``time_base`` (None: this process's) sets :attr:`RecordFlags.SYNCED_TIME`; a given
-    ``t_mono_ns`` must be in that base."""
+    ``t_mono_ns`` must be in that base. ``payload``: ``message.pack_payload()`` if the caller
+    has it already (an :class:`Encoder` sending the same message object again)."""
     if not isinstance(message, Message):
         raise WireError("bad_type", f"not a wire message: {type(message).__name__}")
     if not isinstance(key, AuthKey):
@@ -659,14 +670,15 @@ def encode(
     c = _clock.process_clock()
     t = c.stamp_ns() if t_mono_ns is None else int(t_mono_ns)
     synced = c.synced if time_base is None else time_base is _clock.TimeBase.SYNCED
-    flags = (flags & ~RecordFlags.SYNCED_TIME) | (RecordFlags.SYNCED_TIME if synced else 0)
+    # plain ints: IntFlag arithmetic costs microseconds per record
+    flags = (int(flags) & ~_SYNCED_TIME) | (_SYNCED_TIME if synced else 0)
     try:
         header = HEADER.pack(
             MAGIC, message.SCHEMA_ID, message.VERSION, flags & 0xFF, 0, sender_id & 0xFFFFFFFF, session_id, seq, t
         )
     except struct.error as exc:
         raise WireError("bad_header", f"header field out of range: {exc}") from exc
-    body = header + message.pack_payload()
+    body = header + (message.pack_payload() if payload is None else payload)
     return body + key.tag(body)
 
 
@@ -688,7 +700,8 @@ def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: None = No
 def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[M]) -> Record[M]: ...
 def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Message] | None = None) -> Record[Message]:
     """Verify and decode one record; raises :class:`WireError` naming what was wrong."""
-    data = bytes(data)
+    if type(data) is not bytes:
+        data = bytes(data)
     if len(data) >= 2 and struct.unpack_from("<H", data)[0] == MAGIC_V1:
         raise WireError(
             "old_wire_version",
@@ -735,12 +748,30 @@ class Encoder:
         self._key = key
         self._seq = 0
         self._lock = threading.Lock()
+        self._last: dict[int, tuple[Message, bytes]] = {}  # per schema: the last message sent, its payload
 
     def encode(self, message: Message, t_mono_ns: int | None = None) -> bytes:
+        """Number, stamp and tag ``message``. Messages are frozen: the same object sent again (a
+        loop's unchanged guidance, a zero force) reuses its checked payload."""
         with self._lock:
             self._seq += 1
             seq = self._seq
-        return encode(message, self._key, self.sender_id, self.session_id, seq, t_mono_ns, self.flags | _process_flags)
+        last = self._last.get(message.SCHEMA_ID)
+        payload = last[1] if last is not None and last[0] is message else None
+        data = encode(
+            message,
+            self._key,
+            self.sender_id,
+            self.session_id,
+            seq,
+            t_mono_ns,
+            self.flags | _process_flags,
+            None,
+            payload,
+        )
+        if payload is None:
+            self._last[message.SCHEMA_ID] = (message, data[HEADER.size : -TAG_BYTES])
+        return data
 
     @property
     def last_seq(self) -> int:

@@ -109,9 +109,28 @@ def frame_poses(q: Sequence[float]) -> list[Pose]:
     return out
 
 
+_POSES: dict[tuple[float, ...], list[Pose]] = {}
+_POSES_MAX = 128
+
+
+def cached_frame_poses(q: Sequence[float]) -> list[Pose]:
+    """:func:`frame_poses` of ``q``, remembered: the loops ask for the same q several times (the gate
+    checks the step to q, the next tick's teleoperation starts from it, the observers show it).
+    Keyed by the exact floats; the returned list is shared: do not change it. Safe across threads
+    (one dict operation at a time; a race only computes a pose twice)."""
+    key = tuple(q)
+    hit = _POSES.get(key)
+    if hit is None:
+        hit = frame_poses(key)
+        if len(_POSES) >= _POSES_MAX:
+            _POSES.clear()
+        _POSES[key] = hit
+    return hit
+
+
 def joint_axes(q: Sequence[float]) -> tuple[list[Vec3], list[Vec3], Rot9]:
     """Joint origins and z axes of frames 1..6 (index 0 = frame 1), and frame 6's rotation (9-tuple)."""
-    poses = frame_poses(q)
+    poses = cached_frame_poses(q)
     return [p for _, p in poses[1:]], [(R[2], R[5], R[8]) for R, _ in poses[1:]], poses[6][0]
 
 
@@ -156,6 +175,16 @@ def task_jacobian_rows(
 
 
 def _as_q(q: npt.ArrayLike, name: str = "q") -> list[float]:
+    # the loops' own joint vectors (float64 arrays, wire tuples) without numpy's checks (microseconds each)
+    fast: list[float] | None = None
+    if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (N_JOINTS,):
+        fast = q.tolist()
+    elif isinstance(q, tuple) and len(q) == N_JOINTS:
+        fast = list(q)
+    if fast is not None:
+        isfinite = math.isfinite
+        if all(type(v) is float and isfinite(v) for v in fast):
+            return fast
     arr = np.asarray(q, dtype=float)
     if arr.shape != (N_JOINTS,):
         raise ValueError(f"{name} must have shape ({N_JOINTS},), got {arr.shape}")

@@ -172,6 +172,8 @@ class HapticLink:
         msg = guidance_message(
             self.field_hash, following=following, clutched=clutched, has_target=has_target, anchors=anchors, hold=hold
         )
+        if msg == self.last:
+            msg = self.last  # the same guidance as the last tick's: the encoder reuses its checked payload
         self.bus.publish(self.keys.falcon_guidance, self.encoder.encode(msg, now_ns))
         self.last = msg
         self.sent += 1

@@ -161,6 +161,13 @@ ROBOT_SENDER = "meca500-driver"
 REQUIRED_ROBOT_FLAGS = RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED
 #: any of these robot flags blocks approvals
 BLOCKING_ROBOT_FLAGS = RobotFlags.ERROR | RobotFlags.SAFETY_STOP | RobotFlags.PAUSED
+_ZERO3 = (0.0, 0.0, 0.0)
+_NO_FORCE = FalconForce(_ZERO3)
+_REQUIRED_FLAGS, _BLOCKING_FLAGS, _ARMED_FLAG = (
+    int(REQUIRED_ROBOT_FLAGS),
+    int(BLOCKING_ROBOT_FLAGS),
+    int(RobotFlags.ARMED),
+)
 #: block causes for which no STOP is sent: the driver is not moving the arm in them, and a STOP
 #: racing the operator's resume would undo it
 NO_STOP_CAUSES = frozenset({"ROBOT_NOT_READY", "ROBOT_DISARMED"})
@@ -277,6 +284,23 @@ class Stage(Enum):
     TELEOP = "teleop"  # following the operator
 
 
+class _Outbox:
+    """The tick's telemetry (joint request, verdict, force, guidance, status), held until the tick has
+    published its approval or stop: the command goes out first, its records right after it, in order."""
+
+    def __init__(self, bus: Any) -> None:
+        self.bus = bus
+        self._items: list[tuple[str, bytes]] = []
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._items.append((key, payload))
+
+    def flush(self) -> None:
+        items, self._items = self._items, []
+        for key, payload in items:
+            self.bus.publish(key, payload)
+
+
 @dataclass(frozen=True)
 class TickResult:
     """What one tick did (for tests and statistics)."""
@@ -315,6 +339,7 @@ class TwinLoop:
         if not isinstance(key, AuthKey):
             raise LiveConfigError("the twin needs the deployment key (drivers.auth.AuthKey)")
         self.bus = bus
+        self._outbox = _Outbox(bus)
         self.clock_ns = clock_ns  # the clock records are judged by (CLOCK_MONOTONIC; injectable for tests)
         self.scene = scene
         self.config = config
@@ -342,7 +367,7 @@ class TwinLoop:
         self.haptic_link: HapticLink | None = None
         if config.haptics_at == "falcon":
             try:
-                self.haptic_link = HapticLink(bus, self.keys, self.telemetry_encoder, self.field)
+                self.haptic_link = HapticLink(self._outbox, self.keys, self.telemetry_encoder, self.field)
             except (ValueError, AttributeError) as exc:
                 raise LiveConfigError(
                     f"haptics at the Falcon need a baked field that has a content hash ({exc}); "
@@ -425,6 +450,8 @@ class TwinLoop:
         self.observer_errors = 0
         self._observer_throttle = Throttle(1.0)
         self._tick_verdict: Verdict | None = None  # the gate's verdict of this tick's step, for the observers
+        self._guidance_args: tuple = (False, None, 0)  # this tick's (guiding, Falcon record, now_ns), for _done
+        self._guidance_inputs: tuple | None = None  # (the follow mode's anchor objects, FollowAnchors, HoldSpring)
         self._tip_cache: tuple = (None, None)  # (q of the robot record, its tip), set by _force
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -510,7 +537,8 @@ class TwinLoop:
         self.bus.publish(self.keys.twin_event, self.telemetry_encoder.encode(msg))
 
     def _publish_force(self, f) -> None:
-        self.bus.publish(self.keys.falcon_force, self.telemetry_encoder.encode(FalconForce(tuple(float(v) for v in f))))
+        msg = _NO_FORCE if type(f) is tuple and f == (0.0, 0.0, 0.0) else FalconForce(tuple(float(v) for v in f))
+        self._outbox.publish(self.keys.falcon_force, self.telemetry_encoder.encode(msg))
 
     def _publish_verdict(self, seq: int, v, now_s: float) -> None:
         if v.ok and now_s - self._last_verdict_pub < 1.0 / self.config.verdict_rate_hz:
@@ -526,7 +554,7 @@ class TwinLoop:
             float(v.check_time_s),
             clip_utf8(",".join(v.codes), TEXT_BYTES),
         )
-        self.bus.publish(self.keys.gate_verdict, self.telemetry_encoder.encode(msg))
+        self._outbox.publish(self.keys.gate_verdict, self.telemetry_encoder.encode(msg))
 
     def _approve(self, q: np.ndarray, request_seq: int) -> tuple[float, ...]:
         qt = tuple(float(v) for v in q)
@@ -569,10 +597,10 @@ class TwinLoop:
         if falcon.message.homing != FalconHoming.ALL:
             return "FALCON_NOT_HOMED", f"Falcon not homed (homing bits {falcon.message.homing:#x}, need 0x7)"
         # last, so that these two mean "all else is ready: waiting for the robot or the operator"
-        flags = RobotFlags(robot.message.flags)
-        if (flags & REQUIRED_ROBOT_FLAGS) != REQUIRED_ROBOT_FLAGS or flags & BLOCKING_ROBOT_FLAGS:
-            return "ROBOT_NOT_READY", f"robot not connected, activated, homed and running (flags {flags!r})"
-        if not flags & RobotFlags.ARMED:
+        flags = int(robot.message.flags)  # plain ints: IntFlag arithmetic costs microseconds a tick
+        if (flags & _REQUIRED_FLAGS) != _REQUIRED_FLAGS or flags & _BLOCKING_FLAGS:
+            return "ROBOT_NOT_READY", f"robot not connected, activated, homed and running (flags {RobotFlags(flags)!r})"
+        if not flags & _ARMED_FLAG:
             return "ROBOT_DISARMED", "the robot driver is halted: the operator must resume (pcnl-twin operator resume)"
         return None
 
@@ -597,16 +625,30 @@ class TwinLoop:
         assert self.haptic_link is not None
         follow = self.teleop.follow
         state = follow.state
-        anchors = (
-            FollowAnchors(tuple(follow.anchor_grip_m), tuple(follow.anchor_tip_m), follow.scale)
-            if follow.anchor_grip_m is not None and follow.anchor_tip_m is not None
-            else ABSOLUTE
+        # the follow mode replaces (never mutates) its anchor arrays: the same objects, the same anchors
+        key = (
+            follow.anchor_grip_m,
+            follow.anchor_tip_m,
+            follow.scale,
+            follow.clutch_point_m,
+            follow.config.hold_stiffness_n_m,
+            follow.config.hold_max_n,
         )
-        hold = (
-            HoldSpring(tuple(follow.clutch_point_m), follow.config.hold_stiffness_n_m, follow.config.hold_max_n)
-            if follow.clutch_point_m is not None
-            else None
-        )
+        cached = self._guidance_inputs
+        if cached is not None and all(a is b for a, b in zip(cached[0], key, strict=True)):
+            anchors, hold = cached[1], cached[2]
+        else:
+            anchors = (
+                FollowAnchors(tuple(follow.anchor_grip_m), tuple(follow.anchor_tip_m), follow.scale)
+                if follow.anchor_grip_m is not None and follow.anchor_tip_m is not None
+                else ABSOLUTE
+            )
+            hold = (
+                HoldSpring(tuple(follow.clutch_point_m), follow.config.hold_stiffness_n_m, follow.config.hold_max_n)
+                if follow.clutch_point_m is not None
+                else None
+            )
+            self._guidance_inputs = (key, anchors, hold)
         # the trainee drives the tool while aligning (catching up) and following: guidance on in both
         driving = guiding and falcon is not None and state in (FollowState.ALIGNING, FollowState.FOLLOWING)
         msg = self.haptic_link.tick(
@@ -639,7 +681,7 @@ class TwinLoop:
         if self.field is None or robot is None:
             return (0.0, 0.0, 0.0)
         q = np.asarray(robot.message.q, dtype=float)
-        tip = self.world.tip() if self.world is not None else self.robot.tip(q)
+        tip = self.robot.tip(q)  # = the mirrored world's tip (see _notify)
         self._tip_cache = (robot.message.q, tip)
         v = self.robot.task_jacobian(q, 0.0)[:3] @ np.asarray(robot.message.qd, dtype=float)
         try:
@@ -667,7 +709,7 @@ class TwinLoop:
             self.teleop.follow.state.value,
             self.teleop.follow.scale,
         )
-        self.bus.publish(self.keys.twin_status, self.telemetry_encoder.encode(msg))
+        self._outbox.publish(self.keys.twin_status, self.telemetry_encoder.encode(msg))
 
     def _set_blocked(self, cause: tuple[str, str] | None) -> None:
         code = cause[0] if cause else None
@@ -771,7 +813,10 @@ class TwinLoop:
     def tick(self, now_ns: int | None = None) -> TickResult:
         """One loop tick (called by the loop thread, or directly by tests), then the tick observers."""
         now_ns = self.clock_ns() if now_ns is None else int(now_ns)
-        result = self._tick(now_ns)
+        try:
+            result = self._tick(now_ns)
+        finally:
+            self._outbox.flush()  # a tick that raised: what it made still goes out (nothing if _done ran)
         self._follow_events(now_ns * 1e-9)
         if self._observers:
             self._notify(now_ns, result)
@@ -784,12 +829,9 @@ class TwinLoop:
             q = robot.message.q
             cached_q, tip = self._tip_cache
             if cached_q is not q:
-                mirrored = self.world is not None and self._mirrored_key == (
-                    robot.sender_id,
-                    robot.session_id,
-                    robot.seq,
-                )
-                tip = self.world.tip() if mirrored else self.robot.tip(np.asarray(q, dtype=float))
+                # the chain's own FK of the measured joints: the mirrored pybullet arm's tip to 1e-9 m
+                # (unit_tests/test_world.py), without writing the mirror into pybullet every tick
+                tip = self.robot.tip(q)
                 self._tip_cache = (q, tip)
         engaged = self.teleop.phase is Phase.RCM
         teleop = self.stage is Stage.TELEOP
@@ -869,11 +911,12 @@ class TwinLoop:
         # guidance only while the trainee teleoperates: no push on the hand while the arm waits or homes;
         # while clutched, the clutch's gentle hold instead of the field
         guiding = fresh_robot and cause is None and self.stage is Stage.TELEOP
+        force: tuple[float, float, float] | None
         if self.haptic_link is not None:
-            # the Falcon driver renders the field; the force record carries the constraint force only (none
-            # yet); ``force`` is what the driver renders, for the tick's observers (viewer, recording)
-            force = self._guide_at_falcon(guiding, falcon, now_ns)
-            self._publish_force((0.0, 0.0, 0.0))
+            # the Falcon driver renders the field: its guidance is made in _done, after the command has
+            # gone out (it shows this tick's follow state); ``force`` None until then
+            self._guidance_args = (guiding, falcon, now_ns)
+            force = None
         else:
             hold = self.teleop.follow.hold_force(falcon.message.position_workspace_m) if guiding and falcon else None
             force = (
@@ -941,7 +984,7 @@ class TwinLoop:
             int(engaged),
             tuple(float(v) for v in (rcm if engaged else (0.0, 0.0, 0.0))),
         )
-        self.bus.publish(self.keys.joint_request, self.request_encoder.encode(req))
+        self._outbox.publish(self.keys.joint_request, self.request_encoder.encode(req))
         seq = self.request_encoder.last_seq
         decision = decide_step(self.gate, self.q_base, q_request, rcm_point=rcm, period_s=dt)
         return self._carry_out(t0, decision, force, now_s, seq)
@@ -990,6 +1033,12 @@ class TwinLoop:
         return self._done(t0, None, None, verdict_ok, codes + hold_codes, force)
 
     def _done(self, t0, blocked, approved, verdict_ok, codes, force) -> TickResult:
+        if force is None:
+            # haptics at the Falcon: the guidance; the force record carries the constraint force only (none
+            # yet); ``force`` is what the driver renders, for the tick's observers (viewer, recording)
+            force = self._guide_at_falcon(*self._guidance_args)
+            self._publish_force(_ZERO3)
+        self._outbox.flush()  # the tick's telemetry, after its approval or stop
         dt = time.perf_counter() - t0
         self.compute_s.append(dt)
         return TickResult(self.stage, blocked, approved, verdict_ok, tuple(codes), force, dt)

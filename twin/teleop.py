@@ -157,6 +157,18 @@ class TransitionRefused(FollowError):
     """A transition that the current state does not allow (e.g. ENABLE from FAULT before a RESET)."""
 
 
+def _finite3(v: np.ndarray) -> bool:
+    """All three components finite (without numpy's reductions, microseconds a call)."""
+    x, y, z = v.tolist()
+    return math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+
+
+def _norm3(v: np.ndarray) -> float:
+    """The length of a 3-vector (``np.linalg.norm`` costs microseconds a call; the loop makes several a tick)."""
+    x, y, z = v.tolist()
+    return math.sqrt(x * x + y * y + z * z)
+
+
 def check_scale(scale: float) -> float:
     """``scale`` as a float if it is a finite number in [SCALE_MIN, SCALE_MAX]; else :class:`ScaleOutOfRange`."""
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
@@ -307,7 +319,7 @@ class FollowMode:
     def _still(self, grip_m: np.ndarray, now_s: float) -> bool:
         if self._still_at_m is None or self._still_since_s is None:
             self._still_at_m, self._still_since_s = grip_m.copy(), now_s
-        elif float(np.linalg.norm(grip_m - self._still_at_m)) > self.config.still_m:
+        elif _norm3(grip_m - self._still_at_m) > self.config.still_m:
             self._still_at_m, self._still_since_s = grip_m.copy(), now_s
         return now_s - self._still_since_s >= self.config.still_s
 
@@ -339,7 +351,7 @@ class FollowMode:
                 return FollowUpdate(st, None)
         else:
             expected = self.expected_tip(grip)
-            if not still or float(np.linalg.norm(expected - tip)) > self.config.align_radius_m:
+            if not still or _norm3(expected - tip) > self.config.align_radius_m:
                 return FollowUpdate(st, expected)
         self._anchor(grip, tip)
         u = self._go(FollowState.FOLLOWING, Transition.GRIP_STILL)
@@ -421,7 +433,7 @@ class Teleop:
         of ``q_current`` if the caller has it (saves computing it again)."""
         target = np.asarray(tip_target_m, dtype=float)
         q_current = np.asarray(q_current, dtype=float)
-        if target.shape != (3,) or not np.all(np.isfinite(target)):
+        if target.shape != (3,) or not _finite3(target):
             return TeleopStep(self.phase, None, self.entry, False, math.inf, math.inf, "BAD_TARGET")
         event = ""
         if button_pressed:
@@ -457,7 +469,7 @@ class Teleop:
         its rules (:meth:`step`) in every state: it depends on the tip only."""
         grip = np.asarray(grip_m, dtype=float)
         q_current = np.asarray(q_current, dtype=float)
-        if grip.shape != (3,) or not np.all(np.isfinite(grip)):
+        if grip.shape != (3,) or not _finite3(grip):
             return TeleopStep(self.phase, None, self.entry, False, math.inf, math.inf, "BAD_TARGET")
         tip = self.solver.robot.tip(q_current)
         u = self.follow.update(grip, tip, bool(clutch_held), float(now_s))
@@ -490,11 +502,11 @@ class Teleop:
             perp = delta - along * axis
             depth = max(0.0, float(np.dot(tip - self._rcm_entry(), axis)))
             perp_max = self.max_pivot_rate_rad_s * depth * dt
-            n = float(np.linalg.norm(perp))
+            n = _norm3(perp)
             if n > perp_max:
                 perp = perp * (perp_max / n)
             delta = along * axis + perp
-        n = float(np.linalg.norm(delta))
+        n = _norm3(delta)
         if n > step_max:
             delta = delta * (step_max / n)
         return tip + delta

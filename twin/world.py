@@ -63,6 +63,11 @@ class TwinWorld:
         self.scene = scene if scene is not None else load_scene()
         self._tmpdir: tempfile.TemporaryDirectory | None = None
         self._cid = p.connect(p.GUI if gui else p.DIRECT)
+        # Joint writes reach pybullet when something reads it (tip, link poses, a render), or at
+        # once with a GUI that shows every state: the live loop mirrors every measured sample
+        # (six resetJointState calls, ~25 us) though nothing in its tick reads pybullet.
+        self._eager_writes = gui
+        self._written: np.ndarray | None = None
         if self._cid < 0:
             raise WorldError("pybullet could not connect" + (" to a GUI (is there a display?)" if gui else ""))
         try:
@@ -127,14 +132,25 @@ class TwinWorld:
             )
         self._lo = self.scene.limits.lower_array
         self._hi = self.scene.limits.upper_array
+        self._lo_list, self._hi_list = self._lo.tolist(), self._hi.tolist()
         self.speed_limits_rad_s = np.array(JOINT_SPEED_LIMITS_RAD_S, dtype=float)
         self._q = np.array(self.scene.home_q, dtype=float)
         self._target = self._q.copy()
-        self._write_joints(self._q)
+        self._write_joints()
 
     # ------------------------------------------------------------- state
 
     def _check_q(self, q: npt.ArrayLike, what: str) -> np.ndarray:
+        if type(q) is tuple and len(q) == N_JOINTS:  # a wire record's joints: checked without numpy
+            lo, hi = self._lo_list, self._hi_list
+            ok = True
+            for i in range(N_JOINTS):
+                v = q[i]
+                if type(v) is not float or not lo[i] <= v <= hi[i]:  # NaN fails the comparison too
+                    ok = False
+                    break
+            if ok:
+                return np.array(q)
         arr = np.asarray(q, dtype=float)
         if arr.shape != (N_JOINTS,):
             raise JointCommandError(f"{what} must have {N_JOINTS} joint angles, got shape {arr.shape}")
@@ -153,11 +169,22 @@ class TwinWorld:
         if self._cid is None:
             raise WorldError("the twin world is closed")
 
-    def _write_joints(self, q: np.ndarray) -> None:
+    def _write_joints(self) -> None:
+        """Make the current joints the arm's pose in pybullet: now with a GUI, else at the next read (:meth:`_sync`)."""
+        self._written = None
+        if self._eager_writes:
+            self._sync()
+
+    def _sync(self) -> None:
+        """Write the current joints into pybullet if they are not there yet (before every read)."""
+        q = self._q
+        if self._written is not None and np.array_equal(self._written, q):
+            return
         reset = self._p.resetJointState
         rid, cid = self.robot_id, self._cid
         for j, v in zip(self.joint_indices, q.tolist(), strict=True):
             reset(rid, j, v, physicsClientId=cid)
+        self._written = q.copy()
 
     @property
     def q(self) -> np.ndarray:
@@ -175,7 +202,7 @@ class TwinWorld:
         q = self._check_q(q, "joint state")
         self._q = q
         self._target = q.copy()
-        self._write_joints(q)
+        self._write_joints()
 
     def command(self, q: npt.ArrayLike) -> None:
         """Set the follower's target; the arm gets there through :meth:`step`."""
@@ -196,7 +223,7 @@ class TwinWorld:
         lim = self.speed_limits_rad_s * dt
         # joints within reach land exactly on the target (q + (t - q) may round off it)
         self._q = np.where(np.abs(err) <= lim, self._target, self._q + np.copysign(lim, err))
-        self._write_joints(self._q)
+        self._write_joints()
         return self._q.copy()
 
     @property
@@ -208,6 +235,7 @@ class TwinWorld:
     def tip(self) -> np.ndarray:
         """The tool tip in the base frame, from pybullet's forward kinematics of the URDF."""
         self._require_open()
+        self._sync()
         st = self._p.getLinkState(
             self.robot_id, self.tip_link, computeForwardKinematics=True, physicsClientId=self._cid
         )
@@ -216,6 +244,7 @@ class TwinWorld:
     def link_pose(self, link_index: int) -> np.ndarray:
         """4x4 pose of a URDF link frame (pybullet link index) in the base frame."""
         self._require_open()
+        self._sync()
         st = self._p.getLinkState(self.robot_id, link_index, computeForwardKinematics=True, physicsClientId=self._cid)
         T = np.eye(4)
         T[:3, :3] = np.array(self._p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
@@ -233,6 +262,7 @@ class TwinWorld:
         self._require_open()
         if not (isinstance(width, int) and isinstance(height, int) and 16 <= width <= 4096 and 16 <= height <= 4096):
             raise ValueError(f"image size must be integers within 16..4096, got {width}x{height}")
+        self._sync()
         p, cid = self._p, self._cid
         swap = [(self.mesh_bodies[n], self._cutaways[n]) for n in self._cutaways]
         for full, cut in swap:

@@ -19,6 +19,7 @@ from twin.gate.geometry import (
     CollarTube,
     GeometryError,
     SurfaceSet,
+    _ellipse_arc_max,
     estimate_thickness_m,
     is_box,
     segment_segment_distance,
@@ -473,3 +474,30 @@ def test_collar_outer_wall_and_top_face_contacts_from_outside_are_exact(past_m, 
     assert (got is not None) == hit
     if hit:
         assert got > _TUBE.outer_radius_m  # it spans the collar
+
+
+_len_m = st.floats(-0.01, 0.01)
+_axis_m = st.floats(0.0002, 0.005)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    _len_m,
+    st.one_of(st.just(0.0), _len_m),
+    st.one_of(_axis_m, _axis_m.map(lambda a: -a)),
+    _axis_m,
+    st.floats(-1.0, 1.0),
+    st.floats(-1.0, 1.0),
+)
+def test_the_collar_arc_maximum_is_exact_against_dense_sampling_of_the_arc(mu, mv, A, B, x1, x2):
+    """The closed-form search (monotone pieces of the critical-point condition, Newton in each)
+    finds the farthest point of every arc: never below a sampled point of it, and within the
+    sampling's resolution above the densest sample."""
+    x_lo, x_hi = min(x1, x2), max(x1, x2)
+    got = _ellipse_arc_max(mu, mv, A, B, x_lo, x_hi)
+    phi = np.linspace(math.acos(x_hi), math.acos(x_lo), 20001)  # x = cos(phi), y = +-sin(phi)
+    x, y = np.cos(phi), np.sin(phi)
+    sampled = max(np.hypot(mu + A * x, mv + B * y).max(), np.hypot(mu + A * x, mv - B * y).max())
+    step = float(phi[1] - phi[0]) if len(phi) > 1 else 0.0
+    assert got >= sampled - 1e-15
+    assert got <= sampled + max(abs(A), B) * step + 1e-15

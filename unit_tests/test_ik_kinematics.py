@@ -147,3 +147,17 @@ def test_fk_rejects_wrong_shape_or_non_finite_joints(robot, bad):
 def test_tool_length_must_be_positive(length):
     with pytest.raises(ValueError, match="tool_length"):
         Meca500(tool_length=length)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(*[st.floats(-3.0, 3.0)] * 6), min_size=1, max_size=300))
+def test_remembered_frame_poses_are_the_chains_own_for_every_q_however_many_were_asked(qs):
+    """The shared FK memo (the gate, the teleoperation and the observers ask for the same q) gives
+    exactly what the chain computes, for lists, tuples and arrays, past its size too."""
+    from ik.kinematics import cached_frame_poses, frame_poses
+
+    for q in qs:
+        want = frame_poses(q)
+        assert cached_frame_poses(q) == want
+        assert cached_frame_poses(list(q)) == want
+        assert cached_frame_poses(np.array(q)) == want

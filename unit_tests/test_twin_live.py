@@ -397,6 +397,31 @@ def test_with_haptics_at_the_falcon_the_twin_names_its_field_and_sends_no_guidan
     assert result.force_n == pytest.approx(tuple(expected), abs=1e-9)
 
 
+def test_every_tick_publishes_its_approval_before_the_ticks_telemetry(default_scene, safety_gate, world):
+    """The command path first: the approval leaves before the tick's joint request, force and
+    guidance (they follow at once, in the same tick), so none of them delays it."""
+    rig = falcon_rendered_rig(default_scene, safety_gate, world)
+    k = rig.keys
+    order: list[str] = []
+    for key in (k.approved_command, k.joint_request, k.falcon_force, k.falcon_guidance):
+        rig.bus.subscribe(key, lambda b, key=key: order.append(key))
+    q = np.asarray(default_scene.home_q)
+    tip = default_scene.robot().tip(q)
+    for _ in range(4):
+        rig.arm(q)
+        rig.falcon(tip)
+        rig.tick()
+    assert rig.loop.stage is Stage.TELEOP
+    for dz in (0.0005, 0.001, 0.0015):
+        order.clear()
+        rig.arm(rig.approved[-1].q)
+        rig.falcon(tip + np.array([0.0, 0.0, dz]))
+        result = rig.tick()
+        assert result.approved is not None
+        assert order[0] == k.approved_command
+        assert sorted(order[1:]) == sorted([k.joint_request, k.falcon_force, k.falcon_guidance])
+
+
 def test_with_haptics_at_the_falcon_guidance_is_off_while_blocked(default_scene, safety_gate, world):
     rig = falcon_rendered_rig(default_scene, safety_gate, world)
     q = np.asarray(default_scene.home_q)

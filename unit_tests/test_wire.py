@@ -223,3 +223,16 @@ def test_a_text_is_clipped_to_its_longest_prefix_that_fits_the_utf8_byte_budget(
     assert text_.startswith(clipped)
     longer = text_[: len(clipped) + 1]
     assert clipped == text_ or len(longer.encode("utf-8")) > max_bytes  # one more character would not fit
+
+
+def test_an_encoder_sending_the_same_message_again_numbers_and_stamps_each_record_and_mixes_up_none():
+    """A loop sends its unchanged guidance or zero force object tick after tick (the encoder reuses
+    its checked payload): each record still has its own seq and stamp, and another message of the
+    same schema in between is never confused with it."""
+    enc = Encoder("twin-node/telemetry", KEY)
+    zero, push = FalconForce((0.0, 0.0, 0.0)), FalconForce((0.0, 1.5, 0.0))
+    sent = [zero, zero, push, zero, push, push, FalconForce((0.0, 0.0, 0.0))]
+    records = [decode(enc.encode(m, 1000 + i), KEY, FalconForce) for i, m in enumerate(sent)]
+    assert [r.message for r in records] == sent
+    assert [r.seq for r in records] == list(range(1, len(sent) + 1))
+    assert [r.t_mono_ns for r in records] == [1000 + i for i in range(len(sent))]

@@ -114,12 +114,30 @@ def test_set_joint_state_teleports_and_clears_the_command(fresh):
 )
 def test_bad_joint_input_is_rejected_and_nothing_moves(fresh, q, match):
     before, target = fresh.q, fresh.target
-    with pytest.raises(JointCommandError, match=match):
-        fresh.command(q)
-    with pytest.raises(JointCommandError, match=match):
-        fresh.set_joint_state(q)
+    for joints in (q, tuple(q)):  # a list, or a wire record's tuple (checked without numpy)
+        with pytest.raises(JointCommandError, match=match):
+            fresh.command(joints)
+        with pytest.raises(JointCommandError, match=match):
+            fresh.set_joint_state(joints)
     np.testing.assert_array_equal(fresh.q, before)
     np.testing.assert_array_equal(fresh.target, target)
+
+
+def test_every_read_of_the_world_sees_the_last_joint_state_however_many_were_set(fresh, default_scene):
+    """Joint writes reach pybullet when it is read: the tip, a link pose and a render always show
+    the newest state, never an older one that was set between two reads."""
+    robot = default_scene.robot()
+    home = np.asarray(default_scene.home_q, dtype=float)
+    for k in range(1, 4):
+        for j in range(k):  # several states between two reads
+            fresh.set_joint_state(tuple(float(v) for v in home + 0.05 * (j + 1)))
+        expected = home + 0.05 * k
+        np.testing.assert_allclose(fresh.tip(), robot.tip(expected), atol=1e-9)
+        fresh.step(0.01)  # at its target already: nothing moves
+        np.testing.assert_allclose(fresh.tip(), robot.tip(expected), atol=1e-9)
+    fresh.command(home)
+    fresh.step(10.0)  # the follower lands on home
+    np.testing.assert_allclose(fresh.link_pose(fresh.tip_link)[:3, 3], robot.tip(home), atol=1e-9)
 
 
 @pytest.mark.parametrize("dt", [0.0, -0.001, float("inf"), float("nan"), "0.001"])

@@ -508,36 +508,84 @@ class CollarCheck:
 def _ellipse_arc_max(mu, mv, A, B, x_lo, x_hi) -> float:
     """Largest |(mu + A x, mv + B y)| over x in [x_lo, x_hi] (subset of [-1, 1]), y = +-sqrt(1 - x^2).
 
-    Critical points: d/dphi of the squared distance is zero where
-    ``mv B x + y ((B^2 - A^2) x - mu A) = 0``; squared, a quartic in x. Every root (real part,
-    clipped) and both arc ends are tried with both signs of y; extra candidates are harmless
-    (each is a point of the curve), so the maximum is exact."""
-    D = B * B - A * A
-    muA, mvB = mu * A, mv * B
-    coeffs = (-D * D, 2.0 * D * muA, D * D - muA * muA - mvB * mvB, -2.0 * D * muA, muA * muA)
+    With y^2 = 1 - x^2 the squared distance is ``C + 2 P x + D x^2 + 2 mv B y`` (P = mu A,
+    D = A^2 - B^2), largest with y of the sign of mv B: ``g(x) = 2 P x + D x^2 + 2 Q sqrt(1 - x^2)``,
+    Q = |mv B|. Its critical points are the roots of ``h = g'/2 = P + D x - Q x / sqrt(1 - x^2)``,
+    whose derivative ``D - Q / (1 - x^2)^1.5`` vanishes at most at +-x* (x*^2 = 1 - (Q/D)^(2/3),
+    only when D > Q): h is monotone between the arc's ends and +-x*, so each piece holds at most
+    one root, found by safeguarded Newton (in the angle) to the last bits. The roots and both ends are the
+    candidates, so the maximum is exact (the squared quartic of the same condition, solved by
+    ``numpy.roots``, cost 20 us a call)."""
+    P = mu * A
+    Q = abs(mv * B)
+    D = A * A - B * B
+    sqrt = math.sqrt
     xs = [x_lo, x_hi]
-    big = max(abs(cf) for cf in coeffs)
-    if big > 0.0:
-        # Leading terms negligible next to the rest (a near-circle) only add roots far outside
-        # [-1, 1]; dropping them keeps the companion matrix well scaled.
-        i = 0
-        while abs(coeffs[i]) <= 1e-13 * big:
-            i += 1
-        poly = coeffs[i:]
-        for z in np.roots(poly) if len(poly) > 1 else ():
-            x = float(z.real)
-            if x_lo <= x <= x_hi:
+    if Q == 0.0:
+        if D != 0.0:
+            x = -P / D
+            if x_lo < x < x_hi:
                 xs.append(x)
+    else:
+        cuts = [x_lo]
+        if D > Q:
+            xstar = sqrt(max(0.0, 1.0 - (Q / D) ** (2.0 / 3.0)))
+            for c in (-xstar, xstar):
+                if x_lo < c < x_hi:
+                    cuts.append(c)
+        cuts.append(x_hi)
+
+        def h(x: float) -> float:
+            w = 1.0 - x * x
+            if w <= 0.0:
+                return -math.copysign(math.inf, x)
+            return P + D * x - Q * x / sqrt(w)
+
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            ha, hb = h(a), h(b)
+            if ha == 0.0:
+                xs.append(a)
+                continue
+            if hb == 0.0 or (ha > 0.0) == (hb > 0.0):
+                continue  # no sign change: no root inside (h is monotone on [a, b])
+            # The root, in phi (x = cos phi): k(phi) = Q cos phi - sin phi (P + D cos phi) = -sin phi h(x)
+            # is smooth up to the arc's ends (h is not), so Newton converges in a few steps; each
+            # step stays in the bracket [p_lo, p_hi] (k of opposite signs at its ends) or bisects.
+            p_lo, p_hi = math.acos(b), math.acos(a)  # x = b at p_lo, x = a at p_hi
+            k_lo_positive = hb < 0.0  # sign(k) = -sign(h)
+            phi = math.atan2(Q, P)  # the root for a circle (D = 0): a near-circle starts next to its root
+            if not p_lo < phi < p_hi:
+                phi = 0.5 * (p_lo + p_hi)
+            for _ in range(64):
+                c, sn = math.cos(phi), math.sin(phi)
+                k = Q * c - sn * (P + D * c)
+                if k == 0.0:
+                    break
+                if (k > 0.0) == k_lo_positive:
+                    p_lo = phi
+                else:
+                    p_hi = phi
+                dk = -Q * sn - P * c - D * (c * c - sn * sn)
+                step = k / dk if dk != 0.0 else math.inf
+                if abs(step) <= 1e-15:  # converged (the step is below the angle's last bits)
+                    break
+                nphi = phi - step
+                if not p_lo < nphi < p_hi:
+                    nphi = 0.5 * (p_lo + p_hi)  # Newton left the bracket: bisect
+                    if p_hi - p_lo <= 1e-15:
+                        break
+                phi = nphi
+            xs.append(math.cos(phi))
     best = 0.0
     for x in xs:
-        y = math.sqrt(max(0.0, 1.0 - x * x))
+        y = sqrt(max(0.0, 1.0 - x * x))
         ax = mu + A * x
         for yy in (y, -y):
             by = mv + B * yy
             f = ax * ax + by * by
             if f > best:
                 best = f
-    return math.sqrt(best)
+    return sqrt(best)
 
 
 # --------------------------------------------------------------------------- scalar helpers

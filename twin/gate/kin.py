@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 
-from ik.kinematics import frame_poses
+from ik.kinematics import cached_frame_poses
 from ik.params import MDH
 
 #: Straight-line distance between consecutive frame origins (|a_{i-1}|, d_i), i = 1..6.
@@ -56,7 +56,7 @@ class KinCache:
         if hit is not None:
             self._d.move_to_end(q)
             return hit
-        value = frame_poses(q)
+        value = cached_frame_poses(q)
         self._d[q] = value
         if len(self._d) > self._size:
             self._d.popitem(last=False)
