@@ -43,6 +43,10 @@ class HapticLinkError(ValueError):
 
 
 def _vec3(v: npt.ArrayLike, what: str) -> tuple[float, float, float]:
+    if type(v) is tuple and len(v) == 3:  # a wire record's vector: checked without numpy
+        x, y, z = v
+        if type(x) is float and type(y) is float and type(z) is float and math.isfinite(x + y + z):
+            return (x, y, z)
     try:
         a = np.asarray(v, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:

@@ -452,7 +452,7 @@ class TwinLoop:
         self._tick_verdict: Verdict | None = None  # the gate's verdict of this tick's step, for the observers
         self._guidance_args: tuple = (False, None, 0)  # this tick's (guiding, Falcon record, now_ns), for _done
         self._guidance_inputs: tuple | None = None  # (the follow mode's anchor objects, FollowAnchors, HoldSpring)
-        self._tip_cache: tuple = (None, None)  # (q of the robot record, its tip), set by _force
+        self._tip_cache: tuple = (None, None)  # (q of the robot record, its tip as a tuple), for _notify
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         # event-driven ticks: a Falcon sample sets _wake (on the bus thread); the loop thread waits on it
@@ -682,7 +682,7 @@ class TwinLoop:
             return (0.0, 0.0, 0.0)
         q = np.asarray(robot.message.q, dtype=float)
         tip = self.robot.tip(q)  # = the mirrored world's tip (see _notify)
-        self._tip_cache = (robot.message.q, tip)
+        self._tip_cache = (robot.message.q, tuple(tip.tolist()))
         v = self.robot.task_jacobian(q, 0.0)[:3] @ np.asarray(robot.message.qd, dtype=float)
         try:
             f = self.field.force_xyz(float(tip[0]), float(tip[1]), float(tip[2]), float(v[0]), float(v[1]), float(v[2]))
@@ -831,7 +831,7 @@ class TwinLoop:
             if cached_q is not q:
                 # the chain's own FK of the measured joints: the mirrored pybullet arm's tip to 1e-9 m
                 # (unit_tests/test_world.py), without writing the mirror into pybullet every tick
-                tip = self.robot.tip(q)
+                tip = tuple(self.robot.tip(q).tolist())
                 self._tip_cache = (q, tip)
         engaged = self.teleop.phase is Phase.RCM
         teleop = self.stage is Stage.TELEOP
@@ -842,7 +842,7 @@ class TwinLoop:
             mode="shadow",
             stage=("ENGAGED" if engaged else "VERTICAL") if teleop else self.stage.name,
             q_rad=q,
-            tip_m=None if tip is None else tuple(np.asarray(tip, dtype=float).tolist()),
+            tip_m=tip,
             tip_target_m=falcon.message.position_workspace_m
             if teleop and result.blocked is None and falcon is not None
             else None,

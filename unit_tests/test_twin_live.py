@@ -38,7 +38,7 @@ from drivers.wire import (
 from haptics.field_file import baked_content_hash
 from twin.live import LiveConfig, LiveConfigError, Stage, TwinLoop
 from twin.meshtools import inside
-from twin.teleop import Phase
+from twin.teleop import AlignMode, Phase
 
 from .test_field_support import baked_vertical_field
 
@@ -484,6 +484,21 @@ def test_the_loop_thread_approves_at_its_rate_and_stops(default_scene, safety_ga
 def test_bad_settings_are_refused_by_name(bad):
     with pytest.raises(LiveConfigError, match=next(iter(bad))):
         LiveConfig(**bad)
+
+
+@pytest.mark.parametrize("flag, mode", [((), AlignMode.CATCH_UP), (("--align", "hold"), AlignMode.HOLD)])
+def test_the_twin_node_starts_following_as_the_align_flag_says(flag, mode):
+    """``--align hold``: the arm holds until the grip is still, then follows from there (no catch-up)."""
+    import argparse
+
+    from twin.cli import twin_node
+
+    parser = argparse.ArgumentParser()
+    twin_node.add_arguments(parser)
+    config = twin_node.live_config(parser.parse_args(list(flag)))
+    assert config.follow_config().align_mode is mode
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--align", "sideways"])
 
 
 def test_the_twin_node_refuses_an_unknown_target_stone_before_opening_the_bus(capsys, tmp_path, monkeypatch):

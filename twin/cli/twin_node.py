@@ -2,7 +2,8 @@
 
     pcnl-twin twin-node --scene assets/scene.toml --listen tcp/127.0.0.1:7447 --key-file lab.key \\
         [--rate-hz 500] [--no-haptics] [--falcon-stale-ms 20] [--robot-stale-ms 25] [--duration-s T] \\
-        [--sessions-dir sessions] [--no-record] [--scale 1.0] [--clutch-button FORWARD] [--clock-only]
+        [--sessions-dir sessions] [--no-record] [--scale 1.0] [--clutch-button FORWARD] [--align catch-up|hold]
+        [--clock-only]
 
 Loads the scene, the safety gate, the pybullet twin (DIRECT, headless) and the baked
 haptic field, then runs :class:`twin.live.TwinLoop` on a :class:`drivers.bus.ZenohBus`
@@ -34,6 +35,10 @@ from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.falcon.codec import Buttons
 from drivers.stop_signal import StopRequest
 from drivers.wire import DEFAULT_PREFIX, Severity
+from twin.teleop import AlignMode
+
+if TYPE_CHECKING:
+    from twin.live import LiveConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -94,6 +99,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "'scale' command changes it while clutched",
     )
     p.add_argument(
+        "--align",
+        choices=[m.value.replace("_", "-") for m in AlignMode],
+        default=AlignMode.CATCH_UP.value.replace("_", "-"),
+        help="how following starts: catch-up brings the tip to the grip (absolute, then relative after a "
+        "clutch), hold keeps the arm still and follows from wherever the grip is once it is still "
+        "(default %(default)s)",
+    )
+    p.add_argument(
         "--clock-only",
         action="store_true",
         help="tick on the clock only (a new Falcon sample does not wake the loop; for comparison)",
@@ -141,11 +154,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_view_arguments(p)
 
 
+def live_config(args: argparse.Namespace) -> LiveConfig:
+    """The loop's settings from the parsed arguments (:class:`twin.live.LiveConfigError` names a bad one)."""
+    from twin.live import LiveConfig
+
+    return LiveConfig(
+        rate_hz=args.rate_hz,
+        falcon_stale_s=args.falcon_stale_ms * 1e-3,
+        robot_stale_s=args.robot_stale_ms * 1e-3,
+        valid_for_s=args.valid_for_ms * 1e-3,
+        operators=tuple(args.operator or ("operator",)),
+        divergence_rad=args.divergence_rad,
+        button_mask=int(Buttons[args.button]),
+        haptics=not args.no_haptics,
+        go_home=not args.no_home,
+        home_speed_rad_s=args.home_speed_rad_s,
+        scale=args.scale,
+        clutch_mask=int(Buttons[args.clutch_button]),
+        align_mode=args.align.replace("-", "_"),
+        event_driven=not args.clock_only,
+        haptics_at=args.haptics_at,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from drivers.auth import KeyFileError, resolve_key_file
     from twin.cli.view import gui_problem, open_viewer
-    from twin.live import LiveConfig, LiveConfigError, TwinLoop
+    from twin.live import LiveConfigError, TwinLoop
     from twin.scene import SceneError, load_scene
     from twin.viewer import ViewerError
 
@@ -156,22 +192,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         key = resolve_key_file(args.key_file)
-        config = LiveConfig(
-            rate_hz=args.rate_hz,
-            falcon_stale_s=args.falcon_stale_ms * 1e-3,
-            robot_stale_s=args.robot_stale_ms * 1e-3,
-            valid_for_s=args.valid_for_ms * 1e-3,
-            operators=tuple(args.operator or ("operator",)),
-            divergence_rad=args.divergence_rad,
-            button_mask=int(Buttons[args.button]),
-            haptics=not args.no_haptics,
-            go_home=not args.no_home,
-            home_speed_rad_s=args.home_speed_rad_s,
-            scale=args.scale,
-            clutch_mask=int(Buttons[args.clutch_button]),
-            event_driven=not args.clock_only,
-            haptics_at=args.haptics_at,
-        )
+        config = live_config(args)
         if not (math.isfinite(args.duration_s) and args.duration_s >= 0):
             raise LiveConfigError(f"--duration-s must be >= 0, got {args.duration_s}")
         scene = load_scene(args.scene)
