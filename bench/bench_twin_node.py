@@ -14,7 +14,9 @@ so the twin goes straight to teleoperation).
 2. Peer, measured in the same run and at the same time: the raw Zenoh round trip of a record
    of the same size to the echo process and back (ping at 100 Hz in a thread while 1 runs).
 3. Per-tick compute of the twin (teleop + gate + field + encode/publish), from the node's own
-   ``--stats-json`` (every tick of the run, median and p99).
+   ``--stats-json`` (every tick of the run, median and p99), and the part of it spent in the
+   approval's publish call (the Zenoh put: after the loop's idle wait it wakes the transport's
+   sender, and other threads of the process may take the GIL while it runs).
 
 Variants, one after the other in the same run (same machine, same load as far as that goes): the
 twin node as it runs by default (event-driven: a Falcon sample wakes its loop), and with
@@ -263,6 +265,11 @@ def _report(name: str, r: dict) -> None:
         rows.append([what, s.get("n", 0), s.get("median_us", float("nan")), s.get("p99_us", float("nan"))])
     c = r["twin_tick_compute"]
     rows.append(["twin tick compute", c.get("n", 0), c.get("median_us", float("nan")), c.get("p99_us", float("nan"))])
+    k = r["twin_counters"]
+    if "approval_publish_median_us" in k:  # part of the tick compute: the approval's Zenoh put
+        rows.append(
+            ["  of it: the approval's put", "", k["approval_publish_median_us"], k.get("approval_publish_p99_us")]
+        )
     print_table(f"twin node, {name} (load {r['load_average_1min']:.1f})", ["what", "n", "median us", "p99 us"], rows)
     lat, rtt = r["falcon_to_approval_arrival"], r["zenoh_round_trip_raw"]
     if lat.get("n") and rtt.get("n"):

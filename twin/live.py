@@ -445,6 +445,7 @@ class TwinLoop:
         self.stops_sent = 0
         self._last_stop_why: str | None = None
         self.compute_s: deque = deque(maxlen=config.timing_samples)
+        self.publish_s: deque = deque(maxlen=config.timing_samples)  # each approval's bus.publish call
         # tick observers (twin.observe): called with a TickReport at the end of every tick
         self._observers: list[TickObserver] = []
         self.observer_errors = 0
@@ -559,7 +560,10 @@ class TwinLoop:
     def _approve(self, q: np.ndarray, request_seq: int) -> tuple[float, ...]:
         qt = tuple(float(v) for v in q)
         msg = ApprovedCommand(qt, request_seq, self.config.valid_for_s, ApprovalAction.MOVE)
-        self.bus.publish(self.keys.approved_command, self.approval_encoder.encode(msg))
+        data = self.approval_encoder.encode(msg)
+        t = time.perf_counter()
+        self.bus.publish(self.keys.approved_command, data)
+        self.publish_s.append(time.perf_counter() - t)  # the transport's share of the tick (stats)
         self.q_base = np.array(qt)
         self.approvals += 1
         return qt
@@ -1166,4 +1170,8 @@ class TwinLoop:
             out["compute_p99_us"] = float(np.percentile(a, 99))
             out["compute_max_us"] = float(a.max())
             out["compute_n"] = int(a.size)
+        p = np.asarray(self.publish_s, dtype=float) * 1e6
+        if p.size:  # within the compute: the approval's publish (the transport, e.g. a Zenoh put)
+            out["approval_publish_median_us"] = float(np.median(p))
+            out["approval_publish_p99_us"] = float(np.percentile(p, 99))
         return out
