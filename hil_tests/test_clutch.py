@@ -1,6 +1,6 @@
 """The clutch end to end: a mock-Falcon hand that clutches twice while it reaches a stone.
 
-Four processes on loopback (:class:`twin.rig.ShadowRig`, as in ``test_shadow_mode.py``). The scripted
+Four processes on loopback (:func:`hil_tests.conftest.shadow_run`, as in ``test_shadow_mode.py``). The scripted
 hand (:meth:`twin.rig.FalconScript.clutching`) means the tip to go from the home pose down to the port,
 engage the rcm there (CENTER), and go in to the lower stone. It clutches twice (the FORWARD button held
 1.6 s): once outside, in the vertical phase, and once inside, through the rcm; each time it moves the
@@ -13,17 +13,21 @@ Timing: the waypoints count from the Falcon's homing gesture (1.5 s + 0.6 s of m
 rests at the tip's home position for 12 s, long enough for the operator's resume and the twin's homing
 move (3.1 s at 0.5 rad/s from q = 0) on a loaded machine. The stale limits are relaxed as in
 ``test_shadow_mode.py`` (this module is about the clutch, not fault timing).
+
+The fixture runs the trial to its end, takes the mock robot's own motion record, and stops the rig: the
+tests judge what the rig received and that record, with the machine to themselves.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from drivers.falcon.codec import Buttons
-from drivers.wire import RobotFlags
+from hil_tests.conftest import shadow_run
 from twin.rig import FalconScript, ShadowRig
 from twin.scene import load_scene
 
@@ -52,39 +56,33 @@ CLUTCHES = ((12.0, 1.6, OFFSET_OUTSIDE), (21.5, 1.6, OFFSET_INSIDE))
 GOAL_RADIUS_M = 0.002  # twin.assessment's: the stone is reached
 
 
+@dataclass(frozen=True)
+class Trial:
+    """The finished trial: the streams the rig received (``rig`` is stopped; they stay readable) and the
+    mock robot's own motion record from the Falcon's start, with the tip at each of its poses."""
+
+    rig: ShadowRig
+    t_start: float  # when the mock Falcon was started (this process's monotonic clock)
+    times: np.ndarray  # (n,) s
+    qs: np.ndarray  # (n, 6) rad
+    tips: np.ndarray  # (n, 3) m
+
+
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory) -> Trial:
     script = FalconScript.clutching(TIP_PATH, CLUTCHES, presses=("CENTER@17.0:0.3",), extra=("--duration-s", "90"))
-    rig = ShadowRig(
-        tmp_path_factory.mktemp("clutch"),
-        falcon=script,
-        twin_args=("--rate-hz", "500", "--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
-        driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"),
-    )
-    try:
-        rig.start_mock_robot()
-        rig.start_twin()
-        rig.start_driver()
-        rig.wait(lambda: (s := rig.last("state")) is not None and s.flags & RobotFlags.HOMED, "a homed robot", T)
-        t_start = time.monotonic()
-        rig.start_falcon()
+    with shadow_run(tmp_path_factory.mktemp("clutch"), script, timeout_s=T) as live:
+        rig = live.rig
         rig.wait(lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator", T)
         rig.arm()
-        last_recovery = [0.0]
-
-        def reached() -> bool:
-            st = rig.last("state")
-            if st is not None and not st.flags & RobotFlags.ARMED and time.monotonic() - last_recovery[0] > 1.0:
-                last_recovery[0] = time.monotonic()  # a node descheduled past a staleness limit: re-arm
-                rig.arm()
-            return st is not None and np.linalg.norm(ROBOT.tip(np.array(st.q)) - STONE) < GOAL_RADIUS_M
-
-        rig.wait(reached, "the tip at the stone", 60.0)
+        live.wait(lambda: np.linalg.norm(live.tip() - STONE) < GOAL_RADIUS_M, "the tip at the stone", 60.0)
         t_end = time.monotonic()
         rig.wait(lambda: time.monotonic() - t_end > 0.3, "a moment at the stone", T)
-        yield rig, t_start
-    finally:
-        rig.close()
+        record = rig.motion_record(live.t_falcon)
+        live.close()  # the trial is over: the tests below only read what it left
+        times = np.array([t for t, _ in record])
+        qs = np.array([q for _, q in record])
+        return Trial(rig, live.t_falcon, times, qs, np.array([ROBOT.tip(q) for q in qs]))
 
 
 def clutch_windows(rig, t_start: float) -> list[tuple[float, float]]:
@@ -100,14 +98,8 @@ def clutch_windows(rig, t_start: float) -> list[tuple[float, float]]:
     return windows
 
 
-def tip_path(rig, t_start: float) -> tuple[np.ndarray, np.ndarray]:
-    """(times, tips) of the mock robot's own motion record."""
-    record = rig.motion_record(t_start)
-    return np.array([t for t, _ in record]), np.array([ROBOT.tip(q) for _, q in record])
-
-
 def test_the_twin_hands_over_then_the_hand_clutches_twice_once_in_each_phase(run):
-    rig, t_start = run
+    rig, t_start = run.rig, run.t_start
     kinds = rig.events("twin_event", t_start)
     assert "FOLLOW_FOLLOWING" in kinds and kinds.count("FOLLOW_CLUTCHED") == 2, kinds
     assert kinds.index("FOLLOW_FOLLOWING") < kinds.index("FOLLOW_CLUTCHED") < kinds.index("ENGAGED")
@@ -116,8 +108,7 @@ def test_the_twin_hands_over_then_the_hand_clutches_twice_once_in_each_phase(run
 
 
 def test_the_arm_holds_while_clutched_and_does_not_move_when_the_clutch_is_released(run):
-    rig, t_start = run
-    times, tips = tip_path(rig, t_start)
+    rig, t_start, times, tips = run.rig, run.t_start, run.times, run.tips
     falcon = rig.get("falcon", t_start)
     for press, release in clutch_windows(rig, t_start):
         grips = np.array([r.message.position_workspace_m for t, r in falcon if press <= t <= release])
@@ -141,8 +132,7 @@ def test_the_arm_holds_while_clutched_and_does_not_move_when_the_clutch_is_relea
 
 
 def test_the_arm_path_has_no_jump_and_the_trial_reaches_the_stone_away_from_the_grip(run):
-    rig, t_start = run
-    times, tips = tip_path(rig, t_start)
+    rig, t_start, times, tips = run.rig, run.t_start, run.times, run.tips
     teleop = [t for t, r in rig.get("twin_event", t_start) if r.message.kind == "STAGE_TELEOP"]
     assert teleop
     sel = times >= teleop[0]
@@ -158,6 +148,6 @@ def test_the_arm_path_has_no_jump_and_the_trial_reaches_the_stone_away_from_the_
     drift = [
         np.linalg.norm(np.cross(ROBOT.tip(q) - ROBOT.flange(q)[:3, 3], np.asarray(PORT) - ROBOT.flange(q)[:3, 3]))
         / ROBOT.tool_length
-        for q in (q for tt, q in rig.motion_record(t_start) if tt > times[-1] - 0.2)
+        for q in run.qs[times > times[-1] - 0.2]
     ]
     assert max(drift) < SCENE.port.radius_m  # at the stone the shaft still passes through the port

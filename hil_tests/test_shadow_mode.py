@@ -21,9 +21,9 @@ Zenoh topology: peers without gossip do not forward, so every pair that talks is
 directly: the test listens on E0, the twin listens on E1 and connects to E0, the Falcon and the
 Meca500 drivers connect to both.
 
-The mock Falcon's clock starts when it is built, before its firmware upload and bus set-up; its
-homing gesture is started at 1.5 s of mock time so that the device loop is surely running by then
-(with the default 0.3 s a slow start on a loaded machine can miss the gesture: never homed).
+The rig is :func:`hil_tests.conftest.shadow_run` (shared with ``test_recording.py`` and
+``test_clutch.py``), here with the Falcon started by phase 2; the mock Falcon's homing gesture starts
+at 1.5 s of mock time (:data:`hil_tests.conftest.HOMING_START_S`, why there).
 """
 
 from __future__ import annotations
@@ -34,9 +34,10 @@ import time
 import numpy as np
 import pytest
 
-from drivers.wire import GuidanceMode, RobotFlags
+from drivers.wire import GuidanceMode
+from hil_tests.conftest import scripted_grip, shadow_run
 from twin.meshtools import inside, segment_crossings
-from twin.rig import PYTHON, FalconScript, ShadowRig, free_tcp_port, wait_for_port, wait_until
+from twin.rig import PYTHON, free_tcp_port, wait_for_port, wait_until
 from twin.scene import load_scene
 
 pytestmark = pytest.mark.hil
@@ -57,7 +58,6 @@ P_PORT = _along_port_axis(0.0)  # the scene's port centre (the entry point on th
 P_DEEP = _along_port_axis(0.090)  # straight down through the port, 90 mm in: past what the gate allows
 P_OUT = _along_port_axis(-0.060)  # back out along the shaft
 SKIN_TOLERANCE_M = 2e-4  # the gate lets the tip touch the skin (touching is not crossing)
-HOMING_END_S = 1.5 + 0.6  # --homing-start-s + the gesture's duration: waypoint times count from here
 PRESS_S = 19.0  # waypoint time of the CENTER press, with the grip held at the port
 WAYPOINTS = [
     (0.0, P_FOLLOW),
@@ -73,45 +73,6 @@ WAYPOINTS = [
 ]
 
 
-class Shadow:
-    """The module's rig and what the phases hand on to each other."""
-
-    def __init__(self, rig: ShadowRig, scene):
-        self.rig, self.scene, self.robot = rig, scene, scene.robot()
-        self.recoveries = 0
-        self._last_recovery = -1e9
-        self.t_start = time.monotonic()
-        self.t_kill: float | None = None
-
-    def falcon_at(self, p, tol_m: float = 1e-3) -> bool:
-        f = self.rig.last("falcon")
-        return f is not None and np.linalg.norm(np.array(f.position_workspace_m) - np.asarray(p)) < tol_m
-
-    def tip(self) -> np.ndarray:
-        return self.robot.tip(np.array(self.rig.last("state").q))
-
-    def wait(self, predicate, what: str, timeout_s: float = T, recover: bool = True):
-        """Wait for predicate(); with ``recover``, act as the operator if the driver stopped the arm
-        (on this shared 2-core machine a node can be descheduled past a staleness limit)."""
-
-        def check():
-            v = predicate()
-            st = self.rig.last("state")
-            if (
-                not v
-                and recover
-                and st is not None
-                and not st.flags & RobotFlags.ARMED
-                and time.monotonic() - self._last_recovery > 1.0
-            ):
-                self._last_recovery = time.monotonic()
-                self.recoveries += 1
-                self.rig.arm()
-            return v
-
-        return self.rig.wait(check, what, timeout_s)
-
-
 @pytest.fixture(scope="module")
 def scene():
     from twin.scene import load_scene
@@ -120,30 +81,11 @@ def scene():
 
 
 @pytest.fixture(scope="module")
-def shadow(scene, tmp_path_factory):
-    script = FalconScript(
-        hand_path="waypoints",
-        waypoints=tuple(WAYPOINTS),
-        presses=(f"CENTER@{HOMING_END_S + PRESS_S}:0.3",),
-        homing_start_s=1.5,
-        extra=("--duration-s", "90"),
-    )
-    # this module is about the gate's path, not fault timing (hil_tests/test_fault_matrix.py runs the tight defaults):
-    # stale limits with room for a loaded 2-core machine, so that a descheduled node does not stop the run
-    rig = ShadowRig(
-        tmp_path_factory.mktemp("shadow"),
-        falcon=script,
-        twin_args=("--rate-hz", "500", "--falcon-stale-ms", "300", "--robot-stale-ms", "300", "--valid-for-ms", "300"),
-        driver_args=("--staleness-s", "0.3", "--monitor-stale-s", "0.3"),
-    )
-    try:
-        rig.start_mock_robot()
-        rig.start_twin()
-        rig.start_driver()
-        rig.wait(lambda: (s := rig.last("state")) is not None and s.flags & RobotFlags.HOMED, "a homed robot", T)
-        yield Shadow(rig, scene)
-    finally:
-        rig.close()
+def shadow(tmp_path_factory):
+    """The module's run (the Falcon is started by phase 2); ``shadow.handed``: what a phase hands on."""
+    grip = scripted_grip(WAYPOINTS, presses=[("CENTER", PRESS_S, 0.3)], duration_s=90.0)
+    with shadow_run(tmp_path_factory.mktemp("shadow"), grip, start_falcon=False, timeout_s=T) as run:
+        yield run
 
 
 def inside_mesh(mesh, pts: np.ndarray) -> np.ndarray:
@@ -176,17 +118,17 @@ def test_1_without_a_falcon_nothing_is_approved_and_the_arm_does_not_move(shadow
 
 def test_2_the_driver_waits_for_the_operator_then_the_twin_homes_the_arm_and_the_tip_follows_the_grip(shadow):
     rig = shadow.rig
-    rig.start_falcon()
-    shadow.t_start = time.monotonic()
+    shadow.start_falcon()
+    t_start = shadow.t_falcon
     rig.wait(
         lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator's resume", T
     )
-    assert rig.motion_record(shadow.t_start)[-1][1].tolist() == rig.motion_record(shadow.t_start)[0][1].tolist()
+    assert rig.motion_record(t_start)[-1][1].tolist() == rig.motion_record(t_start)[0][1].tolist()
     rig.arm()
     shadow.wait(lambda: "STAGE_TELEOP" in rig.events("twin_event"), "teleoperation after the homing move")
     follow = np.array(P_FOLLOW)
     shadow.wait(lambda: np.linalg.norm(shadow.tip() - follow) < 1.5e-3, "the tip at the grip")
-    print(f"tip at the grip {time.monotonic() - shadow.t_start:.1f} s after the Falcon started")
+    print(f"tip at the grip {time.monotonic() - t_start:.1f} s after the Falcon started")
     assert shadow.falcon_at(follow), "the grip had already left P_FOLLOW: the follow check proves nothing"
 
 
@@ -233,9 +175,9 @@ def test_5_the_twin_killed_while_the_arm_moves_out_stops_the_arm(shadow):
     rig = shadow.rig
     deep = np.array(P_DEEP)
     shadow.wait(lambda: not shadow.falcon_at(deep, 0.01) and rig.arm_moving(), "the arm moving out")
-    print(f"twin killed {time.monotonic() - shadow.t_start:.1f} s after the Falcon started")
+    print(f"twin killed {time.monotonic() - shadow.t_falcon:.1f} s after the Falcon started")
     rig.nodes["twin-node"].kill()
-    shadow.t_kill = t_kill = time.monotonic()
+    shadow.handed["t_kill"] = t_kill = time.monotonic()
     rig.wait(lambda: "STALE_COMMAND" in rig.events("robot_event", t_kill), "the driver's stale-stream stop", T)
     rig.wait(
         lambda: (r := rig.motion_record(t_kill + 0.6)) and r[-1][0] - r[0][0] > 0.3, "0.3 s of record after the stop", T
@@ -255,9 +197,10 @@ def test_6_no_pose_the_arm_took_put_the_tool_into_a_nogo_structure_or_outside_th
     """Judged on every distinct pose the mock took, with the scene meshes: no tool point in a no-go
     structure or under the table; the shaft under the skin only through the port."""
     rig, robot = shadow.rig, shadow.robot
-    assert shadow.t_kill is not None, "the run did not get to its end"
+    assert "t_kill" in shadow.handed, "the run did not get to its end"
     port = np.asarray(scene.port.center_m)
-    record = rig.motion_record(shadow.t_start)
+    record = rig.motion_record(shadow.t_falcon)
+    shadow.close()  # the run is over: what follows judges what it left, with the machine to itself
     qs = list(np.unique(np.array([q for _, q in record]), axis=0))
     pts = tool_points(robot, qs)
     assert pts[:, 2].min() > scene.table_top_z_m

@@ -9,12 +9,14 @@ import pytest
 
 from twin.cli import main
 
+TINY_STUDY = ["study", "--groups", "2", "--trainees", "1", "--trials", "2", "--seed", "3"]
+
 
 @pytest.fixture(scope="module")
 def tiny_study(tmp_path_factory):
+    """The tiny study, run in this process (``--jobs 1``)."""
     out = tmp_path_factory.mktemp("study")
-    argv = ["study", "--groups", "2", "--trainees", "1", "--trials", "2", "--jobs", "1", "--seed", "3"]
-    code = main([*argv, "--out", str(out)])
+    code = main([*TINY_STUDY, "--jobs", "1", "--out", str(out)])
     return code, out
 
 
@@ -78,12 +80,16 @@ def test_the_study_command_refuses_bad_arguments(tmp_path, capsys, argv, match):
     assert not (tmp_path / "s" / "study.sqlite").exists()
 
 
-def test_the_study_gives_the_same_trials_in_parallel_as_in_one_process(tmp_path):
-    def trials(jobs: int) -> list[dict]:
-        out = tmp_path / f"jobs{jobs}"
-        argv = ["study", "--groups", "1", "--trainees", "2", "--trials", "1", "--seed", "5", "--jobs", str(jobs)]
-        assert main([*argv, "--out", str(out)]) == 0
+def test_the_study_gives_the_same_trials_in_parallel_as_in_one_process(tiny_study, tmp_path):
+    """The tiny study again with two worker processes: its one-process run is the tiny study itself (no
+    second run in one process), and its two trainees (one per group, the second with haptics) give each
+    worker a task."""
+
+    def trials(out) -> list[dict]:
         doc = json.loads((out / "table3.json").read_text())
         return [{k: t[k] for k in ("trainee_id", "trial_index", "score")} for t in doc["trials"]]
 
-    assert trials(2) == trials(1)
+    code, one_process = tiny_study
+    assert code == 0
+    assert main([*TINY_STUDY, "--jobs", "2", "--out", str(tmp_path / "jobs2")]) == 0
+    assert trials(tmp_path / "jobs2") == trials(one_process)
