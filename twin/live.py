@@ -61,7 +61,9 @@ Every tick (``LiveConfig.rate_hz``, absolute deadlines in a dedicated thread):
    latched stop. A step the IK cannot solve is held the same way.
 4. Approvals go out as :class:`~drivers.wire.ApprovedCommand` (``request_seq`` = seq of the
    tick's :class:`~drivers.wire.JointRequest`, also published on ``Keys.joint_request``;
-   ``valid_for_s`` <= 0.05 s) on ``Keys.approved_command``. :class:`~drivers.wire.GateVerdict`
+   ``valid_for_s`` <= 0.05 s) on ``Keys.approved_command``, the tick's first record: its joint
+   request, verdict, force, guidance and status follow it at once (the command path is not kept
+   waiting by the telemetry). :class:`~drivers.wire.GateVerdict`
    summaries go on ``Keys.gate_verdict`` at most ``verdict_rate_hz`` plus every rejection;
    rejections (rate-limited, with counts) and stage/phase changes go as Events on
    ``Keys.twin_event``.

@@ -329,16 +329,17 @@ class CollarCheck:
     (circles, where they lie in S) and the two cuts of the side by the slab's faces (ellipses,
     where they lie within the shaft's length). On each curve, in the plane across the port axis,
     the point is ``(mu + A cos phi, mv + B sin phi)``; the critical points of its squared distance
-    are the roots of a quartic in cos phi (the evolute condition). The maximum over the roots and
-    the arc ends in the allowed range of cos phi is exact (to rounding).
+    (the evolute condition; squared, a quartic in cos phi) lie at most one on each of at most three
+    monotone pieces of the condition, each found by safeguarded Newton (:func:`_ellipse_arc_max`). The
+    maximum over them and the arc ends in the allowed range of cos phi is exact (to rounding).
 
-    The hot path does not need the quartic. First, the centre line's distance from the axis at
+    The hot path does not need the roots. First, the centre line's distance from the axis at
     the two ends of the stretch that can reach the slab, plus the shaft radius, bounds
     ``rho_max`` (a shaft well inside the bore ends there, in about a microsecond). Then the
     distance of each curve's centre plus its largest semi-axis bounds ``rho_max`` (exact for a
     shaft pivoting about a point on the port axis), and the centre line's closest approach minus
-    the shaft radius bounds ``rho_min`` from below. Only when those bounds do not decide is the
-    quartic solved; and only when the shaft also reaches beyond the outer radius (so that
+    the shaft radius bounds ``rho_min`` from below. Only when those bounds do not decide are the
+    critical points found; and only when the shaft also reaches beyond the outer radius (so that
     ``rho_min`` decides) is fcl asked whether the shaft cylinder meets the collar's outer solid
     cylinder (GJK, boolean).
 
