@@ -238,10 +238,12 @@ class FaultMatrix:
         for _ in range(3):  # the arm must be moving when the fault hits (a spurious stop just before voids it)
             self.ready()
             rig = self.rig  # after ready(): it may have replaced the rig
-            t0 = time.monotonic()
-            record = rig.motion_record(t0 - 0.05)
+            record = rig.motion_record(time.monotonic() - 0.05)
             if any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record):
                 break
+        # the clock starts at the injection itself: the check above (a query to the mock) and an injection's
+        # own set-up are not the fault's (on a fresh rig the first query took about 0.1 s, charged to the fault)
+        t0 = time.monotonic()
         t_applied = inject()
         if isinstance(t_applied, float):
             t0 = t_applied  # the fault's own time of effect (a mock fault, stamped where it was applied)
@@ -339,7 +341,14 @@ class FaultMatrix:
         )
 
     def _operator_stop(self, name: str) -> FaultResult:
-        return self._stop_fault(name, lambda: self.rig.console.send(OperatorOp.STOP, timeout_s=5.0), lambda: None)
+        def inject() -> float:
+            console = self.rig.console
+            console.wait_for_robot(5.0)  # the console's link to the driver is up: not part of the fault
+            t = time.monotonic()
+            console.send(OperatorOp.STOP, timeout_s=5.0)
+            return t  # the STOP's time of effect: when it was sent
+
+        return self._stop_fault(name, inject, lambda: None)
 
     # ------------------------------------------------------------------ refuse faults
 

@@ -1,0 +1,61 @@
+"""The fault matrix's clock: a stop fault's time to rest counts from the injection, not from the harness's set-up."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from twin.faults import FaultMatrix
+from twin.rig import wait_until
+
+SETUP_S = 0.1  # what a fresh rig's first motion-record query took (measured)
+STOP_S = 0.03  # the simulated arm comes to rest this long after the fault
+
+
+class _ArmAfterFault:
+    """A stand-in for the rig: an arm moving at 0.2 rad/s until ``STOP_S`` after the fault, then still.
+    Its first motion-record query is slow, as a fresh rig's was."""
+
+    def __init__(self) -> None:
+        self.t_fault: float | None = None
+        self.queries = 0
+        self._lock = threading.Lock()
+
+    def motion_record(self, since_s: float) -> list:
+        with self._lock:
+            self.queries += 1
+            first = self.queries == 1
+        if first:
+            deadline = time.monotonic() + SETUP_S
+            wait_until(lambda: time.monotonic() >= deadline, 1.0, "the slow first query", poll_s=0.005)
+        now = time.monotonic()
+        end = now if self.t_fault is None else min(now, self.t_fault + STOP_S)
+        out, t = [], since_s
+        while t <= now:
+            q = 0.2 * (min(t, end) - since_s)  # joint 1 moves until the end, then stays
+            out.append((t, np.array([q, 0.0, 0.0, 0.0, 0.0, 0.0])))
+            t += 0.002
+        return out
+
+    def wait(self, predicate, what: str, timeout_s: float = 30.0):
+        return wait_until(predicate, timeout_s, what)
+
+    def logs(self) -> str:
+        return ""
+
+    def inject(self) -> None:
+        self.t_fault = time.monotonic()
+
+
+def test_the_time_to_rest_counts_from_the_fault_not_from_a_slow_first_query_before_it():
+    rig = _ArmAfterFault()
+    fm = FaultMatrix(rig, quiet_s=0.0)  # type: ignore[arg-type]
+    fm.ready = lambda operator_stopped=False: None  # type: ignore[method-assign]
+    fm.waiting_for_operator = lambda: True  # type: ignore[method-assign]
+    result = fm._stop_fault("a simulated fault", rig.inject, lambda: None)
+    assert rig.queries > 1
+    assert result.time_to_rest_s is not None
+    # at rest STOP_S after the fault (to the record's 2 ms sampling), not SETUP_S + STOP_S after the harness began
+    assert abs(result.time_to_rest_s - STOP_S) < 0.005, result
