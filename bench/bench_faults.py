@@ -41,8 +41,10 @@ def main(argv: list[str] | None = None) -> None:
                 except Exception as exc:  # broad on purpose: a row that could not run is reported as such
                     print(f"  {name}: could not run: {type(exc).__name__}: {str(exc)[:200]}")
     finally:
-        spurious, restarts = fm.spurious_stops, fm.rig_restarts
+        spurious, restarts, causes = fm.spurious_stops, fm.rig_restarts, list(fm.rig_restart_causes)
         fm.close()
+    for cause in causes:
+        print(f"  rig restarted (could not be brought back): {cause}")
     rows, out = [], {}
     for name in names:
         rs = results[name]
@@ -108,7 +110,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     path = write_result(
         "faults",
-        {"rounds": rounds, "goal_rest_s": GOAL_S, "spurious_stops": spurious, "rig_restarts": restarts, "faults": out},
+        {
+            "rounds": rounds,
+            "goal_rest_s": GOAL_S,
+            "spurious_stops": spurious,
+            "rig_restarts": restarts,
+            "rig_restart_causes": causes,
+            "faults": out,
+        },
     )
     print(f"  written {path}")
 

@@ -125,7 +125,10 @@ def run_soak(
                 + ("" if r.ok else f" ({r.detail})")
             )
         if fm.rig is not rig:  # the rig had to be replaced: its counters and memory are not the soak's
-            failures.append(FaultResult("rig restart", "stop", detail=f"{fm.rig_restarts} whole-rig restarts"))
+            causes = "; ".join(fm.rig_restart_causes)[:600]
+            failures.append(
+                FaultResult("rig restart", "stop", detail=f"{fm.rig_restarts} whole-rig restarts ({causes})")
+            )
             rig = fm.rig
         rss1 = {n: rig.nodes[n].rss_bytes() for n in LONG_LIVED}
         gaps = _listener_gaps(rig)
