@@ -294,7 +294,10 @@ class InputStream:
                 self.flood_dropped += i + 1
                 return None, False
             verified += 1
-            rec = self.decoder.decode(payload)
+            checked = h is not None and type(payload) is bytes
+            if checked and not self.decoder.tag_verifies(payload):
+                continue  # forged (counted): the tag alone, without decoding it
+            rec = self.decoder.decode(payload, tag_checked=checked)
             if rec is None:
                 continue
             verdict = self.guard.check(rec, now_ns)

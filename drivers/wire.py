@@ -682,6 +682,15 @@ def encode(
     return body + key.tag(body)
 
 
+BAD_TAG_TEXT = "record tag does not verify: not signed with this deployment's key, or altered"
+
+
+def tag_verifies(data: bytes, key: AuthKey) -> bool:
+    """Whether ``data`` (a whole record) carries a valid tag: the first check of :func:`decode`, alone
+    (about 2 us), for a consumer that drops a forged flood without building an exception per record."""
+    return len(data) > TAG_BYTES and key.verify(data[:-TAG_BYTES], data[-TAG_BYTES:])
+
+
 def peek_header(data: bytes | bytearray | memoryview) -> Header | None:
     """The header of a wire-format-2 record WITHOUT verifying it (None if it is not one).
 
@@ -695,13 +704,24 @@ def peek_header(data: bytes | bytearray | memoryview) -> Header | None:
 
 
 @overload
-def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: None = None) -> Record[Message]: ...
+def decode(
+    data: bytes | bytearray | memoryview, key: AuthKey, expect: None = None, *, tag_checked: bool = False
+) -> Record[Message]: ...
 @overload
-def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[M]) -> Record[M]: ...
-def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Message] | None = None) -> Record[Message]:
-    """Verify and decode one record; raises :class:`WireError` naming what was wrong."""
-    if type(data) is not bytes:
-        data = bytes(data)
+def decode(
+    data: bytes | bytearray | memoryview, key: AuthKey, expect: type[M], *, tag_checked: bool = False
+) -> Record[M]: ...
+def decode(
+    data: bytes | bytearray | memoryview,
+    key: AuthKey,
+    expect: type[Message] | None = None,
+    *,
+    tag_checked: bool = False,
+) -> Record[Message]:
+    """Verify and decode one record; raises :class:`WireError` naming what was wrong. ``tag_checked``:
+    :func:`tag_verifies` passed on these very bytes (immutable ``bytes`` only), so it is not run twice."""
+    immutable = type(data) is bytes  # tag_checked holds only for bytes (a buffer may have changed since)
+    data = data if isinstance(data, bytes) else bytes(data)
     if len(data) >= 2 and struct.unpack_from("<H", data)[0] == MAGIC_V1:
         raise WireError(
             "old_wire_version",
@@ -714,8 +734,8 @@ def decode(data: bytes | bytearray | memoryview, key: AuthKey, expect: type[Mess
     magic, schema_id, version, flags, _res, sender, session, seq, t_ns = HEADER.unpack_from(body)
     if magic != MAGIC:
         raise WireError("bad_magic", f"record magic 0x{magic:04x} is not 0x{MAGIC:04x}")
-    if not key.verify(body, tag):
-        raise WireError("bad_tag", "record tag does not verify: not signed with this deployment's key, or altered")
+    if not (tag_checked and immutable) and not key.verify(body, tag):
+        raise WireError("bad_tag", BAD_TAG_TEXT)
     cls = SCHEMAS.get(schema_id)
     if cls is None:
         raise WireError("unknown_schema", f"unknown schema id {schema_id}")
@@ -812,9 +832,19 @@ class Decoder(Generic[M]):
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.last_error = text
 
-    def decode(self, data: bytes | bytearray | memoryview) -> Record[M] | None:
+    def tag_verifies(self, data: bytes) -> bool:
+        """True if ``data``'s tag verifies; else the record is counted as rejected (``bad_tag``), as
+        :meth:`decode` would count it."""
+        if tag_verifies(data, self._key):
+            return True
+        self.count_reject("bad_tag", BAD_TAG_TEXT)
+        return False
+
+    def decode(self, data: bytes | bytearray | memoryview, *, tag_checked: bool = False) -> Record[M] | None:
+        """The record, or None (counted under its reason); ``tag_checked``: :meth:`tag_verifies` passed on
+        these very bytes."""
         try:
-            rec = decode(data, self._key, self.expect)
+            rec = decode(data, self._key, self.expect, tag_checked=tag_checked)
         except WireError as exc:
             self.count_reject(exc.reason, str(exc))
             return None

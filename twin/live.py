@@ -96,9 +96,12 @@ sample arrives, so no sample waits for the clock; without samples the loop still
 that arrives sooner waits, and at most one tick is pending (a wake that finds one pending is
 counted as ``wakes_superseded``: the pending tick takes the newest record). More than
 ``WAKE_BURST_LIMIT`` samples between two ticks (a flood: the genuine stream brings one or two) stop the
-early wakes for ``WAKE_BACKOFF_S`` (``wake_backoffs``): a flood never makes the loop tick faster than
-its clock, so its cost stays what it was without the wake (one flag set per record on the bus
-thread aside). Every step's budget
+early wakes for ``WAKE_BACKOFF_S`` (``wake_backoffs``; while the mailbox still shows the flood, the
+backoff goes on) and undeclare the wake subscription (``wake_detaches``: no Python runs per flood
+record on the bus thread, none takes the GIL from the loop). Meanwhile the loop ticks on a clock at
+the genuine Falcon stream's own record interval (an average over accepted records only, which a
+flood cannot move), at least ``min_tick_interval_s`` apart and at most a period: the rate its
+samples would have woken it at, never faster than the event-driven loop. Every step's budget
 is the time since the previous tick (at most ``period_s``): the tip speed cap, the homing speed
 and the gate's speed check hold whatever the tick rate.
 """
@@ -176,8 +179,8 @@ NO_STOP_CAUSES = frozenset({"ROBOT_NOT_READY", "ROBOT_DISARMED"})
 #: block causes that only the operator's RESET_ERROR clears
 LATCHED_CAUSES = frozenset({"DIVERGED", "MEASURED_UNSAFE"})
 #: event-driven ticks: more Falcon samples than this between two ticks is a flood (the genuine stream
-#: brings one or two), and the loop then ticks on its clock only for WAKE_BACKOFF_S: a flood cannot make
-#: it tick faster than its rate
+#: brings one or two), and the loop then ticks on a clock, at the genuine stream's own rate, for
+#: WAKE_BACKOFF_S: a flood cannot make it tick faster than its rate
 WAKE_BURST_LIMIT = 8
 WAKE_BACKOFF_S = 0.1
 
@@ -467,23 +470,33 @@ class TwinLoop:
         self.wake_backoffs = 0  # times a flood of samples turned the early wakes off for WAKE_BACKOFF_S
         self._wakes_at_tick = 0
         self._backoff_until_ns = 0
+        self._falcon_drained = 0  # Falcon records in the last tick's mailbox (a flood shows here with no wakes)
+        self._falcon_interval_ns = 1e9 / config.rate_hz  # the genuine Falcon stream's record interval (averaged)
+        self._falcon_drained_tick = 0  # the tick that drained them
+        self._detached_tick = 0  # the last tick before the wake subscription was undeclared
+        self.wake_detaches = 0  # times a flood had the wake subscription undeclared (no Python per record)
         # the two device streams go to mailboxes that keep the newest records without running Python
         # per sample (a flood costs the loop nothing until a tick scans the newest few); each tick
         # takes the newest acceptable record of each
         self._falcon_box = bus.mailbox(keys.falcon_state, config.input_mailbox)
         self._robot_box = bus.mailbox(keys.robot_state, config.input_mailbox)
         bus.subscribe(keys.robot_operator, self._on_operator)
+        self._wake_bus = getattr(bus, "inner", bus)
+        self._wake_sub: Any = None
+        self._wake_throttle = Throttle(1.0)
         if config.event_driven:
             # the wake carries no data (the tick takes the records from the mailbox): subscribe below a
             # recording bus (twin.recording.bus.RecordingBus.inner), whose recorded inputs are what the
             # ticks drained, so that a replay feeds the same records to the same ticks
-            getattr(bus, "inner", bus).subscribe(keys.falcon_state, self._on_falcon_sample)
+            self._wake_sub = self._wake_bus.subscribe(keys.falcon_state, self._on_falcon_sample)
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
     def _take_inputs(self, now_ns: int) -> None:
         """Take the newest acceptable record of each device stream (the tick thread only)."""
-        rec, rebound = self.falcon_in.take(self._falcon_box.drain(), now_ns, self.config.max_verify_per_tick)
+        payloads = self._falcon_box.drain()
+        self._falcon_drained, self._falcon_drained_tick = len(payloads), self.ticks
+        rec, rebound = self.falcon_in.take(payloads, now_ns, self.config.max_verify_per_tick)
         if rebound:
             self._session_events.append(("Falcon state", "Falcon state: a new session (a restarted node) is followed"))
             self._falcon_buttons = None  # a new session: its first record sets the baseline, it is no press
@@ -492,6 +505,12 @@ class TwinLoop:
             if self._falcon_buttons is not None:
                 self._pressed |= buttons & ~self._falcon_buttons & self.config.button_mask
             self._falcon_buttons = buttons
+            prev = self._falcon
+            if prev is not None and prev.stream == rec.stream and rec.seq > prev.seq and rec.t_mono_ns > prev.t_mono_ns:
+                # the genuine stream's own record interval (stamps over sequence numbers: the records the
+                # tick skipped count too); only accepted records count, so a flood cannot move it
+                interval = (rec.t_mono_ns - prev.t_mono_ns) / (rec.seq - prev.seq)
+                self._falcon_interval_ns += 0.1 * (interval - self._falcon_interval_ns)
             self._falcon = rec
         rec, rebound = self.robot_in.take(self._robot_box.drain(), now_ns, self.config.max_verify_per_tick)
         if rebound:
@@ -1102,12 +1121,24 @@ class TwinLoop:
             self.overruns += 1  # the previous tick (or this thread) ran late by more than a period
         deadline = now if last is None else last + period_ns
         burst, self._wakes_at_tick = self.wakes - self._wakes_at_tick, self.wakes
+        if self._wake_sub is None and self._falcon_drained_tick > self._detached_tick + 1:
+            # no wakes while the subscription is off: the mailbox counts the samples (from the second tick
+            # after the detach on: the first one drains what the wakes counted already)
+            burst = self._falcon_drained
         if burst > WAKE_BURST_LIMIT:  # a flood: tick on the clock only for a while
             if now >= self._backoff_until_ns:
                 self.wake_backoffs += 1
             self._backoff_until_ns = now + int(WAKE_BACKOFF_S * 1e9)
+            self._detach_wake()
+        elif now >= self._backoff_until_ns:
+            self._attach_wake()
         if now < self._backoff_until_ns:
+            # a flood: no wakes, but the loop keeps the rate the genuine stream's samples would have woken it
+            # at (its own record interval, at least min_tick_interval_s apart, at most a period)
             woke = False
+            if last is not None:
+                step_ns = max(self.config.min_tick_interval_s * 1e9, min(float(period_ns), self._falcon_interval_ns))
+                deadline = min(deadline, last + int(step_ns))
             if self._stop.wait(max(0, deadline - now) * 1e-9):
                 return False
         else:
@@ -1124,6 +1155,31 @@ class TwinLoop:
             self.clock_ticks += 1
         self._wake.clear()  # before the tick: a sample that arrives during it wakes the next one at once
         return True
+
+    def _detach_wake(self) -> None:
+        """A flood: undeclare the wake subscription, so that no Python runs per record on the bus's
+        thread (each call took the GIL from the loop); the mailbox keeps the newest records."""
+        if self._wake_sub is not None:
+            sub, self._wake_sub = self._wake_sub, None
+            self.wake_detaches += 1
+            self._detached_tick = self.ticks
+            try:
+                sub.unsubscribe()
+            except Exception as exc:  # broad on purpose: the bus is closing; the loop goes on on its clock
+                self._wake_problem("undeclared", exc)
+
+    def _attach_wake(self) -> None:
+        """The flood is over: a sample wakes the loop again."""
+        if self._wake_sub is None and not self._stop.is_set():
+            try:
+                self._wake_sub = self._wake_bus.subscribe(self.keys.falcon_state, self._on_falcon_sample)
+            except Exception as exc:  # broad on purpose: the loop still ticks on its clock (tried again next tick)
+                self._wake_problem("declared", exc)
+
+    def _wake_problem(self, what: str, exc: Exception) -> None:
+        n = self._wake_throttle.report(time.monotonic())
+        if n is not None:
+            log.warning("the wake subscription could not be %s (%d times): %s", what, n, exc)
 
     def _run_tick(self) -> None:
         self._last_run_ns = time.monotonic_ns()
@@ -1166,6 +1222,7 @@ class TwinLoop:
             "wakes": self.wakes,
             "wakes_superseded": self.wakes_superseded,
             "wake_backoffs": self.wake_backoffs,
+            "wake_detaches": self.wake_detaches,
         }
         if a.size:
             out["compute_median_us"] = float(np.median(a))

@@ -971,6 +971,42 @@ def test_a_flood_of_samples_cannot_make_the_loop_tick_faster_than_its_clock(defa
     assert stats["wake_backoffs"] == 1 and stats["event_ticks"] == 2, stats  # the next tick came on the clock
 
 
+def test_during_a_flood_no_python_runs_per_sample_and_the_wake_comes_back_after_it(default_scene, safety_gate, world):
+    """A flood has the wake subscription undeclared (the bus thread then runs no Python per record, and
+    takes no GIL from the loop); the loop ticks on its clock and still sees the flood in its mailbox;
+    once the stream is back to its rate a sample wakes the loop again."""
+    rig = Rig(default_scene, safety_gate, world, rate_hz=200.0)
+    grip = tip_above_home(default_scene)
+    rig.arm(default_scene.home_q)
+    rig.loop.start()
+    try:
+        assert wait_for(lambda: rig.loop.ticks >= 2)
+        for _ in range(40):  # a burst of samples between two ticks
+            rig.falcon(grip)
+        assert wait_for(lambda: rig.loop.wake_detaches == 1), rig.loop.stats()
+        rig.bus.flush()
+        wakes = rig.loop.wakes
+        for _ in range(3):  # the flood goes on: the mailbox shows it, no callback runs
+            ticks = rig.loop.ticks
+            for _ in range(40):
+                rig.falcon(grip)
+            rig.bus.flush()
+            assert wait_for(lambda ticks=ticks: rig.loop.ticks > ticks + 1)
+        assert rig.loop.wakes == wakes
+        assert rig.loop.wake_detaches == 1  # one backoff for the whole flood
+        event_ticks = rig.loop.event_ticks
+
+        def paced_samples_wake_it_again() -> bool:
+            rig.arm(rig.approved[-1].q if rig.approved else default_scene.home_q)
+            rig.falcon(grip)  # one sample at a time, at the stream's own pace
+            return rig.loop.event_ticks > event_ticks
+
+        assert wait_for(paced_samples_wake_it_again), rig.loop.stats()
+        assert rig.loop.wakes > wakes
+    finally:
+        rig.loop.stop()
+
+
 def wait_for(predicate, timeout_s: float = 10.0) -> bool:
     """Wait on a condition (polled), with a timeout; True if it held."""
     deadline = time.monotonic() + timeout_s

@@ -236,3 +236,16 @@ def test_an_encoder_sending_the_same_message_again_numbers_and_stamps_each_recor
     assert [r.message for r in records] == sent
     assert [r.seq for r in records] == list(range(1, len(sent) + 1))
     assert [r.t_mono_ns for r in records] == [1000 + i for i in range(len(sent))]
+
+
+def test_a_forged_record_is_refused_by_its_tag_alone_and_a_mutable_buffer_is_always_verified_again():
+    """The flood path checks the tag first (``tag_verifies``) and counts a failure as ``bad_tag``;
+    ``tag_checked`` skips the second check only for the same immutable bytes."""
+    good = Encoder("falcon-driver", KEY).encode(FalconForce((0.0, 1.0, 0.0)))
+    forged = Encoder("falcon-driver", AuthKey.generate()).encode(FalconForce((0.0, 1.0, 0.0)))
+    dec = Decoder(FalconForce, KEY)
+    assert dec.tag_verifies(good) and not dec.tag_verifies(forged)
+    assert dec.rejected == {"bad_tag": 1}
+    assert dec.decode(good, tag_checked=True).message == FalconForce((0.0, 1.0, 0.0))
+    with pytest.raises(WireError, match="tag does not verify"):
+        decode(bytearray(forged), KEY, tag_checked=True)
