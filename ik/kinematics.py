@@ -243,6 +243,12 @@ class Meca500:
         """The tool tip (d = tool length)."""
         return self.point_on_tool(q, self.tool_length)
 
+    def tip_xyz(self, q: npt.ArrayLike) -> Vec3:
+        """:meth:`tip` as a tuple of three floats (no array: the loops' per-tick reports)."""
+        poses = cached_frame_poses(_as_q(q))
+        R6, o6 = poses[6]
+        return tool_point(o6, R6, self.tool_length)
+
     def tool_axis(self, q: npt.ArrayLike) -> FloatArray:
         """Unit vector along the tool, from the frame-6 origin toward the tip."""
         _, _, R6 = joint_axes(_as_q(q))

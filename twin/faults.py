@@ -364,11 +364,18 @@ class FaultMatrix:
         duration_s: float = 0.5,
         rate_hz: float = 500.0,
         target_tip: np.ndarray | None = None,
+        claimed_q: np.ndarray | None = None,
     ) -> FaultResult:
         """Publish attacker records for ``duration_s``. Evidence that one took effect: the arm approached
         ``target_q`` (or the tip ``target_tip``) by more than its normal motion, or the twin latched on
         the measured arm (DIVERGED / MEASURED_UNSAFE: it believed a forged pose). Stops the rig has
-        anyway (a stale stream on this loaded machine) are reported, not counted as accepted."""
+        anyway (a stale stream on this loaded machine) are reported, not counted as accepted.
+
+        ``claimed_q``: the arm pose the forged robot states claim. A DIVERGED latch then counts as
+        accepted unless the divergence the twin reported is explained by the genuine arm: less than
+        half of the way from the twin's last approved command to ``claimed_q`` (a twin that believed
+        the forged pose reports that whole distance). Any other latch, or one whose sentence does not
+        give the divergence, counts as accepted."""
         self.ready()  # first: it may replace a rig that cannot be brought back
         rig = self.rig
         t0 = time.monotonic()
@@ -399,9 +406,18 @@ class FaultMatrix:
             ]
             x0 = float(robot.tip(moves[0])[0]) if moves else 0.0
             accepted += int(any(float(robot.tip(q)[0]) - x0 > 0.02 for q in moves[::10]))
-        blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
+        events = [(t, r.message) for t, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
+        blocked = [e.kind for _, e in events]
         moved_toward_target = accepted
-        accepted += int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
+        explained = []
+        for t, e in events:
+            if e.kind not in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE"):
+                continue
+            why = _genuine_divergence(rig, t, e, claimed_q)
+            if why is None:
+                accepted += 1
+                break
+            explained.append(why)
         stops = [
             r.message.kind
             for _, r in rig.get("robot_event", t0)
@@ -412,7 +428,8 @@ class FaultMatrix:
             "refuse",
             accepted=accepted,
             latch_only=accepted > 0 and moved_toward_target == 0,
-            detail=f"{n} records injected; twin events {blocked}, driver stops {stops}",
+            detail=f"{n} records injected; twin events {blocked}, driver stops {stops}"
+            + (f"; {'; '.join(explained)}" if explained else ""),
         )
 
     def _forged_approval(self, name: str) -> FaultResult:
@@ -462,7 +479,10 @@ class FaultMatrix:
         msg = RobotState(0.0, tuple(float(v) for v in far), (0.0,) * 6, flags)
         dt = int(3e9) if future else 0
         return self._refuse(
-            name, lambda i: rig.bus.publish(rig.keys.robot_state, enc.encode(msg, time.monotonic_ns() + dt)), None
+            name,
+            lambda i: rig.bus.publish(rig.keys.robot_state, enc.encode(msg, time.monotonic_ns() + dt)),
+            None,
+            claimed_q=far,
         )
 
     def _forged_falcon(self, name: str) -> FaultResult:
@@ -636,6 +656,27 @@ class FaultMatrix:
 
     def close(self) -> None:
         self.rig.close()
+
+
+def _genuine_divergence(rig, t_event: float, event, claimed_q: np.ndarray | None) -> str | None:
+    """Why a latch seen during a forged robot-state injection is the genuine arm's, or None when it
+    may be the forged pose's (see :meth:`FaultMatrix._refuse`)."""
+    from twin.live import divergence_of
+
+    if event.kind != "BLOCKED:DIVERGED" or claimed_q is None:
+        return None
+    err = divergence_of(event.text)
+    approved = [
+        np.asarray(r.message.q)
+        for t, r in rig.get("approved", t_event - 1.0)
+        if t <= t_event and r.message.action == ApprovalAction.MOVE
+    ]
+    if err is None or not approved:
+        return None
+    to_claim = float(np.max(np.abs(np.asarray(claimed_q) - approved[-1])))
+    if err >= 0.5 * to_claim:
+        return None
+    return f"the DIVERGED latch ({err:.3f} rad) is the genuine arm's (the forged pose was {to_claim:.3f} rad away)"
 
 
 # ----------------------------------------------------------------------------- the flooder process

@@ -110,6 +110,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import threading
 import time
 from collections import deque
@@ -178,6 +179,23 @@ _REQUIRED_FLAGS, _BLOCKING_FLAGS, _ARMED_FLAG = (
 NO_STOP_CAUSES = frozenset({"ROBOT_NOT_READY", "ROBOT_DISARMED"})
 #: block causes that only the operator's RESET_ERROR clears
 LATCHED_CAUSES = frozenset({"DIVERGED", "MEASURED_UNSAFE"})
+_DIVERGENCE_RE = re.compile(r"measured arm is (\d+\.\d+) rad from the approved command")
+
+
+def divergence_text(err_rad: float, limit_rad: float) -> str:
+    """The sentence of a DIVERGED latch (:func:`divergence_of` reads it back)."""
+    return (
+        f"measured arm is {err_rad:.3f} rad from the approved command (limit {limit_rad:.3f} rad); "
+        "the operator must reset"
+    )
+
+
+def divergence_of(text: str) -> float | None:
+    """The divergence (rad) a DIVERGED latch's sentence gives (also inside a BLOCKED event), or None."""
+    m = _DIVERGENCE_RE.search(text)
+    return None if m is None else float(m.group(1))
+
+
 #: event-driven ticks: more Falcon samples than this between two ticks is a flood (the genuine stream
 #: brings one or two), and the loop then ticks on a clock, at the genuine stream's own rate, for
 #: WAKE_BACKOFF_S: a flood cannot make it tick faster than its rate
@@ -705,9 +723,9 @@ class TwinLoop:
     def _force(self, robot) -> tuple[float, float, float]:
         if self.field is None or robot is None:
             return (0.0, 0.0, 0.0)
-        q = np.asarray(robot.message.q, dtype=float)
-        tip = self.robot.tip(q)  # = the mirrored world's tip (see _notify)
-        self._tip_cache = (robot.message.q, tuple(tip.tolist()))
+        q = robot.message.q
+        tip = self.robot.tip_xyz(q)  # = the mirrored world's tip (see _notify)
+        self._tip_cache = (q, tip)
         v = self.robot.task_jacobian(q, 0.0)[:3] @ np.asarray(robot.message.qd, dtype=float)
         try:
             f = self.field.force_xyz(float(tip[0]), float(tip[1]), float(tip[2]), float(v[0]), float(v[1]), float(v[2]))
@@ -856,7 +874,7 @@ class TwinLoop:
             if cached_q is not q:
                 # the chain's own FK of the measured joints: the mirrored pybullet arm's tip to 1e-9 m
                 # (unit_tests/test_world.py), without writing the mirror into pybullet every tick
-                tip = tuple(self.robot.tip(q).tolist())
+                tip = self.robot.tip_xyz(q)
                 self._tip_cache = (q, tip)
         engaged = self.teleop.phase is Phase.RCM
         teleop = self.stage is Stage.TELEOP
@@ -923,11 +941,7 @@ class TwinLoop:
         if self._latched is None and measured is not None and self.q_base is not None and cause is None:
             err = float(np.max(np.abs(measured - self.q_base)))
             if err > self.config.divergence_rad:
-                self._latched = (
-                    "DIVERGED",
-                    f"measured arm is {err:.3f} rad from the approved command (limit "
-                    f"{self.config.divergence_rad:.3f} rad); the operator must reset",
-                )
+                self._latched = ("DIVERGED", divergence_text(err, self.config.divergence_rad))
         if self._latched is None and measured is not None and (cause is not None or self.q_base is None):
             # about to re-base onto the measured pose: only onto one the gate passes
             self._latched = self._measured_safe(measured)

@@ -5,19 +5,22 @@ call their tick observers with one :class:`TickReport` at the end of every tick,
 thread. An observer must return at once (copy what it needs into a queue and let its own thread do
 the work): a slow observer would delay the tick, so observers never do I/O on the loop's thread.
 An observer that raises is counted and reported (rate-limited), and never stops the loop.
+
+The reports are immutable records (``typing.NamedTuple``): the loop builds one every tick, and a
+named tuple is built in about a microsecond where a frozen dataclass of as many fields takes nine
+(``bench_session_overhead``: the report is the observers' cost on the loop's thread).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 Vec3 = tuple[float, ...]  # three floats (x, y, z)
 Joints = tuple[float, ...]  # six joint angles
 
 
-@dataclass(frozen=True)
-class GateReport:
+class GateReport(NamedTuple):
     """The gate's verdict on the step checked this tick (a plain copy of :class:`twin.gate.Verdict`)."""
 
     ok: bool
@@ -27,8 +30,7 @@ class GateReport:
     surface_angle_deg: float | None
 
 
-@dataclass(frozen=True)
-class TickReport:
+class TickReport(NamedTuple):
     """One tick of a loop, in SI units, in the robot's base frame."""
 
     t_s: float  # the loop's clock (CLOCK_MONOTONIC in live operation, simulated time in a rehearsal)
@@ -52,10 +54,11 @@ TickObserver = Callable[[TickReport], None]
 
 def gate_report(verdict) -> GateReport:
     """A :class:`GateReport` from a :class:`twin.gate.Verdict`."""
+    reasons, angle = verdict.reasons, verdict.surface_angle_deg
     return GateReport(
-        ok=bool(verdict.ok),
-        codes=tuple(r.code for r in verdict.reasons),
-        text="; ".join(r.text for r in verdict.reasons),
-        min_clearance_m=float(verdict.min_clearance_m),
-        surface_angle_deg=None if verdict.surface_angle_deg is None else float(verdict.surface_angle_deg),
+        bool(verdict.ok),
+        tuple([r.code for r in reasons]) if reasons else (),
+        "; ".join([r.text for r in reasons]) if reasons else "",
+        float(verdict.min_clearance_m),
+        None if angle is None else float(angle),
     )

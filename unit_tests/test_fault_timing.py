@@ -59,3 +59,41 @@ def test_the_time_to_rest_counts_from_the_fault_not_from_a_slow_first_query_befo
     assert result.time_to_rest_s is not None
     # at rest STOP_S after the fault (to the record's 2 ms sampling), not SETUP_S + STOP_S after the harness began
     assert abs(result.time_to_rest_s - STOP_S) < 0.005, result
+
+
+class _Approvals:
+    """A stand-in for the rig's record of approvals: MOVE commands at ``q``, the last one at 9.9 s."""
+
+    def __init__(self, q) -> None:
+        from drivers.wire import ApprovalAction, ApprovedCommand
+
+        self.rec = type("Rec", (), {"message": ApprovedCommand(tuple(q), 1, 0.03, ApprovalAction.MOVE)})()
+
+    def get(self, name: str, since_s: float = -1.0) -> list:
+        assert name == "approved"
+        return [(t, self.rec) for t in (9.8, 9.9) if t >= since_s]
+
+
+def test_a_divergence_latch_counts_as_a_believed_forgery_unless_the_genuine_arm_explains_it():
+    """During a forged robot-state injection, a DIVERGED latch whose divergence is far short of the forged
+    pose is the genuine arm's (a late driver on a loaded machine); one that reports the way to the forged
+    pose, a latch of another kind or a sentence without the figure counts as accepted."""
+    from drivers.wire import Event, Severity
+    from twin.faults import _genuine_divergence
+    from twin.live import divergence_text
+
+    q = np.zeros(6)
+    claimed = q + np.array([0.35, 0.3, -0.3, 0.3, 0.3, 0.3])
+    rig = _Approvals(q)
+
+    def latch(err: float, kind: str = "BLOCKED:DIVERGED") -> Event:
+        return Event(int(Severity.WARNING), 0, kind, f"no approvals: {divergence_text(err, 0.05)}")
+
+    assert "genuine arm" in _genuine_divergence(rig, 10.0, latch(0.061), claimed)
+    assert _genuine_divergence(rig, 10.0, latch(0.349), claimed) is None  # the twin believed the forged pose
+    assert _genuine_divergence(rig, 10.0, latch(0.2), claimed) is None
+    assert _genuine_divergence(rig, 10.0, latch(0.061, "BLOCKED:MEASURED_UNSAFE"), claimed) is None
+    assert _genuine_divergence(rig, 10.0, latch(0.061), None) is None
+    unreadable = Event(int(Severity.WARNING), 0, "BLOCKED:DIVERGED", "no approvals: diverged")
+    assert _genuine_divergence(rig, 10.0, unreadable, claimed) is None
+    assert _genuine_divergence(rig, 9.7, latch(0.061), claimed) is None  # no approval before it to compare with

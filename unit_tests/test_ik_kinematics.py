@@ -161,3 +161,15 @@ def test_remembered_frame_poses_are_the_chains_own_for_every_q_however_many_were
         assert cached_frame_poses(q) == want
         assert cached_frame_poses(list(q)) == want
         assert cached_frame_poses(np.array(q)) == want
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(*[st.floats(-3.0, 3.0)] * 6))
+def test_the_tip_as_a_tuple_is_the_tip_of_the_chain_and_refuses_what_tip_refuses(q):
+    robot = Meca500()
+    got = robot.tip_xyz(q)
+    assert type(got) is tuple and len(got) == 3
+    np.testing.assert_allclose(got, robot.tip(q), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(robot.tip_xyz(np.array(q)), robot.tip(np.array(q)), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="finite"):
+        robot.tip_xyz((*q[:5], float("nan")))

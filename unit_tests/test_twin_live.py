@@ -36,7 +36,7 @@ from drivers.wire import (
     TwinStatus,
 )
 from haptics.field_file import baked_content_hash
-from twin.live import LiveConfig, LiveConfigError, Stage, TwinLoop
+from twin.live import LiveConfig, LiveConfigError, Stage, TwinLoop, divergence_of
 from twin.meshtools import inside
 from twin.teleop import AlignMode, Phase
 
@@ -220,6 +220,11 @@ def test_divergence_of_the_measured_arm_stops_the_arm_and_latches_until_the_oper
     rig.arm(pushed, flags=READY | int(RobotFlags.MOTION_ENABLED))
     rig.falcon(tip_above_home(default_scene))
     assert rig.tick().blocked == "DIVERGED" and len(rig.stops) == 1
+    # the sentence gives the divergence, and the fault harness reads it back (twin.faults: a latch explained by
+    # the genuine arm is not a forged pose believed)
+    (latch,) = [e for e in rig.events if e.kind == "BLOCKED:DIVERGED"]
+    assert divergence_of(latch.text) == pytest.approx(0.08, abs=1e-3)
+    assert divergence_of("no approvals: robot state is 43 ms old") is None
     n = len(rig.approved)
     for flags in (READY | int(RobotFlags.MOTION_ENABLED), READY):  # back, or the driver stopped tracking: still latched
         rig.arm(home, flags=flags)

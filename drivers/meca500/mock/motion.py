@@ -17,6 +17,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from ik.kinematics import Meca500
 from ik.params import DEFAULT_LIMITS, JOINT_ACCEL_LIMITS_RAD_S2, JOINT_SPEED_LIMITS_RAD_S, JointLimits
 
@@ -31,6 +33,47 @@ class Motion:
     targets: list = field(default_factory=list)  # list of joint targets (rad) for joints/path
     vel: list = field(default_factory=list)  # rad/s for vel
     deadline: float = 0.0  # monotonic s: velocity command expiry
+
+
+class MotionRecord:
+    """The arm's last ``capacity`` engine ticks: (t_mono_s, q rad, qd rad/s) each, oldest first.
+
+    One array allocated and written through at start (13 float64 a tick: 6.2 MB for 60 000 ticks),
+    so that the mock's memory does not grow while it fills: the soak judges the memory of the
+    processes that live through it, and a deque of tuples grew by tens of MB over its first minutes.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"a motion record needs a capacity of at least one tick, got {capacity}")
+        self._rows = np.full((int(capacity), 1 + 2 * N_JOINTS), np.nan)
+        self._count = 0  # ticks appended since the start
+
+    def __len__(self) -> int:
+        return min(self._count, len(self._rows))
+
+    def append(self, t_s: float, q: list[float], qd: list[float]) -> None:
+        row = self._rows[self._count % len(self._rows)]
+        row[0] = t_s
+        row[1 : 1 + N_JOINTS] = q
+        row[1 + N_JOINTS :] = qd
+        self._count += 1
+
+    def rows_since(self, since_s: float) -> np.ndarray:
+        """A copy of the ticks at or after ``since_s`` (what is kept of them), oldest first, one row
+        each: t_mono_s, q (6, rad), qd (6, rad/s). Cheap: call it under the mock's lock, and
+        :func:`record_ticks` outside it."""
+        cap, n = len(self._rows), self._count
+        start = n % cap
+        # the ring in time order is rows[start:] then rows[:start] (two sorted runs) once it is full
+        parts = (self._rows[start:], self._rows[:start]) if n > cap else (self._rows[:n],)
+        kept = [part[int(np.searchsorted(part[:, 0], since_s, side="left")) :] for part in parts]
+        return np.concatenate(kept)
+
+
+def record_ticks(rows: np.ndarray) -> list[tuple[float, tuple, tuple]]:
+    """:meth:`MotionRecord.rows_since`'s rows as (t_mono_s, q tuple rad, qd tuple rad/s)."""
+    return [(r[0], tuple(r[1 : 1 + N_JOINTS]), tuple(r[1 + N_JOINTS :])) for r in rows.tolist()]
 
 
 class SimulatedArm:
@@ -73,7 +116,7 @@ class SimulatedArm:
         self.homing_at: float | None = None
         #: (due time, message) of an error message held back by :meth:`enter_error_status_first`
         self.pending_error_message: tuple[float, str] | None = None
-        self.record: deque = deque(maxlen=record_len)  # (t_mono_s, q tuple rad, qd tuple rad/s)
+        self.record = MotionRecord(record_len)
 
     # ------------------------------------------------------------------ state
 
@@ -148,7 +191,7 @@ class SimulatedArm:
     def tick(self, now: float, dt: float, out: list[str]) -> None:
         """Advance the arm by ``dt`` s to ``now`` and record where it is."""
         self._advance(now, dt, out)
-        self.record.append((now, tuple(self.q), tuple(self.qd)))
+        self.record.append(now, self.q, self.qd)
 
     def _vmax(self, i: int, scale_pct: float) -> float:
         return JOINT_SPEED_LIMITS_RAD_S[i] * scale_pct / 100.0

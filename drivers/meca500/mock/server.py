@@ -10,7 +10,6 @@ push whenever the status changed (with control-port monitoring on), so no push o
 
 from __future__ import annotations
 
-import itertools
 import socket
 import threading
 import time
@@ -20,7 +19,7 @@ from ik.params import DEFAULT_LIMITS, JointLimits
 
 from .commands import FIRMWARE, handle_line, monitoring_messages, status_message
 from .faults import Faults
-from .motion import SimulatedArm
+from .motion import SimulatedArm, record_ticks
 from .pose import DEG_PER_RAD
 
 
@@ -114,10 +113,9 @@ class MockMeca500:
 
     def motion_record(self, since_s: float = 0.0) -> list[tuple[float, tuple, tuple]]:
         """(t_mono_s, q rad, qd rad/s) per engine tick, oldest first."""
-        with self._lock:  # from the newest back: a query of the recent past costs its length, not the record's
-            out = list(itertools.takewhile(lambda r: r[0] >= since_s, reversed(self.arm.record)))
-        out.reverse()
-        return out
+        with self._lock:  # found by bisection: a query of the recent past costs its length, not the record's
+            rows = self.arm.record.rows_since(since_s)
+        return record_ticks(rows)
 
     def drop_connection(self) -> None:
         """Sudden disconnect: the socket is shut down without any message."""
