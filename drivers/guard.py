@@ -47,7 +47,7 @@ from enum import Enum
 
 from drivers import clock
 from drivers.auth import AuthKey
-from drivers.wire import Decoder, Message, Record, peek_header, time_base_of
+from drivers.wire import Decoder, Message, Record, peek_header, sender_id_for, time_base_of
 
 _log = logging.getLogger("pcnl.guard")
 #: refusals whose sentence is also logged (what an operator must see to fix a lab's clocks or time bases)
@@ -104,6 +104,15 @@ class StreamGuard:
         self.rebinds = 0
         self._logged_s: dict[str, float] = {}
         self._lock = threading.Lock()
+
+    @classmethod
+    def following(cls, what: str, sender: str, rebind_after_s: float = 0.1) -> StreamGuard:
+        """A guard of the records of one node identity (``sender``, e.g. ``"twin-node"``) that
+        follows its newest stream: a restarted node's new session is taken once the old one has
+        been quiet for ``rebind_after_s``."""
+        return cls(
+            what, binding=Binding.FOLLOW, senders=frozenset({sender_id_for(sender)}), rebind_after_s=rebind_after_s
+        )
 
     # ------------------------------------------------------------------ state
 

@@ -23,7 +23,7 @@ from typing import TypeVar
 from drivers.auth import AuthKey
 from drivers.bus import Bus
 from drivers.clock import stamp_ns
-from drivers.guard import Binding, StreamGuard
+from drivers.guard import StreamGuard
 from drivers.wire import (
     Decoder,
     Encoder,
@@ -35,7 +35,6 @@ from drivers.wire import (
     RobotFlags,
     RobotState,
     TwinStatus,
-    sender_id_for,
 )
 
 T = TypeVar("T")
@@ -84,9 +83,7 @@ class OperatorConsole:
         self._robot_dec = Decoder(RobotState, key)
         self._status_dec = Decoder(TwinStatus, key)
         self._event_dec = Decoder(Event, key)
-        self._robot_guard = StreamGuard(
-            "robot state", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(ROBOT_SENDER)})
-        )
+        self._robot_guard = StreamGuard.following("robot state", ROBOT_SENDER)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self.robot: RobotState | None = None

@@ -399,12 +399,7 @@ class TwinLoop:
         self.falcon_in = InputStream(
             FalconState,
             key,
-            StreamGuard(
-                "Falcon state",
-                binding=Binding.FOLLOW,
-                senders=frozenset({sender_id_for(config.falcon_sender)}),
-                rebind_after_s=config.falcon_stale_s,
-            ),
+            StreamGuard.following("Falcon state", config.falcon_sender, config.falcon_stale_s),
             rate_hz=2000.0,
             burst=16,
             max_age_s=config.falcon_stale_s,
@@ -412,12 +407,7 @@ class TwinLoop:
         self.robot_in = InputStream(
             RobotState,
             key,
-            StreamGuard(
-                "robot state",
-                binding=Binding.FOLLOW,
-                senders=frozenset({sender_id_for(config.robot_sender)}),
-                rebind_after_s=config.robot_stale_s,
-            ),
+            StreamGuard.following("robot state", config.robot_sender, config.robot_stale_s),
             rate_hz=2000.0,
             burst=16,
             max_age_s=config.robot_stale_s,

@@ -298,15 +298,10 @@ class ShadowRig:
 
     def _subscribe(self) -> None:
         from drivers import wire
-        from drivers.guard import Binding, InputStream, StreamGuard
+        from drivers.guard import InputStream, StreamGuard
 
         for name, key_attr, cls_name, sender in self.STREAMS:
-            guard = StreamGuard(
-                f"rig {name}",
-                binding=Binding.FOLLOW,
-                senders=frozenset({wire.sender_id_for(sender)}),
-                rebind_after_s=0.3,
-            )
+            guard = StreamGuard.following(f"rig {name}", sender, rebind_after_s=0.3)
             inp = InputStream(getattr(wire, cls_name), self.key, guard, rate_hz=5000.0, burst=256, max_age_s=1.0)
             self.bus.subscribe(getattr(self.keys, key_attr), functools.partial(self._add, name, inp))
 

@@ -59,6 +59,17 @@ def test_follow_binding_refuses_another_session_while_the_followed_one_is_live_t
     assert g.check(rec(session=1, seq=6, t_ns=1031 * MS), 1031 * MS).reason == "foreign_session"
 
 
+def test_a_guard_following_one_identity_refuses_every_other_and_takes_its_restarted_session_after_the_quiet():
+    from drivers.wire import sender_id_for
+
+    g = StreamGuard.following("x", "twin-node", rebind_after_s=0.02)
+    twin, other = sender_id_for("twin-node"), sender_id_for("falcon-driver")
+    assert g.check(rec(sender=other), 1000 * MS).reason == "wrong_sender"
+    assert g.check(rec(sender=twin, session=1, seq=5), 1000 * MS).ok
+    assert g.check(rec(sender=twin, session=2, seq=1, t_ns=1010 * MS), 1010 * MS).reason == "foreign_session"
+    assert g.check(rec(sender=twin, session=2, seq=2, t_ns=1030 * MS), 1030 * MS).rebound
+
+
 def test_explicit_binding_accepts_nothing_until_armed_and_then_only_the_first_session():
     g = StreamGuard("x", binding=Binding.EXPLICIT)
     assert g.check(rec(session=1), 1000 * MS).reason == "not_armed"

@@ -36,7 +36,7 @@ from drivers.auth import AuthKey, KeyFileError, resolve_key_file
 from drivers.bus import Bus
 from drivers.bus_config import add_bus_arguments, bus_from_args
 from drivers.clock import stamp_ns
-from drivers.guard import Binding, StreamGuard
+from drivers.guard import StreamGuard
 from drivers.stop_signal import StopRequest
 from drivers.throttle import Throttle
 
@@ -76,22 +76,12 @@ class FalconNode:
         self.force_decoder = wire.Decoder(wire.FalconForce, key)
         # forces only from the twin, in order, not from the future; a restarted twin is followed
         # once the old one has gone quiet (a force is advisory and zeroed when stale anyway)
-        self.force_guard = StreamGuard(
-            "Falcon force",
-            binding=Binding.FOLLOW,
-            senders=frozenset({wire.sender_id_for(force_sender)}),
-            rebind_after_s=device.config.stale_force_s,
-        )
+        self.force_guard = StreamGuard.following("Falcon force", force_sender, device.config.stale_force_s)
         self.rejected_forces = 0
         self._reject_throttle = Throttle(1.0)
         # guidance: the same sender and rules as the force records (it replaces the field's share of them)
         self.guidance_decoder = wire.Decoder(wire.HapticGuidance, key)
-        self.guidance_guard = StreamGuard(
-            "haptic guidance",
-            binding=Binding.FOLLOW,
-            senders=frozenset({wire.sender_id_for(force_sender)}),
-            rebind_after_s=device.config.stale_force_s,
-        )
+        self.guidance_guard = StreamGuard.following("haptic guidance", force_sender, device.config.stale_force_s)
         self.rejected_guidance = 0
         self._guidance_reject_throttle = Throttle(1.0)
         self.fields = fields if fields is not None else FieldStore()

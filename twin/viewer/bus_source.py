@@ -34,7 +34,7 @@ import numpy as np
 from drivers.auth import AuthKey
 from drivers.bus import Bus, BusClosedError
 from drivers.clock import stamp_ns
-from drivers.guard import Binding, InputStream, StreamGuard
+from drivers.guard import InputStream, StreamGuard
 from drivers.wire import (
     Decoder,
     Event,
@@ -48,7 +48,6 @@ from drivers.wire import (
     Record,
     RobotState,
     TwinStatus,
-    sender_id_for,
 )
 from ik import Meca500
 from twin.observe import GateReport, Joints, TickObserver, TickReport, Vec3
@@ -114,9 +113,7 @@ class BusSource:
         telemetry = twin_sender + "/telemetry"
 
         def stream(name: str, cls: type[Message], sender: str) -> InputStream:
-            guard = StreamGuard(
-                name, binding=Binding.FOLLOW, senders=frozenset({sender_id_for(sender)}), rebind_after_s=0.5
-            )
+            guard = StreamGuard.following(name, sender, rebind_after_s=0.5)
             return InputStream(cls, key, guard, rate_hz=4000.0, burst=MAILBOX, max_age_s=MAX_AGE_S)
 
         self.streams: dict[str, InputStream] = {
@@ -128,9 +125,7 @@ class BusSource:
             keys.falcon_force: stream("haptic force", FalconForce, telemetry),
         }
         self.events = Decoder(Event, key)
-        self.event_guard = StreamGuard(
-            "twin event", binding=Binding.FOLLOW, senders=frozenset({sender_id_for(telemetry)}), rebind_after_s=0.5
-        )
+        self.event_guard = StreamGuard.following("twin event", telemetry, rebind_after_s=0.5)
         self._mailboxes = {k: bus.mailbox(k, MAILBOX) for k in (*self.streams, keys.twin_event)}
         self._latest: dict[str, Record] = {}
         self._rejection_text: tuple[int, str] | None = None  # (t_mono_ns, sentence)
