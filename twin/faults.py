@@ -376,7 +376,8 @@ class FaultMatrix:
         half of the way from the twin's last approved command to ``claimed_q`` (a twin that believed
         the forged pose reports that whole distance). Any other latch, or one whose sentence does not
         give the divergence, counts as accepted."""
-        self.ready()  # first: it may replace a rig that cannot be brought back
+        # the caller has called ready() (it may replace the rig) and built ``publish`` on this rig; no second
+        # ready() here: one that replaced the rig would leave ``publish`` on the closed one
         rig = self.rig
         t0 = time.monotonic()
         n, period = 0, 1.0 / rate_hz

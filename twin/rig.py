@@ -18,6 +18,7 @@ connects to E0, the drivers connect to E0 and E1.
 
 from __future__ import annotations
 
+import bisect
 import functools
 import itertools
 import os
@@ -47,15 +48,23 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+def _receive_time(entry: tuple) -> float:
+    return entry[0]
+
+
 def wait_until(predicate, timeout_s: float, what: str, poll_s: float = 0.005, context=None):
     """Poll ``predicate`` until it returns something truthy (returned), or raise TimeoutError.
 
+    The predicate is asked once more at the deadline: a process that was not scheduled for a
+    while (a loaded machine) does not time out on a condition that has come true meanwhile.
     ``context`` (a callable returning text, e.g. the nodes' logs) is added to the error."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while True:
         value = predicate()
         if value:
             return value
+        if time.monotonic() >= deadline:
+            break
         time.sleep(poll_s)
     extra = f"\n{context()}" if context is not None else ""
     raise TimeoutError(f"{what} not seen within {timeout_s} s{extra}")
@@ -315,8 +324,10 @@ class ShadowRig:
         with self._lock:
             lst = self.received[name]
             lst.append((now, rec))
-            if len(lst) > 400_000:  # a long soak: keep the recent past only (the analysis windows are seconds)
-                del lst[: len(lst) // 2]
+            if now - lst[0][0] > 1.25 * self.keep_s:
+                # a long soak: keep the last keep_s only (the analyses look seconds back). A bounded record also
+                # bounds this process's garbage collections: millions of kept records made it pause for seconds.
+                del lst[: bisect.bisect_left(lst, now - self.keep_s, key=_receive_time)]
 
     # ------------------------------------------------------------------ nodes
 

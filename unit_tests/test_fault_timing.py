@@ -6,6 +6,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from twin.faults import FaultMatrix
 from twin.rig import wait_until
@@ -97,3 +98,11 @@ def test_a_divergence_latch_counts_as_a_believed_forgery_unless_the_genuine_arm_
     unreadable = Event(int(Severity.WARNING), 0, "BLOCKED:DIVERGED", "no approvals: diverged")
     assert _genuine_divergence(rig, 10.0, unreadable, claimed) is None
     assert _genuine_divergence(rig, 9.7, latch(0.061), claimed) is None  # no approval before it to compare with
+
+
+def test_a_wait_that_was_not_scheduled_past_its_deadline_still_sees_a_condition_that_came_true():
+    """The harness on a loaded machine: its poll sleeps past the deadline, and the condition is true by then."""
+    t_true = time.monotonic() + 0.1
+    assert wait_until(lambda: time.monotonic() >= t_true, 0.05, "the condition", poll_s=0.2)
+    with pytest.raises(TimeoutError, match="never not seen within"):
+        wait_until(lambda: False, 0.05, "never", poll_s=0.01)
