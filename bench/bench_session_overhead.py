@@ -133,7 +133,18 @@ class _Side:
                 writer_process=name == "recording-child",
             )
             bus = RecordingBus(self.inner, self.recorder, decode_keys=default_decode_keys(self.keys))
-        self.loop = TwinLoop(bus, scene, config, key=key, keys=self.keys, gate=gate, world=self.world, field=field)
+        # as the node (twin/cli/twin_node.py): the observers, when there are any, on their own thread
+        self.loop = TwinLoop(
+            bus,
+            scene,
+            config,
+            key=key,
+            keys=self.keys,
+            gate=gate,
+            world=self.world,
+            field=field,
+            observer_thread=shown is not None or record_dir is not None,
+        )
         if shown is not None:  # the node registers the viewer's observer first
             self.loop.add_tick_observer(shown)
         if self.recorder is not None:
@@ -182,13 +193,15 @@ class _Side:
                 self.latency_s.append((self.inner.approval_ns - falcon_ns) * 1e-9)
 
     def settle(self, timeout_s: float = 10.0) -> None:
-        """Wait until this side's recorder has emptied its queue."""
+        """Wait until this side's observers have seen every tick and its recorder has emptied its queue."""
+        self.loop.drain_observers(timeout_s)
         deadline = time.monotonic() + timeout_s
         while self.recorder is not None and self.recorder._queue and time.monotonic() < deadline:
             time.sleep(0.002)
 
     def close(self):
         stats = None
+        self.loop.close_observers()
         if self.recorder is not None:
             self.trials.finish()
             stats = self.recorder.close()

@@ -110,6 +110,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import re
 import threading
 import time
@@ -314,12 +315,19 @@ class _Outbox:
     def __init__(self, bus: Any) -> None:
         self.bus = bus
         self._items: list[tuple[str, bytes]] = []
+        # a bus that takes them all at once (twin.recording.bus.RecordingBus: one call into the recorder)
+        self._publish_many = getattr(bus, "publish_many", None)
 
     def publish(self, key: str, payload: bytes) -> None:
         self._items.append((key, payload))
 
     def flush(self) -> None:
         items, self._items = self._items, []
+        if not items:
+            return
+        if self._publish_many is not None:
+            self._publish_many(items)
+            return
         for key, payload in items:
             self.bus.publish(key, payload)
 
@@ -335,6 +343,65 @@ class TickResult:
     reasons: tuple[str, ...]
     force_n: tuple[float, float, float]
     compute_s: float
+
+
+class _ObserverThread:
+    """The tick observers on a thread of their own (``TwinLoop(observer_thread=True)``, the node).
+
+    The loop's thread hands over each tick as a tuple of references to that tick's immutable
+    state; this thread builds the reports and calls the observers, in tick order. The hand-over
+    is a ``queue.SimpleQueue.put`` that wakes nobody (a fraction of a microsecond): waking a
+    waiting thread cost the loop about 9 us a tick on these machines. This thread looks every
+    ``poll_s`` instead and delivers what has come, yielding the GIL between ticks so that the
+    loop never waits for more than one report. Bounded: with ``capacity`` ticks (seconds of them)
+    waiting, a new tick is dropped and counted (``dropped``; the loop reports it in an
+    ``OBSERVER_BEHIND`` event), never the loop delayed."""
+
+    def __init__(self, deliver, capacity: int = 8192, poll_s: float = 0.005) -> None:
+        self._deliver = deliver
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._capacity = int(capacity)
+        self._poll_s = float(poll_s)
+        self._closing = threading.Event()
+        self.handed = 0  # ticks put (dropped ones included)
+        self.dropped = 0
+        self.delivered = 0
+        self._thread = threading.Thread(target=self._run, name="twin-tick-observers", daemon=True)
+        self._thread.start()
+
+    def put(self, tick: tuple) -> None:
+        self.handed += 1
+        if self._queue.qsize() >= self._capacity:
+            self.dropped += 1
+        else:
+            self._queue.put(tick)
+
+    def _run(self) -> None:
+        q = self._queue
+        while True:
+            closing = self._closing.wait(self._poll_s)
+            while not q.empty():
+                try:
+                    self._deliver(q.get_nowait())
+                finally:
+                    self.delivered += 1
+                time.sleep(0)  # let a loop that waits for the GIL have it between two reports
+            if closing:
+                return
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait (polling every millisecond: a rare call) until every tick put so far has been delivered or dropped."""
+        deadline = time.monotonic() + timeout_s
+        while self.delivered + self.dropped < self.handed:
+            if time.monotonic() >= deadline or not self._thread.is_alive():
+                return False
+            time.sleep(0.001)
+        return True
+
+    def close(self, timeout_s: float) -> None:
+        """Deliver what is waiting, then end the thread."""
+        self._closing.set()
+        self._thread.join(timeout_s)
 
 
 class TwinLoop:
@@ -358,6 +425,7 @@ class TwinLoop:
         world=None,
         field=None,
         clock_ns=stamp_ns,
+        observer_thread: bool = False,
     ):
         if not isinstance(key, AuthKey):
             raise LiveConfigError("the twin needs the deployment key (drivers.auth.AuthKey)")
@@ -461,12 +529,16 @@ class TwinLoop:
         self.publish_s: deque = deque(maxlen=config.timing_samples)  # each approval's bus.publish call
         # tick observers (twin.observe): called with a TickReport at the end of every tick
         self._observers: list[TickObserver] = []
+        #: with ``observer_thread``, the observers run on a thread of their own (the node: the report and
+        #: the observers off the loop's thread); else on the thread that calls tick()
+        self._observer_thread = _ObserverThread(self._deliver) if observer_thread else None
         self.observer_errors = 0
         self._observer_throttle = Throttle(1.0)
         self._tick_verdict: Verdict | None = None  # the gate's verdict of this tick's step, for the observers
         self._guidance_args: tuple = (False, None, 0)  # this tick's (guiding, Falcon record, now_ns), for _done
         self._guidance_inputs: tuple | None = None  # (the follow mode's anchor objects, FollowAnchors, HoldSpring)
-        self._tip_cache: tuple = (None, None)  # (q of the robot record, its tip as a tuple), for _notify
+        self._observer_drops_seen = 0
+        self._last_observer_drop_event = -math.inf
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         # event-driven ticks: a Falcon sample sets _wake (on the bus thread); the loop thread waits on it
@@ -714,8 +786,7 @@ class TwinLoop:
         if self.field is None or robot is None:
             return (0.0, 0.0, 0.0)
         q = robot.message.q
-        tip = self.robot.tip_xyz(q)  # = the mirrored world's tip (see _notify)
-        self._tip_cache = (q, tip)
+        tip = self.robot.tip_xyz(q)  # = the mirrored world's tip (see _report)
         v = self.robot.task_jacobian(q, 0.0)[:3] @ np.asarray(robot.message.qd, dtype=float)
         try:
             f = self.field.force_xyz(float(tip[0]), float(tip[1]), float(tip[2]), float(v[0]), float(v[1]), float(v[2]))
@@ -838,10 +909,22 @@ class TwinLoop:
         ) + "); the operator must reset"
 
     def add_tick_observer(self, fn: TickObserver) -> None:
-        """Call ``fn(report)`` (a :class:`twin.observe.TickReport`) at the end of every tick, on the
-        loop's thread: it must return at once. One that raises is counted (``observer_errors``) and
-        reported in a rate-limited ``OBSERVER_FAILED`` event; it never stops the loop."""
+        """Call ``fn(report)`` (a :class:`twin.observe.TickReport`) after every tick, in tick order: on
+        the thread that ticks, or with ``observer_thread`` on the observers' own thread (the tick
+        hands it references to the tick's immutable state; the report is built there). Either way
+        it must return at once. One that raises is counted (``observer_errors``) and reported in a
+        rate-limited ``OBSERVER_FAILED`` event; it never stops the loop."""
         self._observers.append(fn)
+
+    def drain_observers(self, timeout_s: float = 5.0) -> bool:
+        """Wait until the observers have seen every tick so far (at once without ``observer_thread``);
+        False if they had not within ``timeout_s``."""
+        return True if self._observer_thread is None else self._observer_thread.drain(timeout_s)
+
+    def close_observers(self, timeout_s: float = 5.0) -> None:
+        """Deliver what is waiting, then stop the observers' thread (if any). :meth:`stop` calls it."""
+        if self._observer_thread is not None:
+            self._observer_thread.close(timeout_s)
 
     def tick(self, now_ns: int | None = None) -> TickResult:
         """One loop tick (called by the loop thread, or directly by tests), then the tick observers."""
@@ -852,28 +935,66 @@ class TwinLoop:
             self._outbox.flush()  # a tick that raised: what it made still goes out (nothing if _done ran)
         self._follow_events(now_ns * 1e-9)
         if self._observers:
-            self._notify(now_ns, result)
+            # references to what the report shows, every one immutable or replaced (never changed) by the loop
+            tp = self.teleop
+            tick: tuple = (now_ns, result, self._robot, self._falcon, self._tick_verdict, self.stage, tp.phase)
+            tick += (tp.entry, tp.follow.state, self._blocked_text)
+            if self._observer_thread is not None:
+                self._observer_thread.put(tick)
+            else:
+                self._deliver(tick)
+        if self._observer_thread is not None:
+            self._observer_thread_events(now_ns * 1e-9)
         return result
 
-    def _notify(self, now_ns: int, result: TickResult) -> None:
-        robot, falcon, v = self._robot, self._falcon, self._tick_verdict
+    def _deliver(self, tick: tuple) -> None:
+        """Build the tick's report and call the observers (on the thread that ticks, or the observers' own)."""
+        try:
+            report = self._report(*tick)
+        except Exception as exc:  # broad on purpose: a report that cannot be built must not stop the loop
+            self._observer_failed(tick[0], exc)
+            return
+        for fn in self._observers:
+            try:
+                fn(report)
+            except Exception as exc:
+                self._observer_failed(tick[0], exc)
+
+    def _observer_failed(self, now_ns: int, exc: Exception) -> None:
+        self.observer_errors += 1
+        n = self._observer_throttle.report(now_ns * 1e-9)
+        if n is not None:
+            text = f"a tick observer failed {n} times since the last report: {type(exc).__name__}: {exc}"
+            self.event(Severity.WARNING, "OBSERVER_FAILED", text, n)
+
+    def _observer_thread_events(self, now_s: float) -> None:
+        ot = self._observer_thread
+        assert ot is not None
+        if ot.dropped != self._observer_drops_seen and now_s - self._last_observer_drop_event >= 1.0:
+            n, self._observer_drops_seen = ot.dropped - self._observer_drops_seen, ot.dropped
+            self._last_observer_drop_event = now_s
+            self.event(
+                Severity.ERROR,
+                "OBSERVER_BEHIND",
+                f"the tick observers (viewer, recording) fell {n} ticks behind and those ticks were dropped "
+                f"({ot.dropped} in all)",
+                n,
+            )
+
+    def _report(self, now_ns, result, robot, falcon, v, stage, phase, entry, follow_state, blocked_text) -> TickReport:
         q = tip = None
         if robot is not None:
             q = robot.message.q
-            cached_q, tip = self._tip_cache
-            if cached_q is not q:
-                # the chain's own FK of the measured joints: the mirrored pybullet arm's tip to 1e-9 m
-                # (unit_tests/test_world.py), without writing the mirror into pybullet every tick
-                tip = self.robot.tip_xyz(q)
-                self._tip_cache = (q, tip)
-        engaged = self.teleop.phase is Phase.RCM
-        teleop = self.stage is Stage.TELEOP
-        entry = self.teleop.entry
-        report = TickReport(  # the wire's tuples are floats already; numpy vectors go through tolist (cheap)
+            # the chain's own FK of the measured joints (memoised): the mirrored pybullet arm's tip to 1e-9 m
+            # (unit_tests/test_world.py), without writing the mirror into pybullet every tick
+            tip = self.robot.tip_xyz(q)
+        engaged = phase is Phase.RCM
+        teleop = stage is Stage.TELEOP
+        return TickReport(  # the wire's tuples are floats already; numpy vectors go through tolist (cheap)
             t_s=now_ns * 1e-9,
             now_ns=now_ns,
             mode="shadow",
-            stage=("ENGAGED" if engaged else "VERTICAL") if teleop else self.stage.name,
+            stage=("ENGAGED" if engaged else "VERTICAL") if teleop else stage.name,
             q_rad=q,
             tip_m=tip,
             tip_target_m=falcon.message.position_workspace_m
@@ -882,20 +1003,11 @@ class TwinLoop:
             rcm_m=tuple(np.asarray(entry, dtype=float).tolist()) if engaged and entry is not None else None,
             force_n=result.force_n,
             blocked_code=result.blocked,
-            blocked_text=self._blocked_text if result.blocked else None,
+            blocked_text=blocked_text if result.blocked else None,
             approved=result.approved is not None,
             gate=None if v is None else gate_report(v),
-            follow=self.teleop.follow.state.name,
+            follow=follow_state.name,
         )
-        for fn in self._observers:
-            try:
-                fn(report)
-            except Exception as exc:
-                self.observer_errors += 1
-                n = self._observer_throttle.report(now_ns * 1e-9)
-                if n is not None:
-                    text = f"a tick observer failed {n} times since the last report: {type(exc).__name__}: {exc}"
-                    self.event(Severity.WARNING, "OBSERVER_FAILED", text, n)
 
     def _tick(self, now_ns: int) -> TickResult:
         t0 = time.perf_counter()
@@ -1095,6 +1207,8 @@ class TwinLoop:
             self.send_stop("SHUTDOWN")
         except Exception as exc:
             log.warning("final stop not sent: %s", exc)
+        if not self.drain_observers():
+            log.warning("the tick observers had not seen every tick when the loop stopped")
 
     def _run(self) -> None:
         period_ns = int(round(1e9 / self.config.rate_hz))
@@ -1210,6 +1324,7 @@ class TwinLoop:
             "rejected_records": self.rejected_records,
             "stops_sent": self.stops_sent,
             "observer_errors": self.observer_errors,
+            "observer_dropped": 0 if self._observer_thread is None else self._observer_thread.dropped,
             "falcon_superseded": self.falcon_in.superseded,
             "falcon_flood_dropped": self.falcon_in.flood_dropped,
             "falcon_foreign_dropped": self.falcon_in.foreign_dropped,

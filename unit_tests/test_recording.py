@@ -305,6 +305,32 @@ def test_a_recording_bus_whose_recorder_is_closed_still_delivers_everything(tmp_
     assert bus.record_errors == 4
 
 
+def test_a_ticks_telemetry_published_at_once_is_sent_in_order_and_recorded_as_if_published_one_by_one(tmp_path):
+    from drivers.bus import LocalBus
+    from twin.recording.bus import RecordingBus
+    from twin.recording.writer import TOPIC_EVENT
+
+    enc = Encoder("twin-node", AuthKey.generate())
+    p = [enc.encode(Event(0, i, "X", f"event {i}"), 5_000 + i) for i in range(4)]
+    got: list[tuple[str, bytes]] = []
+    with open_session(tmp_path) as r, LocalBus() as inner:
+        bus = RecordingBus(inner, r, clock_ns=lambda: 9_000, decode_keys={"k/event": TOPIC_EVENT})
+        for key in ("k/event", "k/other"):
+            inner.subscribe(key, lambda b, key=key: got.append((key, b)))
+        bus.publish("k/event", p[0])
+        bus.publish_many([("k/other", p[1]), ("k/event", p[2]), ("k/other", p[3])])
+        inner.flush()
+    assert got == [("k/event", p[0]), ("k/other", p[1]), ("k/event", p[2]), ("k/other", p[3])]
+    assert bus.record_errors == 0
+    rec = open_recording(r.path)
+    sent = [(t, lt, pt, d) for t, lt, pt, d in rec.messages(["k/event", "k/other"])]
+    assert sorted(sent) == sorted(
+        [("k/event", 9_000, 5_000, p[0]), ("k/other", 9_000, 5_001, p[1])]
+        + [("k/event", 9_000, 5_002, p[2]), ("k/other", 9_000, 5_003, p[3])]
+    )
+    assert [o["text"] for _, o in rec.json(TOPIC_EVENT)] == ["event 0", "event 2"]  # the decoded copies too
+
+
 # ------------------------------------------------------------------ crash safety
 
 CHILD = textwrap.dedent(

@@ -106,8 +106,8 @@ def test_the_twin_node_refuses_a_sessions_folder_it_cannot_write_before_it_runs(
 # ------------------------------------------------------------------ the tick observers of the live loop
 
 
-@pytest.fixture
-def loop(default_scene, safety_gate, world):
+@pytest.fixture(params=[False, True], ids=["on-the-loop-thread", "on-the-observers-thread"])
+def loop(request, default_scene, safety_gate, world):
     bus = LocalBus()
     lp = TwinLoop(
         bus,
@@ -117,8 +117,10 @@ def loop(default_scene, safety_gate, world):
         keys=Keys("obs"),
         gate=safety_gate,
         world=world,
+        observer_thread=request.param,
     )
     yield lp
+    lp.close_observers()
     bus.close()
 
 
@@ -127,6 +129,7 @@ def test_every_tick_ends_with_a_report_to_each_observer(loop):
     loop.add_tick_observer(seen.append)
     for i in range(3):
         loop.tick(1_000_000_000 + i * 2_000_000)
+    assert loop.drain_observers()
     assert [r.now_ns for r in seen] == [1_000_000_000 + i * 2_000_000 for i in range(3)]
     r = seen[-1]
     assert r.mode == "shadow" and r.stage == "WAITING" and r.blocked_code == "NO_ROBOT_STATE" and not r.approved
@@ -148,6 +151,7 @@ def test_an_observer_that_raises_is_counted_and_reported_and_never_stops_the_loo
     loop.add_tick_observer(lambda r: after.append(r.now_ns))
     for i in range(5):
         loop.tick(1_000_000_000 + i * 2_000_000)  # five ticks in 10 ms: one report (rate-limited to 1 s)
+    assert loop.drain_observers()
     loop.bus.flush()
     assert loop.observer_errors == 5 and len(after) == 5  # the next observer still ran every tick
     reports = [e for e in events if e.kind == "OBSERVER_FAILED"]
@@ -176,7 +180,69 @@ def test_the_report_mirrors_the_measured_arm_and_the_gate(loop, default_scene):
     msg = FalconState(tuple(DEFAULT_MAPPING.to_device(target)), target, (0.0,) * 3, 0, 0, 0, 7)
     loop.bus.publish(loop.keys.falcon_state, Encoder("falcon-driver", key).encode(msg))
     loop.tick(time.monotonic_ns())
+    assert loop.drain_observers()
     r = seen[-1]
     assert r.blocked_code is None and r.approved and r.stage == "VERTICAL"
     assert r.q_rad == q and np.allclose(r.tip_m, tip, atol=1e-9) and r.tip_target_m == target
     assert r.gate is not None and r.gate.ok and r.rcm_m is None
+
+
+def test_the_observers_thread_keeps_tick_order_never_blocks_the_ticker_and_counts_what_it_had_to_drop():
+    import threading
+
+    from twin.live import _ObserverThread
+
+    started, release, seen = threading.Event(), threading.Event(), []
+
+    def deliver(tick):
+        started.set()
+        release.wait(5.0)  # a stuck observer
+        seen.append(tick[0])
+
+    ot = _ObserverThread(deliver, capacity=3)
+    try:
+        ot.put((0,))
+        assert started.wait(5.0)
+        for i in range(1, 10):
+            ot.put((i,))  # returns at once although nothing is being delivered
+        assert not ot.drain(0.05)
+        # the first tick is with the stuck observer; three wait; the six that found the queue full are counted
+        assert ot.dropped == 6
+        release.set()
+        assert ot.drain(5.0)
+        assert seen == [0, 1, 2, 3] and ot.delivered == 4
+    finally:
+        release.set()
+        ot.close(5.0)
+
+
+def test_ticks_the_observers_fell_behind_on_are_reported_once_a_second(default_scene, safety_gate, world):
+    from drivers.wire import Decoder, Event
+
+    bus = LocalBus()
+    loop = TwinLoop(
+        bus,
+        default_scene,
+        LiveConfig(go_home=False),
+        key=AuthKey.generate(),
+        keys=Keys("obsbehind"),
+        gate=safety_gate,
+        world=world,
+        observer_thread=True,
+    )
+    events = []
+    dec = Decoder(Event, loop.telemetry_encoder._key)
+    bus.subscribe(loop.keys.twin_event, lambda b: events.append(dec.decode(b).message))
+    loop.add_tick_observer(lambda r: None)
+    try:
+        loop.tick(1_000_000_000)
+        loop._observer_thread.dropped = 7  # as if the observers had fallen that far behind
+        for i in range(1, 4):
+            loop.tick(1_000_000_000 + i * 2_000_000)
+        bus.flush()
+        behind = [e for e in events if e.kind == "OBSERVER_BEHIND"]
+        assert len(behind) == 1 and "7 ticks" in behind[0].text
+        assert loop.stats()["observer_dropped"] == 7
+    finally:
+        loop.close_observers()
+        bus.close()

@@ -257,7 +257,19 @@ def run(args: argparse.Namespace) -> int:
             world.close()
             return 2
         bus = RecordingBus(bus, recorder, decode_keys=default_decode_keys(keys))
-    loop = TwinLoop(bus, scene, config, key=key, keys=keys, gate=gate, world=world, field=field)
+    # the viewer's and the recording's tick observers run on a thread of their own: the loop's thread only
+    # hands each tick over (bench_session_overhead)
+    loop = TwinLoop(
+        bus,
+        scene,
+        config,
+        key=key,
+        keys=keys,
+        gate=gate,
+        world=world,
+        field=field,
+        observer_thread=viewer is not None or recorder is not None,
+    )
     if viewer is not None:
         loop.add_tick_observer(viewer.observe)
     if recorder is not None:
@@ -283,6 +295,7 @@ def run(args: argparse.Namespace) -> int:
             stop.wait(min(0.05, max(0.0, deadline - time.monotonic())))
     finally:
         loop.stop()
+        loop.close_observers()
         stats = loop.stats()
         print(f"twin-node: stopped; {json.dumps(stats)}", flush=True)
         if args.stats_json is not None:

@@ -150,6 +150,20 @@ class RecordingBus:
         if key in self.decode_keys:
             self._record_decoded(self.decode_keys[key], key, payload, t)
 
+    def publish_many(self, items: list[tuple[str, bytes]]) -> None:
+        """:meth:`publish` of each (key, payload), in order, recorded in one call (a tick's telemetry)."""
+        t = self.clock_ns()
+        publish = self._inner_publish
+        for key, payload in items:
+            publish(key, payload)
+        try:
+            self.recorder.record_bus_sent(items, t)  # the stamps are read on the writer thread
+        except Exception:
+            self.record_errors += 1
+        for key, payload in items:
+            if key in self.decode_keys:
+                self._record_decoded(self.decode_keys[key], key, payload, t)
+
     def _record_decoded(self, topic: str, key: str, payload: bytes, t: int) -> None:
         schema = EVENT_SCHEMA if topic == TOPIC_EVENT else VERDICT_SCHEMA if topic == TOPIC_VERDICT else None
         try:  # decoded on the writer thread

@@ -78,6 +78,7 @@ BASE_FRAME = "base_link"
 TIP_FRAME = "tool_tip"
 
 DEFAULT_QUEUE_CAPACITY = 200_000
+_BATCHES = ("batch", "keyed")  # queue items that carry several records (item[3] is their list)
 DEFAULT_MIN_FREE_BYTES = 64 * 1024 * 1024
 DEFAULT_CHUNK_SIZE_BYTES = 256 * 1024
 #: the writer thread holds the GIL for at most about this long before it sleeps briefly, so that the
@@ -507,6 +508,13 @@ class SessionRecorder:
         else:
             self._refuse(len(payloads))
 
+    def record_bus_sent(self, items: list[tuple[str, bytes]], log_time_ns: int) -> None:
+        """Several records of several keys sent at one time (a tick's telemetry), each with its own stamp."""
+        if self._accepting and len(self._queue) < self._capacity:
+            self._queue.append(("keyed", "sent telemetry", "sent", items, log_time_ns))
+        else:
+            self._refuse(len(items))
+
     def record_json(self, topic: str, obj: dict, log_time_ns: int, schema: dict | None = None) -> None:
         """``obj`` as JSON on ``topic``; the channel's JSON schema is the ``schema`` given with the
         topic's first record (a permissive ``{"type": "object"}`` if None). ``obj`` is encoded on the
@@ -615,6 +623,13 @@ class SessionRecorder:
             for payload in payloads:
                 self._writer.add_message(cid, log_ns, bytes(payload), _stamp(payload, log_ns))
                 self._records += 1
+        elif kind == "keyed":
+            _, _, direction, keyed, log_ns = item
+            log_ns = int(log_ns)
+            for key, payload in keyed:
+                cid = self._bus_channel(key, direction)
+                self._writer.add_message(cid, log_ns, bytes(payload), _stamp(payload, log_ns))
+                self._records += 1
         elif kind == "json":
             _, topic, obj, log_ns, schema = item
             self._write_json(topic, obj, int(log_ns), schema)
@@ -689,7 +704,7 @@ class SessionRecorder:
         n = 0
         while self._queue:
             item = self._queue.popleft()
-            n += len(item[3]) if item[0] == "batch" else 1
+            n += len(item[3]) if item[0] in _BATCHES else 1
         if n:
             with self._lost_lock:
                 self._lost += n
@@ -710,13 +725,13 @@ class SessionRecorder:
                     break
                 except Exception as exc:  # noqa: BLE001 - one bad record (the caller's bug) never stops the writer
                     with self._lost_lock:
-                        self._lost += len(item[3]) if item[0] == "batch" else 1
-                    what = item[1] if item[0] in ("json", "call", "bus", "batch") else item[0]
+                        self._lost += len(item[3]) if item[0] in _BATCHES else 1
+                    what = item[1] if item[0] in ("json", "call", "bus", *_BATCHES) else item[0]
                     text = f"{self.path}: a {what} record could not be encoded: {type(exc).__name__}: {exc}"
                     self._problem("RECORDING_LOST", text)
                     continue
                 last_log_ns = (
-                    item[4] if item[0] in ("bus", "batch") else item[1].now_ns if item[0] == "tick" else item[3]
+                    item[4] if item[0] in ("bus", *_BATCHES) else item[1].now_ns if item[0] == "tick" else item[3]
                 )
                 n += 1
                 if n % 4 == 0 and time.perf_counter() >= slice_end:
