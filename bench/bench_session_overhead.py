@@ -18,6 +18,9 @@ monotonic clock. One per configuration:
   browser does: ``bench_viewer``'s client);
 - ``both``: the viewer's observer, then the recorder's, as the node registers them.
 
+The loops with observers hand their ticks to an observer thread (``TwinLoop(observer_thread=True)``),
+as the node does; the tick report is built and the observers run there.
+
 Blocks of ticks run in a shuffled order in every round, so that machine noise and what one block
 leaves behind hit every configuration alike (the paired ratio, the median over rounds of a block's
 median over the median of the ``off`` block of the same round, follows a load that drifts during
