@@ -572,9 +572,17 @@ class TwinLoop:
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
-    def _take_inputs(self, now_ns: int) -> None:
-        """Take the newest acceptable record of each device stream (the tick thread only)."""
+    def _take_inputs(self, now_ns: int, live_clock: bool) -> None:
+        """Take the newest acceptable record of each device stream (the tick thread only).
+
+        ``live_clock``: the tick runs on the loop's own clock (not a time given by a test or a
+        replay); the records are then judged by the clock read after they were drained. A record
+        that arrived after the tick's start (a thread descheduled for milliseconds on a loaded
+        machine) is not "from the future" for having been stamped after ``now_ns``."""
         payloads = self._falcon_box.drain()
+        robot_payloads = self._robot_box.drain()
+        if live_clock:
+            now_ns = max(now_ns, self.clock_ns())
         self._falcon_drained, self._falcon_drained_tick = len(payloads), self.ticks
         rec, rebound = self.falcon_in.take(payloads, now_ns, self.config.max_verify_per_tick)
         if rebound:
@@ -592,7 +600,7 @@ class TwinLoop:
                 interval = (rec.t_mono_ns - prev.t_mono_ns) / (rec.seq - prev.seq)
                 self._falcon_interval_ns += 0.1 * (interval - self._falcon_interval_ns)
             self._falcon = rec
-        rec, rebound = self.robot_in.take(self._robot_box.drain(), now_ns, self.config.max_verify_per_tick)
+        rec, rebound = self.robot_in.take(robot_payloads, now_ns, self.config.max_verify_per_tick)
         if rebound:
             self._session_events.append(("robot state", "robot state: a new session (a restarted driver) is followed"))
         if rec is not None:
@@ -928,9 +936,10 @@ class TwinLoop:
 
     def tick(self, now_ns: int | None = None) -> TickResult:
         """One loop tick (called by the loop thread, or directly by tests), then the tick observers."""
-        now_ns = self.clock_ns() if now_ns is None else int(now_ns)
+        live_clock = now_ns is None
+        now_ns = self.clock_ns() if live_clock else int(now_ns)
         try:
-            result = self._tick(now_ns)
+            result = self._tick(now_ns, live_clock)
         finally:
             self._outbox.flush()  # a tick that raised: what it made still goes out (nothing if _done ran)
         self._follow_events(now_ns * 1e-9)
@@ -1009,7 +1018,7 @@ class TwinLoop:
             follow=follow_state.name,
         )
 
-    def _tick(self, now_ns: int) -> TickResult:
+    def _tick(self, now_ns: int, live_clock: bool = False) -> TickResult:
         t0 = time.perf_counter()
         self._tick_verdict = None
         now_s = now_ns * 1e-9
@@ -1019,7 +1028,7 @@ class TwinLoop:
         period = self.config.period_s
         dt = period if last is None else min(period, max(self.config.min_tick_interval_s, (now_ns - last) * 1e-9))
         self.ticks += 1
-        self._take_inputs(now_ns)
+        self._take_inputs(now_ns, live_clock)
         falcon, robot, pressed = self._falcon, self._robot, self._pressed
         self._pressed = 0
         with self._lock:

@@ -569,6 +569,22 @@ def test_a_robot_state_stamped_in_the_future_is_refused_and_never_rebases_the_mi
     assert r.blocked is None and np.max(np.abs(rig.loop.q_base - forged)) > 0.3
 
 
+def test_records_that_arrive_while_a_late_tick_begins_are_judged_by_the_clock_after_they_arrived(rig, default_scene):
+    """On a loaded machine the loop's thread can be descheduled for milliseconds between reading its
+    clock and draining its inputs; the records that came meanwhile are genuine, not "from the future"."""
+    _ready(rig, default_scene)
+    t0 = time.monotonic_ns()
+    reads = iter([t0])
+    rig.loop.clock_ns = lambda: next(reads, t0 + 8_000_000)  # the tick starts at t0, the drain happens 8 ms later
+    rig.arm(default_scene.home_q, t_ns=t0 + 6_000_000)
+    rig.falcon(tip_above_home(default_scene), t_ns=t0 + 6_000_000)
+    rig.arm(default_scene.home_q, t_ns=t0 + 8_000_000 + int(3e9))  # this one is from the future, whatever the drain
+    rig.tick()
+    assert rig.loop.robot_in.guard.rejected == {"from_future": 1}
+    assert "from_future" not in rig.loop.falcon_in.guard.rejected
+    assert rig.loop._robot.t_mono_ns == t0 + 6_000_000 and rig.loop._falcon.t_mono_ns == t0 + 6_000_000
+
+
 def test_a_falcon_state_stamped_in_the_future_does_not_move_the_target(rig, default_scene):
     _ready(rig, default_scene)
     far = tip_above_home(default_scene) + np.array([0.0, 0.0, 0.086])
