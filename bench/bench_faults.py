@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> None:
                     print(f"  {name}: could not run: {type(exc).__name__}: {str(exc)[:200]}")
     finally:
         spurious, restarts, causes = fm.spurious_stops, fm.rig_restarts, list(fm.rig_restart_causes)
+        spurious_causes = dict(fm.spurious_causes)
         fm.close()
     for cause in causes:
         print(f"  rig restarted (could not be brought back): {cause}")
@@ -114,6 +115,7 @@ def main(argv: list[str] | None = None) -> None:
             "rounds": rounds,
             "goal_rest_s": GOAL_S,
             "spurious_stops": spurious,
+            "spurious_causes": spurious_causes,
             "rig_restarts": restarts,
             "rig_restart_causes": causes,
             "faults": out,

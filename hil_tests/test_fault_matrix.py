@@ -21,7 +21,7 @@ def matrix(tmp_path_factory):
     fm = FaultMatrix.start(tmp_path_factory.mktemp("faults"), flood_s=2.0)
     yield fm
     print(
-        f"\nspurious stops (re-arms no injected fault explains): {fm.spurious_stops}; "
+        f"\nspurious stops (re-arms no injected fault explains): {fm.spurious_stops} {fm.spurious_causes}; "
         f"whole-rig restarts: {fm.rig_restarts}" + "".join(f"\n  restart cause: {c}" for c in fm.rig_restart_causes)
     )
     fm.close()

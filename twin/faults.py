@@ -123,6 +123,10 @@ class FaultMatrix:
         self.flood_hz = flood_hz
         self.robot: Meca500 | None = None
         self.spurious_stops = 0  # re-arms needed that no injected fault explains (reported, never hidden)
+        #: what each spurious stop was, by the first stop the nodes reported after the last re-arm
+        #: (the twin's BLOCKED:<cause>, the driver's STALE_COMMAND, ...): "unreported" when none was seen
+        self.spurious_causes: dict[str, int] = {}
+        self._armed_at = time.monotonic()
         self.rig_restarts = 0  # whole-rig restarts when it could not be brought back (reported, never hidden)
         self.rig_restart_causes: list[str] = []  # the first line of what timed out, per restart
         self._armed_once = False
@@ -205,11 +209,14 @@ class FaultMatrix:
                 )
                 if self._armed_once and not operator_stopped:
                     self.spurious_stops += 1  # a stop nobody injected: a node descheduled past a staleness limit
+                    cause = _first_stop(rig, self._armed_at)
+                    self.spurious_causes[cause] = self.spurious_causes.get(cause, 0) + 1
                 try:
                     rig.arm()
                 except RearmError:
                     continue  # refused (the twin stopped it again at once): try again until the deadline
                 self._armed_once = True
+                self._armed_at = time.monotonic()
                 operator_stopped = False
             ok = wait_until(
                 lambda: (
@@ -657,6 +664,24 @@ class FaultMatrix:
 
     def close(self) -> None:
         self.rig.close()
+
+
+def _first_stop(rig, since_s: float) -> str:
+    """The first stop the nodes reported since ``since_s``: the twin's ``BLOCKED:<cause>`` or the
+    driver's stop event, else "unreported"."""
+    seen = [
+        (t, r.message.kind)
+        for stream, kinds in (("twin_event", None), ("robot_event", _DRIVER_STOPS))
+        for t, r in rig.get(stream, since_s)
+        if (r.message.kind.startswith("BLOCKED:") if kinds is None else r.message.kind in kinds)
+    ]
+    return min(seen)[1] if seen else "unreported"
+
+
+#: the Meca500 driver's events that halt the arm (drivers/meca500/controller.py, driver.py)
+_DRIVER_STOPS = frozenset(
+    {"STALE_COMMAND", "STOPPED_BY_TWIN", "ROBOT_ERROR", "SAFETY_STOP", "CONNECTION_LOST", "NOT_READY", "ROBOT_PAUSED"}
+)
 
 
 def _genuine_divergence(rig, t_event: float, event, claimed_q: np.ndarray | None) -> str | None:

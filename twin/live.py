@@ -937,7 +937,7 @@ class TwinLoop:
     def tick(self, now_ns: int | None = None) -> TickResult:
         """One loop tick (called by the loop thread, or directly by tests), then the tick observers."""
         live_clock = now_ns is None
-        now_ns = self.clock_ns() if live_clock else int(now_ns)
+        now_ns = self.clock_ns() if now_ns is None else int(now_ns)
         try:
             result = self._tick(now_ns, live_clock)
         finally:

@@ -50,6 +50,7 @@ class SoakSummary:
     listener_gaps: int = 0
     rss_growth: dict = field(default_factory=dict)  # node -> fraction
     spurious_stops: int = 0
+    spurious_causes: dict = field(default_factory=dict)  # the first stop reported after the re-arm -> count
     max_rss_growth: float = 0.05
 
     @property
@@ -65,12 +66,19 @@ class SoakSummary:
     def line(self) -> str:
         n = sum(self.faults.values())
         rss = ", ".join(f"{k} {v * 100:+.1f} %" for k, v in self.rss_growth.items())
+        if unjudged := [n for n in LONG_LIVED if n not in self.rss_growth]:
+            rss += f"{', ' if rss else ''}not judged for {', '.join(unjudged)} (another process at the end)"
         return (
             f"soak {'PASS' if self.ok else 'FAIL'}: {self.duration_s:.0f} s, {n} faults of {len(self.faults)} kinds, "
             f"{len(self.failures)} failed; {self.approvals_accepted} approvals accepted, {self.approvals_lost} lost, "
             f"{self.approvals_out_of_order} out of order ({self.listener_gaps} missed by the observer); RSS {rss}; "
             f"{self.spurious_stops} spurious stops"
+            + (f" ({causes})" if (causes := _causes_text(self.spurious_causes)) else "")
         )
+
+
+def _causes_text(causes: dict) -> str:
+    return ", ".join(f"{k} {n}" for k, n in sorted(causes.items(), key=lambda kv: -kv[1]))
 
 
 def _listener_gaps(rig) -> int:
@@ -100,7 +108,7 @@ def run_soak(
         fm.ready()
         t_start = time.monotonic()
         wait_until(lambda: time.monotonic() - t_start >= warmup_s, warmup_s + 5.0, "the warm-up")
-        rss0 = {n: rig.nodes[n].rss_bytes() for n in LONG_LIVED}
+        rss0 = {n: (rig.nodes[n].pid, rig.nodes[n].rss_bytes()) for n in LONG_LIVED}
         counts: dict[str, int] = {}
         failures: list[FaultResult] = []
         while time.monotonic() - t_start < duration_s:
@@ -130,11 +138,14 @@ def run_soak(
                 FaultResult("rig restart", "stop", detail=f"{fm.rig_restarts} whole-rig restarts ({causes})")
             )
             rig = fm.rig
-        rss1 = {n: rig.nodes[n].rss_bytes() for n in LONG_LIVED}
+        rss1 = {n: (rig.nodes[n].pid, rig.nodes[n].rss_bytes()) for n in LONG_LIVED}
         gaps = _listener_gaps(rig)
         rig.nodes["meca500-driver"].stop()
         stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
-        growth = {n: (b - a) / a for n in LONG_LIVED if (a := rss0.get(n)) and (b := rss1.get(n))}
+        # the same process at both ends only (after a rig restart its nodes are other processes: not judged)
+        growth = {
+            n: (b - a) / a for n in LONG_LIVED if rss0[n][0] == rss1[n][0] and (a := rss0[n][1]) and (b := rss1[n][1])
+        }
         return SoakSummary(
             duration_s=time.monotonic() - t_start,
             faults=counts,
@@ -145,6 +156,7 @@ def run_soak(
             listener_gaps=gaps,
             rss_growth=growth,
             spurious_stops=fm.spurious_stops,
+            spurious_causes=dict(fm.spurious_causes),
             max_rss_growth=max_rss_growth,
         )
     finally:

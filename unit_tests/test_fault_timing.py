@@ -106,3 +106,26 @@ def test_a_wait_that_was_not_scheduled_past_its_deadline_still_sees_a_condition_
     assert wait_until(lambda: time.monotonic() >= t_true, 0.05, "the condition", poll_s=0.2)
     with pytest.raises(TimeoutError, match="never not seen within"):
         wait_until(lambda: False, 0.05, "never", poll_s=0.01)
+
+
+def test_a_spurious_stop_is_named_by_the_first_stop_a_node_reported_after_the_re_arm():
+    from drivers.wire import Event, Severity
+    from twin.faults import _first_stop
+
+    def ev(kind: str):
+        return type("Rec", (), {"message": Event(int(Severity.WARNING), 0, kind, "")})()
+
+    class Streams:
+        def __init__(self, twin, robot):
+            self.streams = {"twin_event": twin, "robot_event": robot}
+
+        def get(self, name, since_s=-1.0):
+            return [(t, r) for t, r in self.streams[name] if t >= since_s]
+
+    rig = Streams(
+        [(9.0, ev("BLOCKED:FALCON_STALE")), (10.2, ev("FOLLOW_DISABLED")), (10.5, ev("BLOCKED:ROBOT_STALE"))],
+        [(10.3, ev("STALE_COMMAND")), (10.6, ev("DRIVER_READY"))],
+    )
+    assert _first_stop(rig, 10.0) == "STALE_COMMAND"  # the first after the re-arm; the stop before it is not counted
+    assert _first_stop(rig, 10.4) == "BLOCKED:ROBOT_STALE"
+    assert _first_stop(rig, 11.0) == "unreported"

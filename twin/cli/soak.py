@@ -43,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
                     "faults": summary.faults,
                     "failures": [f.fault + ": " + f.detail for f in summary.failures],
                     "rss_growth": summary.rss_growth,
+                    "spurious_stops": summary.spurious_stops,
+                    "spurious_causes": summary.spurious_causes,
                 },
                 indent=2,
             )
