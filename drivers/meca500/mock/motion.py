@@ -47,13 +47,16 @@ class MotionRecord:
         if capacity < 1:
             raise ValueError(f"a motion record needs a capacity of at least one tick, got {capacity}")
         self._rows = np.full((int(capacity), 1 + 2 * N_JOINTS), np.nan)
+        self._t = np.full(int(capacity), np.nan)  # the times again, contiguous: searched without a copy
         self._count = 0  # ticks appended since the start
 
     def __len__(self) -> int:
         return min(self._count, len(self._rows))
 
     def append(self, t_s: float, q: list[float], qd: list[float]) -> None:
-        row = self._rows[self._count % len(self._rows)]
+        i = self._count % len(self._rows)
+        self._t[i] = t_s
+        row = self._rows[i]
         row[0] = t_s
         row[1 : 1 + N_JOINTS] = q
         row[1 + N_JOINTS :] = qd
@@ -66,8 +69,8 @@ class MotionRecord:
         cap, n = len(self._rows), self._count
         start = n % cap
         # the ring in time order is rows[start:] then rows[:start] (two sorted runs) once it is full
-        parts = (self._rows[start:], self._rows[:start]) if n > cap else (self._rows[:n],)
-        kept = [part[int(np.searchsorted(part[:, 0], since_s, side="left")) :] for part in parts]
+        runs = ((start, cap), (0, start)) if n > cap else ((0, n),)
+        kept = [self._rows[a + int(np.searchsorted(self._t[a:b], since_s, side="left")) : b] for a, b in runs]
         return np.concatenate(kept)
 
 
