@@ -52,6 +52,9 @@ def _receive_time(entry: tuple) -> float:
     return entry[0]
 
 
+_RACE_S = 0.05  # how far out of order two records' receive times can be appended (callbacks racing to a lock)
+
+
 def wait_until(predicate, timeout_s: float, what: str, poll_s: float = 0.005, context=None):
     """Poll ``predicate`` until it returns something truthy (returned), or raise TimeoutError.
 
@@ -417,8 +420,18 @@ class ShadowRig:
     # ------------------------------------------------------------------ observation
 
     def get(self, name: str, since_s: float = -1.0) -> list:
+        """(receive time, record) of a stream since ``since_s``, oldest first. Found by bisection: the
+        harness polls the recent past of streams that hold minutes of records."""
         with self._lock:
-            return [(t, r) for t, r in self.received[name] if t >= since_s]
+            lst = self.received[name]
+            # receive times are in order but for callbacks that raced to the lock: start a little earlier
+            i = bisect.bisect_left(lst, since_s - _RACE_S, key=_receive_time)
+            return [(t, r) for t, r in lst[i:] if t >= since_s]
+
+    def tail(self, name: str, n: int) -> list:
+        """The last ``n`` (receive time, record) of a stream."""
+        with self._lock:
+            return self.received[name][-n:]
 
     def last(self, name: str):
         with self._lock:
@@ -451,7 +464,7 @@ class ShadowRig:
 
     def arm_moving(self, window: int = 20) -> bool:
         """True if the measured joints changed over the last ``window`` robot states."""
-        st = self.get("state")[-window:]
+        st = self.tail("state", window)
         return len(st) == window and float(np.max(np.abs(np.subtract(st[-1][1].message.q, st[0][1].message.q)))) > 1e-4
 
     # ------------------------------------------------------------------ the operator

@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from twin.faults import FaultMatrix
 from twin.rig import wait_until
@@ -129,3 +131,23 @@ def test_a_spurious_stop_is_named_by_the_first_stop_a_node_reported_after_the_re
     assert _first_stop(rig, 10.0) == "STALE_COMMAND"  # the first after the re-arm; the stop before it is not counted
     assert _first_stop(rig, 10.4) == "BLOCKED:ROBOT_STALE"
     assert _first_stop(rig, 11.0) == "unreported"
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(0.0, 0.04), min_size=0, max_size=200),  # how far each receive is late for the lock
+    st.floats(-1.0, 12.0),
+)
+def test_the_rigs_stream_since_a_time_is_exactly_what_a_full_scan_finds(lateness, since):
+    """ShadowRig.get bisects its minutes of records: the same answer as scanning them, with receive times a
+    little out of order (callbacks racing to the lock)."""
+    import threading as _threading
+
+    from twin.rig import ShadowRig
+
+    rig = object.__new__(ShadowRig)  # only the stream store: no processes, no bus
+    rig._lock = _threading.Lock()
+    entries = [(0.05 * i - late, i) for i, late in enumerate(lateness)]
+    rig.received = {"state": entries}
+    assert rig.get("state", since) == [(t, r) for t, r in entries if t >= since]
+    assert rig.tail("state", 20) == entries[-20:]
