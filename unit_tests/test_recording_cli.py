@@ -106,22 +106,26 @@ def test_the_twin_node_refuses_a_sessions_folder_it_cannot_write_before_it_runs(
 # ------------------------------------------------------------------ the tick observers of the live loop
 
 
-@pytest.fixture(params=[False, True], ids=["on-the-loop-thread", "on-the-observers-thread"])
-def loop(request, default_scene, safety_gate, world):
-    bus = LocalBus()
-    lp = TwinLoop(
-        bus,
-        default_scene,
+def observed_loop(scene, gate, world, observer_thread: bool) -> TwinLoop:
+    """A live loop on its own LocalBus (close its observers, then its bus)."""
+    return TwinLoop(
+        LocalBus(),
+        scene,
         LiveConfig(go_home=False),
         key=AuthKey.generate(),
         keys=Keys("obs"),
-        gate=safety_gate,
+        gate=gate,
         world=world,
-        observer_thread=request.param,
+        observer_thread=observer_thread,
     )
+
+
+@pytest.fixture(params=[False, True], ids=["on-the-loop-thread", "on-the-observers-thread"])
+def loop(request, default_scene, safety_gate, world):
+    lp = observed_loop(default_scene, safety_gate, world, request.param)
     yield lp
     lp.close_observers()
-    bus.close()
+    lp.bus.close()
 
 
 def test_every_tick_ends_with_a_report_to_each_observer(loop):
@@ -219,17 +223,8 @@ def test_the_observers_thread_keeps_tick_order_never_blocks_the_ticker_and_count
 def test_ticks_the_observers_fell_behind_on_are_reported_once_a_second(default_scene, safety_gate, world):
     from drivers.wire import Decoder, Event
 
-    bus = LocalBus()
-    loop = TwinLoop(
-        bus,
-        default_scene,
-        LiveConfig(go_home=False),
-        key=AuthKey.generate(),
-        keys=Keys("obsbehind"),
-        gate=safety_gate,
-        world=world,
-        observer_thread=True,
-    )
+    loop = observed_loop(default_scene, safety_gate, world, observer_thread=True)
+    bus = loop.bus
     events = []
     dec = Decoder(Event, loop.telemetry_encoder._key)
     bus.subscribe(loop.keys.twin_event, lambda b: events.append(dec.decode(b).message))
