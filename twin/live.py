@@ -366,6 +366,7 @@ class _ObserverThread:
         self.handed = 0  # ticks put (dropped ones included)
         self.dropped = 0
         self.delivered = 0
+        self.failures = 0  # deliveries that raised past the loop's own handling (e.g. its event bus closed)
         self._thread = threading.Thread(target=self._run, name="twin-tick-observers", daemon=True)
         self._thread.start()
 
@@ -383,6 +384,10 @@ class _ObserverThread:
             while not q.empty():
                 try:
                     self._deliver(q.get_nowait())
+                except Exception:  # broad on purpose: the observers' thread outlives a failing report of a failure
+                    self.failures += 1
+                    if self.failures == 1 or self.failures % 1000 == 0:
+                        log.exception("tick observers: delivering a tick failed (%d times)", self.failures)
                 finally:
                     self.delivered += 1
                 time.sleep(0)  # let a loop that waits for the GIL have it between two reports

@@ -241,3 +241,23 @@ def test_ticks_the_observers_fell_behind_on_are_reported_once_a_second(default_s
     finally:
         loop.close_observers()
         bus.close()
+
+
+def test_the_observers_thread_outlives_a_delivery_that_raises():
+    from twin.live import _ObserverThread
+
+    seen = []
+
+    def deliver(tick):
+        if tick[0] == 1:
+            raise RuntimeError("the event bus is closed")
+        seen.append(tick[0])
+
+    ot = _ObserverThread(deliver)
+    try:
+        for i in range(3):
+            ot.put((i,))
+        assert ot.drain(5.0)
+        assert seen == [0, 2] and ot.failures == 1 and ot.delivered == 3
+    finally:
+        ot.close(5.0)
