@@ -18,8 +18,9 @@ monotonic clock. One per configuration:
   browser does: ``bench_viewer``'s client);
 - ``both``: the viewer's observer, then the recorder's, as the node registers them.
 
-The loops with observers hand their ticks to an observer thread (``TwinLoop(observer_thread=True)``),
-as the node does; the tick report is built and the observers run there.
+As in the node, the viewer's observer runs on the loop's observer thread (``add_tick_observer(...,
+on_thread=True)``: the loop hands each tick over) and the recording's on the loop's thread (the
+replay relies on the file's order).
 
 Blocks of ticks run in a shuffled order in every round, so that machine noise and what one block
 leaves behind hit every configuration alike (the paired ratio, the median over rounds of a block's
@@ -136,20 +137,9 @@ class _Side:
                 writer_process=name == "recording-child",
             )
             bus = RecordingBus(self.inner, self.recorder, decode_keys=default_decode_keys(self.keys))
-        # as the node (twin/cli/twin_node.py): the observers, when there are any, on their own thread
-        self.loop = TwinLoop(
-            bus,
-            scene,
-            config,
-            key=key,
-            keys=self.keys,
-            gate=gate,
-            world=self.world,
-            field=field,
-            observer_thread=shown is not None or record_dir is not None,
-        )
-        if shown is not None:  # the node registers the viewer's observer first
-            self.loop.add_tick_observer(shown)
+        self.loop = TwinLoop(bus, scene, config, key=key, keys=self.keys, gate=gate, world=self.world, field=field)
+        if shown is not None:  # as the node registers them: the viewer's observer first, on the observers' thread
+            self.loop.add_tick_observer(shown, on_thread=True)
         if self.recorder is not None:
             self.trials = LiveTrials(self.recorder, scene.stone_centers, stone=None, haptics=True, rate_hz=500.0)
             self.loop.add_tick_observer(self.recorder.record_tick)

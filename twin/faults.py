@@ -394,6 +394,19 @@ class FaultMatrix:
             wait_until(lambda n=n: time.monotonic() >= t0 + n * period, 1.0, "the next injection slot", poll_s=0.0005)
         wait_until(lambda: time.monotonic() - t0 >= duration_s + 0.2, 1.0, "the settling window")
         record = rig.motion_record(t0)
+        if record:
+            # a starved harness receives the twin's approvals late: wait (briefly) until it has one stamped after
+            # the record's end, so that the twin's own motion is not under-counted against the arm's
+            t_end_ns = int(record[-1][0] * 1e9)
+            try:
+                wait_until(
+                    lambda: any(r.t_mono_ns >= t_end_ns for _, r in rig.get("approved", t0)),
+                    2.0,
+                    "an approval after the motion record's end",
+                    poll_s=0.01,
+                )
+            except TimeoutError:
+                pass  # the twin stopped approving (a stop): what was received is all there is
         accepted = 0
         if target_q is not None and record:
             # the arm went toward the forged target further than the twin's own approvals took it

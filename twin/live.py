@@ -346,7 +346,7 @@ class TickResult:
 
 
 class _ObserverThread:
-    """The tick observers on a thread of their own (``TwinLoop(observer_thread=True)``, the node).
+    """Tick observers on a thread of their own (``TwinLoop.add_tick_observer(fn, on_thread=True)``).
 
     The loop's thread hands over each tick as a tuple of references to that tick's immutable
     state; this thread builds the reports and calls the observers, in tick order. The hand-over
@@ -533,10 +533,12 @@ class TwinLoop:
         self.compute_s: deque = deque(maxlen=config.timing_samples)
         self.publish_s: deque = deque(maxlen=config.timing_samples)  # each approval's bus.publish call
         # tick observers (twin.observe): called with a TickReport at the end of every tick
-        self._observers: list[TickObserver] = []
-        #: with ``observer_thread``, the observers run on a thread of their own (the node: the report and
-        #: the observers off the loop's thread); else on the thread that calls tick()
-        self._observer_thread = _ObserverThread(self._deliver) if observer_thread else None
+        self._observers: list[TickObserver] = []  # called on the thread that ticks
+        self._thread_observers: list[TickObserver] = []  # called on the observers' own thread
+        #: where add_tick_observer puts an observer by default (the node: the viewer on the thread; the
+        #: recording on the loop's thread, whose file order the replay relies on)
+        self._observer_thread_default = bool(observer_thread)
+        self._observer_thread: _ObserverThread | None = None
         self.observer_errors = 0
         self._observer_throttle = Throttle(1.0)
         self._tick_verdict: Verdict | None = None  # the gate's verdict of this tick's step, for the observers
@@ -921,13 +923,21 @@ class TwinLoop:
             v.codes
         ) + "); the operator must reset"
 
-    def add_tick_observer(self, fn: TickObserver) -> None:
+    def add_tick_observer(self, fn: TickObserver, on_thread: bool | None = None) -> None:
         """Call ``fn(report)`` (a :class:`twin.observe.TickReport`) after every tick, in tick order: on
-        the thread that ticks, or with ``observer_thread`` on the observers' own thread (the tick
-        hands it references to the tick's immutable state; the report is built there). Either way
-        it must return at once. One that raises is counted (``observer_errors``) and reported in a
-        rate-limited ``OBSERVER_FAILED`` event; it never stops the loop."""
-        self._observers.append(fn)
+        the thread that ticks, or with ``on_thread`` (default: the loop's ``observer_thread``) on the
+        observers' own thread (the tick hands it references to the tick's immutable state, or the
+        report when one was built for the observers on the loop's thread). Either way it must
+        return at once. An observer whose records must stay in order with what the loop publishes
+        (the session recorder: the replay relies on it) belongs on the loop's thread. One that
+        raises is counted (``observer_errors``) and reported in a rate-limited ``OBSERVER_FAILED``
+        event; it never stops the loop."""
+        if self._observer_thread_default if on_thread is None else on_thread:
+            if self._observer_thread is None:
+                self._observer_thread = _ObserverThread(self._deliver_on_thread)
+            self._thread_observers.append(fn)
+        else:
+            self._observers.append(fn)
 
     def drain_observers(self, timeout_s: float = 5.0) -> bool:
         """Wait until the observers have seen every tick so far (at once without ``observer_thread``);
@@ -948,31 +958,38 @@ class TwinLoop:
         finally:
             self._outbox.flush()  # a tick that raised: what it made still goes out (nothing if _done ran)
         self._follow_events(now_ns * 1e-9)
-        if self._observers:
+        if self._observers or self._thread_observers:
             # references to what the report shows, every one immutable or replaced (never changed) by the loop
             tp = self.teleop
             tick: tuple = (now_ns, result, self._robot, self._falcon, self._tick_verdict, self.stage, tp.phase)
             tick += (tp.entry, tp.follow.state, self._blocked_text)
+            report = self._deliver(tick, self._observers) if self._observers else None
             if self._observer_thread is not None:
-                self._observer_thread.put(tick)
-            else:
-                self._deliver(tick)
+                self._observer_thread.put((now_ns, tick, report))
         if self._observer_thread is not None:
             self._observer_thread_events(now_ns * 1e-9)
         return result
 
-    def _deliver(self, tick: tuple) -> None:
-        """Build the tick's report and call the observers (on the thread that ticks, or the observers' own)."""
-        try:
-            report = self._report(*tick)
-        except Exception as exc:  # broad on purpose: a report that cannot be built must not stop the loop
-            self._observer_failed(tick[0], exc)
-            return
-        for fn in self._observers:
+    def _deliver(self, tick: tuple, observers: list, report: TickReport | None = None) -> TickReport | None:
+        """Build the tick's report (unless given) and call ``observers`` with it; returns the report."""
+        if report is None:
+            try:
+                report = self._report(*tick)
+            except Exception as exc:  # broad on purpose: a report that cannot be built must not stop the loop
+                self._observer_failed(tick[0], exc)
+                return None
+        for fn in observers:
             try:
                 fn(report)
             except Exception as exc:
                 self._observer_failed(tick[0], exc)
+        return report
+
+    def _deliver_on_thread(self, item: tuple) -> None:
+        now_ns, tick, report = item
+        if report is None and self._observers:
+            return  # the report could not be built on the loop's thread (counted there)
+        self._deliver(tick, self._thread_observers, report)
 
     def _observer_failed(self, now_ns: int, exc: Exception) -> None:
         self.observer_errors += 1

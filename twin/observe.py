@@ -2,11 +2,11 @@
 
 The live loop (:class:`twin.live.TwinLoop`) and the rehearsal (:func:`twin.rehearsal.run_rehearsal`)
 call their tick observers with one :class:`TickReport` at the end of every tick, on the loop's own
-thread (the twin node's loop: on an observer thread of its own, ``TwinLoop(observer_thread=True)``,
-to which each tick is handed over; in tick order either way). An observer must return at once
-(copy what it needs into a queue and let its own thread do the work): a slow observer would
-delay the tick (or the ticks after it), so observers never do I/O. An observer that raises is
-counted and reported (rate-limited), and never stops the loop.
+thread, or on the loop's observer thread (``TwinLoop.add_tick_observer(fn, on_thread=True)``, the
+twin node's viewer: each tick is handed over and its report built there); in tick order either
+way. An observer must return at once (copy what it needs into a queue and let its own thread do
+the work): a slow observer would delay the tick (or the ticks after it), so observers never do
+I/O. An observer that raises is counted and reported (rate-limited), and never stops the loop.
 
 The reports are immutable records (``typing.NamedTuple``): the loop builds one every tick, and a
 named tuple is built in about a microsecond where a frozen dataclass of as many fields takes nine

@@ -257,21 +257,11 @@ def run(args: argparse.Namespace) -> int:
             world.close()
             return 2
         bus = RecordingBus(bus, recorder, decode_keys=default_decode_keys(keys))
-    # the viewer's and the recording's tick observers run on a thread of their own: the loop's thread only
-    # hands each tick over (bench_session_overhead)
-    loop = TwinLoop(
-        bus,
-        scene,
-        config,
-        key=key,
-        keys=keys,
-        gate=gate,
-        world=world,
-        field=field,
-        observer_thread=viewer is not None or recorder is not None,
-    )
+    loop = TwinLoop(bus, scene, config, key=key, keys=keys, gate=gate, world=world, field=field)
     if viewer is not None:
-        loop.add_tick_observer(viewer.observe)
+        # the viewer's observer on a thread of its own: the loop's thread only hands each tick over
+        # (bench_session_overhead); the recording's stay on the loop's thread (the file's order is the replay's)
+        loop.add_tick_observer(viewer.observe, on_thread=True)
     if recorder is not None:
         problems.append(
             lambda code, text: loop.event(
