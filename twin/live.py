@@ -579,16 +579,19 @@ class TwinLoop:
 
     # ------------------------------------------------------------------ inputs (bus threads)
 
-    def _take_inputs(self, now_ns: int, live_clock: bool) -> None:
+    def _take_inputs(self, now_ns: int, live_clock: bool, judge_ns: int | None) -> None:
         """Take the newest acceptable record of each device stream (the tick thread only).
 
         ``live_clock``: the tick runs on the loop's own clock (not a time given by a test or a
         replay); the records are then judged by the clock read after they were drained. A record
         that arrived after the tick's start (a thread descheduled for milliseconds on a loaded
-        machine) is not "from the future" for having been stamped after ``now_ns``."""
+        machine) is not "from the future" for having been stamped after ``now_ns``. ``judge_ns``:
+        that time given (a replay: the recorded drain time)."""
         payloads = self._falcon_box.drain()
         robot_payloads = self._robot_box.drain()
-        if live_clock:
+        if judge_ns is not None:
+            now_ns = max(now_ns, int(judge_ns))
+        elif live_clock:
             now_ns = max(now_ns, self.clock_ns())
         self._falcon_drained, self._falcon_drained_tick = len(payloads), self.ticks
         rec, rebound = self.falcon_in.take(payloads, now_ns, self.config.max_verify_per_tick)
@@ -949,12 +952,14 @@ class TwinLoop:
         if self._observer_thread is not None:
             self._observer_thread.close(timeout_s)
 
-    def tick(self, now_ns: int | None = None) -> TickResult:
-        """One loop tick (called by the loop thread, or directly by tests), then the tick observers."""
+    def tick(self, now_ns: int | None = None, judge_ns: int | None = None) -> TickResult:
+        """One loop tick (called by the loop thread, or directly by tests), then the tick observers.
+        ``judge_ns``: when the tick's drained inputs are judged, if not by the clock read after the
+        drain (a replay gives the recorded drain time; see :meth:`_take_inputs`)."""
         live_clock = now_ns is None
         now_ns = self.clock_ns() if now_ns is None else int(now_ns)
         try:
-            result = self._tick(now_ns, live_clock)
+            result = self._tick(now_ns, live_clock, judge_ns)
         finally:
             self._outbox.flush()  # a tick that raised: what it made still goes out (nothing if _done ran)
         self._follow_events(now_ns * 1e-9)
@@ -1040,7 +1045,7 @@ class TwinLoop:
             follow=follow_state.name,
         )
 
-    def _tick(self, now_ns: int, live_clock: bool = False) -> TickResult:
+    def _tick(self, now_ns: int, live_clock: bool = False, judge_ns: int | None = None) -> TickResult:
         t0 = time.perf_counter()
         self._tick_verdict = None
         now_s = now_ns * 1e-9
@@ -1050,7 +1055,7 @@ class TwinLoop:
         period = self.config.period_s
         dt = period if last is None else min(period, max(self.config.min_tick_interval_s, (now_ns - last) * 1e-9))
         self.ticks += 1
-        self._take_inputs(now_ns, live_clock)
+        self._take_inputs(now_ns, live_clock, judge_ns)
         falcon, robot, pressed = self._falcon, self._robot, self._pressed
         self._pressed = 0
         with self._lock:

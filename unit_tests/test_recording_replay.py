@@ -284,3 +284,49 @@ def test_approved_commands_in_the_recording_are_byte_for_byte_what_was_published
     assert [m.publish_time_ns for m in approvals] == [r.t_mono_ns for r in got]  # publish time = the record's stamp
     inputs = [m for m in rec.records() if m.topic == s.keys.falcon_state]
     assert len(inputs) == N_TICKS and all(m.channel.metadata["direction"] == "received" for m in inputs)
+
+
+def test_a_session_of_late_ticks_replays_with_its_inputs_judged_when_they_were_drained(
+    tmp_path, default_scene, safety_gate, world
+):
+    """Every tick descheduled 8 ms between reading its clock and draining its inputs, whose records are
+    stamped 6 ms after the tick's start: the node accepts them (judged after the drain), and the replay,
+    judging them at the recorded drain time, approves exactly the same."""
+
+    class LateSession(Session):
+        reads = 0
+
+        def clock(self) -> int:
+            self.reads += 1
+            return self.now_ns if self.reads == 1 else self.now_ns + 8_000_000
+
+    s = LateSession(tmp_path, default_scene, safety_gate, world)
+    for target, buttons in grip_path(default_scene, 200):
+        s.now_ns += PERIOD_NS
+        msg = FalconState(
+            tuple(DEFAULT_MAPPING.to_device(target)),
+            tuple(float(v) for v in target),
+            (0.0,) * 3,
+            buttons,
+            buttons,
+            0,
+            7,
+        )
+        s.inner.publish(s.keys.falcon_state, s.falcon_enc.encode(msg, s.now_ns + 6_000_000))
+        robot = RobotState(0.0, tuple(float(v) for v in s.q), (0.0,) * 6, READY)
+        s.inner.publish(s.keys.robot_state, s.robot_enc.encode(robot, s.now_ns + 6_000_000))
+        s.inner.flush()
+        s.reads = 0
+        s.loop.tick()
+        s.inner.flush()
+        for payload in s._approvals:
+            _, approved = unpack_unverified(payload)
+            if approved.action == ApprovalAction.MOVE:
+                s.q = np.asarray(approved.q, float)
+                s.moves += 1
+        s._approvals.clear()
+    assert s.loop.robot_in.guard.rejected.get("from_future", 0) == 0 and s.moves > 100
+    s.close()
+    result = replay_recording(open_recording(s.recorder.path))
+    assert result.mismatch is None, result.mismatch.sentence()
+    assert result.approvals > 100

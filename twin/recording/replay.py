@@ -12,7 +12,8 @@ injected, and for each recorded tick:
 1. delivers the operator commands the node received since the previous tick (the clock set to
    their receive time, through the bus, as the node got them);
 2. puts the Falcon and robot records that tick drained into the loop's mailboxes;
-3. calls ``loop.tick(now_ns)`` with the tick's recorded time;
+3. calls ``loop.tick(now_ns, judge_ns=...)`` with the tick's recorded time, its inputs judged at
+   their recorded drain time (as the node judged them: by its clock after the drain);
 4. compares what the tick published with what was recorded: every ``ApprovedCommand`` (seq,
    request_seq, q bit for bit, valid_for_s, action), every ``GateVerdict`` (request_seq, ok, reason
    codes, clearance and angle bit for bit), and the tick's own gate verdict (ok and reason codes:
@@ -261,6 +262,7 @@ class _Replayer:
         t0_ns: int | None = None
         wall0 = time.monotonic()
         seg_inputs: list[tuple[str, bytes]] = []
+        seg_drained_ns: int | None = None  # when the node drained this tick's inputs (it judged them then)
         seg_ops: list[tuple[int, bytes]] = []
         seg_appr: list[bytes] = []
         seg_verd: list[bytes] = []
@@ -275,6 +277,7 @@ class _Replayer:
                 if direction == "received":
                     if ch.topic in inputs_keys:
                         seg_inputs.append((ch.topic, m.data))
+                        seg_drained_ns = max(seg_drained_ns or m.log_time_ns, m.log_time_ns)
                     elif ch.topic == k.robot_operator:
                         seg_ops.append((m.log_time_ns, m.data))
                 elif direction == "sent":
@@ -319,7 +322,7 @@ class _Replayer:
             self.bus.sent.clear()
             self.reports.clear()
             self.clock.now_ns = now_ns
-            self.loop.tick(now_ns)
+            self.loop.tick(now_ns, judge_ns=seg_drained_ns)
             t_s = (now_ns - t0_ns) * 1e-9
             mismatch = self._compare(ticks, t_s, tick, seg_appr, seg_verd)
             approvals += len(seg_appr)
@@ -327,6 +330,7 @@ class _Replayer:
             gate = tick.get("gate")
             rejections += int(gate is not None and not gate.get("ok", True))
             seg_inputs, seg_ops, seg_appr, seg_verd, seg_reset = [], [], [], [], False
+            seg_drained_ns = None
             if on_tick is not None:
                 on_tick(ticks)
             if mismatch is not None:
