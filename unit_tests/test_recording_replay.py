@@ -109,7 +109,7 @@ class Session:
     def clock(self) -> int:
         return self.now_ns
 
-    def falcon(self, target, buttons: int = 0) -> None:
+    def falcon(self, target, buttons: int = 0, stamp_ns: int | None = None) -> None:
         msg = FalconState(
             tuple(DEFAULT_MAPPING.to_device(target)),
             tuple(float(v) for v in target),
@@ -119,11 +119,13 @@ class Session:
             0,
             7,
         )
-        self.inner.publish(self.keys.falcon_state, self.falcon_enc.encode(msg, self.now_ns - 500_000))
+        stamp = self.now_ns - 500_000 if stamp_ns is None else stamp_ns
+        self.inner.publish(self.keys.falcon_state, self.falcon_enc.encode(msg, stamp))
 
-    def robot(self) -> None:
+    def robot(self, stamp_ns: int | None = None) -> None:
         msg = RobotState(0.0, tuple(float(v) for v in self.q), (0.0,) * 6, READY)
-        self.inner.publish(self.keys.robot_state, self.robot_enc.encode(msg, self.now_ns - 700_000))
+        stamp = self.now_ns - 700_000 if stamp_ns is None else stamp_ns
+        self.inner.publish(self.keys.robot_state, self.robot_enc.encode(msg, stamp))
 
     def operator(self, op: OperatorOp) -> None:
         self.inner.publish(
@@ -137,13 +139,17 @@ class Session:
             self.robot()
             self.now_ns += PERIOD_NS
             self.loop.tick()
-            self.inner.flush()
-            for payload in self._approvals:
-                _, msg = unpack_unverified(payload)
-                if msg.action == ApprovalAction.MOVE:
-                    self.q = np.asarray(msg.q, float)
-                    self.moves += 1
-            self._approvals.clear()
+            self.follow_approvals()
+
+    def follow_approvals(self) -> None:
+        """The arm takes the tick's MOVE approvals (a perfect arm)."""
+        self.inner.flush()
+        for payload in self._approvals:
+            _, msg = unpack_unverified(payload)
+            if msg.action == ApprovalAction.MOVE:
+                self.q = np.asarray(msg.q, float)
+                self.moves += 1
+        self._approvals.clear()
 
     def close(self):
         self.loop.stop()
@@ -303,28 +309,12 @@ def test_a_session_of_late_ticks_replays_with_its_inputs_judged_when_they_were_d
     s = LateSession(tmp_path, default_scene, safety_gate, world)
     for target, buttons in grip_path(default_scene, 200):
         s.now_ns += PERIOD_NS
-        msg = FalconState(
-            tuple(DEFAULT_MAPPING.to_device(target)),
-            tuple(float(v) for v in target),
-            (0.0,) * 3,
-            buttons,
-            buttons,
-            0,
-            7,
-        )
-        s.inner.publish(s.keys.falcon_state, s.falcon_enc.encode(msg, s.now_ns + 6_000_000))
-        robot = RobotState(0.0, tuple(float(v) for v in s.q), (0.0,) * 6, READY)
-        s.inner.publish(s.keys.robot_state, s.robot_enc.encode(robot, s.now_ns + 6_000_000))
+        s.falcon(target, buttons, stamp_ns=s.now_ns + 6_000_000)
+        s.robot(stamp_ns=s.now_ns + 6_000_000)
         s.inner.flush()
         s.reads = 0
         s.loop.tick()
-        s.inner.flush()
-        for payload in s._approvals:
-            _, approved = unpack_unverified(payload)
-            if approved.action == ApprovalAction.MOVE:
-                s.q = np.asarray(approved.q, float)
-                s.moves += 1
-        s._approvals.clear()
+        s.follow_approvals()
     assert s.loop.robot_in.guard.rejected.get("from_future", 0) == 0 and s.moves > 100
     s.close()
     result = replay_recording(open_recording(s.recorder.path))
