@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.auth import AuthKey
+from drivers.falcon.node import CIRCLE_PERIOD_S
 from drivers.wire import (
     ApprovalAction,
     ApprovedCommand,
@@ -564,11 +565,15 @@ class FaultMatrix:
         rig = self.rig
         robot = self._robot_model()
         live = rig.get("falcon")[-1][1]
-        for _ in range(3):  # a window before the flood in which the twin approved throughout (no spurious stop)
+        # the window before the flood is the same phase of the hand's circle one period earlier (the arm's
+        # lag behind the grip changes along the circle: a window of another phase is no baseline); the twin
+        # approved throughout it (no spurious stop)
+        period_s = CIRCLE_PERIOD_S
+        for _ in range(3):
             t_before = time.monotonic()
             wait_until(
-                lambda t_before=t_before: time.monotonic() - t_before >= self.flood_s,
-                self.flood_s + 1.0,
+                lambda t_before=t_before: time.monotonic() - t_before >= period_s,
+                period_s + 1.0,
                 "the window before the flood",
             )
             if not [1 for _, r in rig.get("twin_event", t_before) if r.message.kind.startswith("BLOCKED")]:
@@ -607,9 +612,9 @@ class FaultMatrix:
             flooder.stop()
         t1 = t0 + self.flood_s
         sent = _flood_sent(flooder)
-        rate_before = self._approval_rate(t_before, t_before + self.flood_s)
+        rate_before = self._approval_rate(t0 + 0.2 - period_s, t1 - period_s)
         rate_during = self._approval_rate(t0 + 0.2, t1)
-        err_before = self._tracking_p95(robot, t_before, t_before + self.flood_s)
+        err_before = self._tracking_p95(robot, t0 + 0.2 - period_s, t1 - period_s)
         err_during = self._tracking_p95(robot, t0 + 0.2, t1)
         blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
         ratio = rate_during / rate_before if rate_before > 0 else math.nan
@@ -629,21 +634,11 @@ class FaultMatrix:
         return n / (t1 - t0)
 
     def _tracking_p95(self, robot, t0: float, t1: float) -> float:
-        """p95 over [t0, t1] of |tip(measured q) - grip target|
-        (the grip target 40 ms earlier: the arm's normal lag is not error)."""
-        grips = [
-            (t, np.asarray(r.message.position_workspace_m)) for t, r in self.rig.get("falcon", t0 - 0.1) if t <= t1
-        ]
-        states = [(t, np.asarray(r.message.q)) for t, r in self.rig.get("state", t0) if t <= t1]
-        if not grips or not states:
-            return math.nan
-        gt = np.array([t for t, _ in grips])
-        errs = []
-        for t, q in states[::5]:
-            i = int(np.searchsorted(gt, t - 0.04))
-            i = min(max(i, 0), len(grips) - 1)
-            errs.append(float(np.linalg.norm(robot.tip(q) - grips[i][1])))
-        return float(np.percentile(errs, 95))
+        """p95 over the robot states received in [t0, t1] of |tip(measured q) - grip target|
+        (:func:`tracking_error_p95`)."""
+        grips = [(r.t_mono_ns, r.message.position_workspace_m) for t, r in self.rig.get("falcon", t0 - 0.5) if t <= t1]
+        states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
+        return tracking_error_p95(robot, grips, states[::5])
 
     # ------------------------------------------------------------------ dispatch
 
@@ -677,6 +672,25 @@ class FaultMatrix:
 
     def close(self) -> None:
         self.rig.close()
+
+
+def tracking_error_p95(robot: Meca500, grips, states, lag_s: float = 0.04) -> float:
+    """The 95th percentile of |tip(q) - grip target| over ``states`` ((stamp ns, q) of the measured
+    arm), each against the newest of ``grips`` ((stamp ns, workspace position m)) stamped at least
+    ``lag_s`` before it: the arm's normal lag is not error. Paired by the senders' own stamps (one
+    time base on a rig), not by when this process received them, so that a starved harness does
+    not count its own delays. NaN when either list is empty or no grip is old enough."""
+    if not len(grips) or not len(states):
+        return math.nan
+    order = sorted(grips, key=lambda g: g[0])
+    gt = np.array([g[0] for g in order], dtype=np.int64)
+    lag_ns = int(lag_s * 1e9)
+    errs = []
+    for t, q in states:
+        i = int(np.searchsorted(gt, int(t) - lag_ns, side="right")) - 1
+        if i >= 0:
+            errs.append(math.dist(robot.tip_xyz(q), order[i][1]))
+    return float(np.percentile(errs, 95)) if errs else math.nan
 
 
 def _first_stop(rig, since_s: float) -> str:

@@ -53,6 +53,10 @@ if TYPE_CHECKING:
 log = logging.getLogger("pcnl.falcon.node")
 
 NODE_NAME = "falcon-driver"
+#: the mock hand's ``--hand-path circle`` after homing: a circle of this radius in the device's x-y
+#: plane, once every period (the fault matrix compares windows of the same phase of it)
+CIRCLE_RADIUS_M = 0.02
+CIRCLE_PERIOD_S = 5.0
 
 
 class FalconNode:
@@ -329,8 +333,9 @@ def build_mock(args: argparse.Namespace) -> MockFalcon:
     if args.hand_path == "circle":
 
         def after(t: float):
-            w = 2 * math.pi * 0.2
-            return np.array([0.02 * math.sin(w * t), 0.02 * (1 - math.cos(w * t)), 0.125])
+            w = 2 * math.pi / CIRCLE_PERIOD_S
+            r = CIRCLE_RADIUS_M
+            return np.array([r * math.sin(w * t), r * (1 - math.cos(w * t)), 0.125])
     elif args.hand_path == "waypoints":
         if not args.waypoint:
             raise ValueError("--hand-path waypoints needs at least one --waypoint T X Y Z")
