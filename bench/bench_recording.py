@@ -92,8 +92,7 @@ class _Side:
         )
         if self.recorder is not None:
             self.trials = LiveTrials(self.recorder, scene.stone_centers, stone=None, haptics=True, rate_hz=500.0)
-            self.loop.add_tick_observer(self.recorder.record_tick)
-            self.loop.add_tick_observer(self.trials)
+            self.recorder.record_loop(self.loop, self.trials)
         self.falcon_enc, self.robot_enc = Encoder("falcon-driver", key), Encoder("meca500-driver", key)
         self.q = tuple(float(x) for x in scene.home_q)
         self.scene = scene
@@ -137,7 +136,7 @@ class _Side:
     def close(self):
         stats = None
         if self.recorder is not None:
-            self.trials.finish()
+            self.recorder.on_writer(self.trials.finish)
             stats = self.recorder.close()
         self.inner.close()
         self.world.close()

@@ -10,17 +10,18 @@ monotonic clock. One per configuration:
   noise of this run (two identical loops differ by that much); an overhead smaller than it is not
   measured;
 - ``recording``: the node's recording set-up (:class:`twin.recording.bus.RecordingBus` around the
-  bus, :class:`~twin.recording.writer.SessionRecorder` into a temporary folder, its ``record_tick``
-  and the :class:`~twin.recording.trials.LiveTrials` tracker as tick observers, as
-  ``twin/cli/twin_node.py`` wires them);
+  bus, :class:`~twin.recording.writer.SessionRecorder` into a temporary folder recording the loop
+  with the :class:`~twin.recording.trials.LiveTrials` tracker following its ticks
+  (``SessionRecorder.record_loop``), as ``twin/cli/twin_node.py`` wires them);
 - ``viewer``: ``TwinViewer.observe`` as a tick observer of a :class:`twin.viewer.TwinViewer` whose
   render thread sends frames to a connected client (a separate process that reads the websocket as a
   browser does: ``bench_viewer``'s client);
 - ``both``: the viewer's observer, then the recorder's, as the node registers them.
 
 As in the node, the viewer's observer runs on the loop's observer thread (``add_tick_observer(...,
-on_thread=True)``: the loop hands each tick over) and the recording's on the loop's thread (the
-replay relies on the file's order).
+on_thread=True)``: the loop hands each tick over) and the recording is a deferred observer: the
+loop's thread queues each tick in order with the tick's bus records (the replay relies on the
+file's order) and the writer thread builds its report and runs the trials tracker on it.
 
 Blocks of ticks run in a shuffled order in every round, so that machine noise and what one block
 leaves behind hit every configuration alike (the paired ratio, the median over rounds of a block's
@@ -142,8 +143,7 @@ class _Side:
             self.loop.add_tick_observer(shown, on_thread=True)
         if self.recorder is not None:
             self.trials = LiveTrials(self.recorder, scene.stone_centers, stone=None, haptics=True, rate_hz=500.0)
-            self.loop.add_tick_observer(self.recorder.record_tick)
-            self.loop.add_tick_observer(self.trials)
+            self.recorder.record_loop(self.loop, self.trials)
         self.falcon_enc, self.robot_enc = Encoder("falcon-driver", key), Encoder("meca500-driver", key)
         self.q = tuple(float(x) for x in scene.home_q)
         self.scene = scene
@@ -196,7 +196,7 @@ class _Side:
         stats = None
         self.loop.close_observers()
         if self.recorder is not None:
-            self.trials.finish()
+            self.recorder.on_writer(self.trials.finish)
             stats = self.recorder.close()
         self.inner.close()
         self.world.close()

@@ -598,6 +598,7 @@ class FaultMatrix:
             args += ["--forge-session", str(live.session_id)]
         if unheard:
             args += ["--unheard"]
+        t_spawn = time.monotonic()  # a stop while the flooder starts (its start-up's CPU on a loaded machine) counts
         flooder = NodeProcess(
             [PYTHON, "-m", "twin.faults", *args],
             rig.log_dir / f"flood-{int(forged)}.log",
@@ -616,7 +617,7 @@ class FaultMatrix:
         rate_during = self._approval_rate(t0 + 0.2, t1)
         err_before = self._tracking_p95(robot, t0 + 0.2 - period_s, t1 - period_s)
         err_during = self._tracking_p95(robot, t0 + 0.2, t1)
-        blocked = [r.message.kind for _, r in rig.get("twin_event", t0) if r.message.kind.startswith("BLOCKED")]
+        blocked = [r.message.kind for _, r in rig.get("twin_event", t_spawn) if r.message.kind.startswith("BLOCKED")]
         ratio = rate_during / rate_before if rate_before > 0 else math.nan
         accepted = int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
         return FaultResult(

@@ -152,7 +152,7 @@ from drivers.wire import (
 )
 from ik import RcmSolver
 from twin.haptic_link import ABSOLUTE, FollowAnchors, HapticLink, HoldSpring
-from twin.observe import TickObserver, TickReport, gate_report
+from twin.observe import DeferredTickObserver, TickObserver, TickReport, gate_report
 from twin.step_policy import StepDecision, StepOutcome, decide_step
 from twin.teleop import AlignMode, FollowConfig, FollowError, FollowState, FollowUpdate, Phase, Teleop
 
@@ -536,9 +536,10 @@ class TwinLoop:
         self._observers: list[TickObserver] = []  # called on the thread that ticks
         self._thread_observers: list[TickObserver] = []  # called on the observers' own thread
         #: where add_tick_observer puts an observer by default (the node: the viewer on the thread; the
-        #: recording on the loop's thread, whose file order the replay relies on)
+        #: recording is a deferred observer, queued in order with the tick's records: add_deferred_tick_observer)
         self._observer_thread_default = bool(observer_thread)
         self._observer_thread: _ObserverThread | None = None
+        self._deferred_observers: list[DeferredTickObserver] = []
         self.observer_errors = 0
         self._observer_throttle = Throttle(1.0)
         self._tick_verdict: Verdict | None = None  # the gate's verdict of this tick's step, for the observers
@@ -932,7 +933,8 @@ class TwinLoop:
         observers' own thread (the tick hands it references to the tick's immutable state, or the
         report when one was built for the observers on the loop's thread). Either way it must
         return at once. An observer whose records must stay in order with what the loop publishes
-        (the session recorder: the replay relies on it) belongs on the loop's thread. One that
+        (the session recorder: the replay relies on it) belongs on the loop's thread, or is a
+        deferred one (:meth:`add_deferred_tick_observer`). One that
         raises is counted (``observer_errors``) and reported in a rate-limited ``OBSERVER_FAILED``
         event; it never stops the loop."""
         if self._observer_thread_default if on_thread is None else on_thread:
@@ -941,6 +943,16 @@ class TwinLoop:
             self._thread_observers.append(fn)
         else:
             self._observers.append(fn)
+
+    def add_deferred_tick_observer(self, fn: DeferredTickObserver) -> None:
+        """Call ``fn(build, tick)`` after every tick, on the loop's thread and in tick order, where
+        ``tick`` is a tuple of references to the tick's immutable state and ``build(*tick)`` makes its
+        :class:`twin.observe.TickReport`. ``fn`` must only keep them (it must return at once): the
+        report is built later, on the observer's own thread. For an observer that must stay in order
+        with what the loop publishes but whose report can wait (the session recorder's
+        :meth:`~twin.recording.writer.SessionRecorder.record_tick_later`: its writer thread builds
+        it between the records queued around it). One that raises is counted like any observer."""
+        self._deferred_observers.append(fn)
 
     def drain_observers(self, timeout_s: float = 5.0) -> bool:
         """Wait until the observers have seen every tick so far (at once without ``observer_thread``);
@@ -963,11 +975,16 @@ class TwinLoop:
         finally:
             self._outbox.flush()  # a tick that raised: what it made still goes out (nothing if _done ran)
         self._follow_events(now_ns * 1e-9)
-        if self._observers or self._thread_observers:
+        if self._observers or self._thread_observers or self._deferred_observers:
             # references to what the report shows, every one immutable or replaced (never changed) by the loop
             tp = self.teleop
             tick: tuple = (now_ns, result, self._robot, self._falcon, self._tick_verdict, self.stage, tp.phase)
             tick += (tp.entry, tp.follow.state, self._blocked_text)
+            for fn in self._deferred_observers:
+                try:
+                    fn(self._report, tick)
+                except Exception as exc:
+                    self._observer_failed(now_ns, exc)
             report = self._deliver(tick, self._observers) if self._observers else None
             if self._observer_thread is not None:
                 self._observer_thread.put((now_ns, tick, report))

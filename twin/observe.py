@@ -52,6 +52,8 @@ class TickReport(NamedTuple):
 
 
 TickObserver = Callable[[TickReport], None]
+#: ``fn(build, tick)``: keeps a tick whose report ``build(*tick)`` is made later, on another thread
+DeferredTickObserver = Callable[[Callable[..., TickReport], tuple], None]
 
 
 def gate_report(verdict) -> GateReport:

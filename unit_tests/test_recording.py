@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections import namedtuple
 from pathlib import Path
@@ -27,6 +28,7 @@ from twin.recording.writer import (
     TOPIC_TIP,
     RecordingError,
     SessionRecorder,
+    tick_json,
 )
 
 URDF = assets.path("meca500", "meca500.urdf")
@@ -257,6 +259,60 @@ def test_a_record_that_cannot_be_encoded_is_lost_and_reported_and_the_writer_goe
     assert stats.error is None and stats.lost == 2
     assert [code for code, _ in problems].count("RECORDING_LOST") >= 2, problems
     assert [data for _, _, _, data in open_recording(r.path).messages(["k"])] == [b"first", b"last"]
+
+
+def test_a_tick_recorded_later_is_built_on_the_writer_thread_in_its_place_among_the_records_around_it(tmp_path):
+    built_on: list[str] = []
+
+    def build(i: int) -> TickReport:
+        built_on.append(threading.current_thread().name)
+        return report(i)
+
+    def follower(rep: TickReport) -> None:  # as LiveTrials does: a record made on the writer thread, on one tick
+        if rep.now_ns == report(2).now_ns:
+            r.record_json("trial/begin", {"trial": "t1"}, rep.now_ns)
+
+    r = open_session(tmp_path, viz_rate_hz=0.0)
+    r.add_tick_follower(follower)
+    for i in range(5):
+        r.record_bus("k", b"%d" % i, report(i).now_ns - 1, None)
+        r.record_tick_later(build, (i,))
+    r.on_writer(lambda: r.record_json("trial/end", {"trial": "t1"}, report(4).now_ns))
+    r.record_bus("k", b"after", report(4).now_ns + 1, None)
+    stats = r.close()
+    assert stats.error is None and stats.lost == 0
+    assert set(built_on) == {r._thread.name} and len(built_on) == 5  # never on the caller's thread
+    order = [m.topic if m.topic != "k" else m.data.decode() for m in open_recording(r.path).records()]
+    ticks = [TOPIC_TICK]
+    assert order == (
+        ["0", *ticks, "1", *ticks, "2", *ticks, "trial/begin", "3", *ticks, "4", *ticks, "trial/end", "after"]
+    )
+    got = [obj for _, obj in open_recording(r.path).json(TOPIC_TICK)]
+    assert got == [json.loads(json.dumps(tick_json(report(i)))) for i in range(5)]  # what record_tick writes
+
+
+def test_a_tick_whose_report_cannot_be_built_or_whose_follower_fails_is_lost_counted_and_reported(tmp_path):
+    problems = []
+    r = open_session(tmp_path, on_problem=lambda code, text: problems.append((code, text)), viz_rate_hz=0.0)
+
+    def follower(rep: TickReport) -> None:
+        if rep.now_ns == report(2).now_ns:
+            raise RuntimeError("a follower's bug")
+
+    def build(i: int) -> TickReport:
+        if i == 1:
+            raise ValueError("no such tick")
+        return report(i)
+
+    r.add_tick_follower(follower)
+    for i in range(4):
+        r.record_tick_later(build, (i,))
+    stats = r.close()
+    assert stats.error is None and stats.lost == 2
+    texts = [text for code, text in problems if code == "RECORDING_LOST"]
+    assert any("report could not be built" in t and "no such tick" in t for t in texts), texts
+    assert any("tick follower failed" in t and "a follower's bug" in t for t in texts), texts
+    assert [t for t, _ in open_recording(r.path).json(TOPIC_TICK)] == [report(i).now_ns for i in (0, 2, 3)]
 
 
 def test_the_writer_thread_hands_the_gil_over_with_a_real_sleep_between_short_slices(tmp_path, monkeypatch):

@@ -191,6 +191,35 @@ def test_the_report_mirrors_the_measured_arm_and_the_gate(loop, default_scene):
     assert r.gate is not None and r.gate.ok and r.rcm_m is None
 
 
+def test_a_deferred_observer_keeps_each_tick_unbuilt_and_its_build_makes_the_tick_report_later(loop):
+    built = []
+    build_report = loop._report
+    loop._report = lambda *tick: built.append(tick[0]) or build_report(*tick)  # counts the reports built
+    kept: list = []
+    loop.add_deferred_tick_observer(lambda build, tick: kept.append((build, tick)))
+    for i in range(3):
+        loop.tick(1_000_000_000 + i * 2_000_000)
+    assert loop.drain_observers()
+    assert built == []  # the loop's thread only handed the ticks over
+    seen: list[TickReport] = []
+    loop.add_tick_observer(seen.append)
+    loop.tick(1_006_000_000)
+    assert loop.drain_observers()
+    later = [build(*tick) for build, tick in kept]
+    assert [r.now_ns for r in later] == [1_000_000_000 + i * 2_000_000 for i in range(4)]
+    assert later[-1] == seen[-1] and later[0].blocked_code == "NO_ROBOT_STATE"  # the same report, built later
+
+
+def test_a_deferred_observer_that_raises_is_counted_and_the_tick_goes_on(loop):
+    def broken(build, tick) -> None:
+        raise RuntimeError("a recorder's bug")
+
+    loop.add_deferred_tick_observer(broken)
+    for i in range(3):
+        result = loop.tick(1_000_000_000 + i * 2_000_000)
+    assert result is not None and loop.observer_errors == 3
+
+
 def test_the_observers_thread_keeps_tick_order_never_blocks_the_ticker_and_counts_what_it_had_to_drop():
     import threading
 

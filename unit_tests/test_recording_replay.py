@@ -97,7 +97,7 @@ class Session:
         self.loop = TwinLoop(
             self.bus, scene, self.config, key=self.key, keys=self.keys, gate=gate, world=world, clock_ns=self.clock
         )
-        self.loop.add_tick_observer(self.recorder.record_tick)
+        self.recorder.record_loop(self.loop)
         self.falcon_enc = Encoder("falcon-driver", self.key)
         self.robot_enc = Encoder("meca500-driver", self.key)
         self.operator_enc = Encoder("operator", self.key)

@@ -260,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
     loop = TwinLoop(bus, scene, config, key=key, keys=keys, gate=gate, world=world, field=field)
     if viewer is not None:
         # the viewer's observer on a thread of its own: the loop's thread only hands each tick over
-        # (bench_session_overhead); the recording's stay on the loop's thread (the file's order is the replay's)
+        # (bench_session_overhead)
         loop.add_tick_observer(viewer.observe, on_thread=True)
     if recorder is not None:
         problems.append(
@@ -271,8 +271,9 @@ def run(args: argparse.Namespace) -> int:
         trials = LiveTrials(
             recorder, scene.stone_centers, stone=args.stone, haptics=field is not None, rate_hz=config.rate_hz
         )
-        loop.add_tick_observer(recorder.record_tick)
-        loop.add_tick_observer(trials)
+        # the recording's ticks are queued in their place among the tick's bus records (the replay relies on
+        # the file's order); the recorder's writer thread builds their reports and runs the trials on them
+        recorder.record_loop(loop, trials)
         print(f"twin-node: recording the session to {recorder.path}", flush=True)
     loop.event(
         Severity.INFO, "TWIN_READY", f"twin node ready at {config.rate_hz:g} Hz, haptics {'on' if field else 'off'}"
@@ -290,8 +291,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"twin-node: stopped; {json.dumps(stats)}", flush=True)
         if args.stats_json is not None:
             args.stats_json.write_text(json.dumps(stats, indent=2) + "\n")
-        if trials is not None:
-            trials.finish()
+        if trials is not None and recorder is not None:
+            recorder.on_writer(trials.finish)  # after the last tick's report, on the thread that runs the trials
         if recorder is not None:
             rs = recorder.close()
             print(

@@ -1,8 +1,9 @@
 """Deterministic replay of a shadow-mode recording through a fresh twin loop, and its comparison.
 
 The contract (``docs/TEAM-NOTES.md``, "Session recordings"). The twin node records at the bus seam
-(:class:`twin.recording.bus.RecordingBus`) and records each tick's report at the end of the tick,
-all on the loop's thread, so in the file (which keeps the order the recorder received things in)
+(:class:`twin.recording.bus.RecordingBus`) and queues each tick at the end of the tick, all on the
+loop's thread (the writer thread builds the tick's report in that place: ``SessionRecorder.record_loop``),
+so in the file (which keeps the order the recorder received things in)
 the records between two tick reports are exactly what that tick drained from its mailboxes and
 what it published. The replay builds a :class:`twin.live.TwinLoop` on a
 :class:`drivers.bus.LocalBus` with the recording's scene (from the attachments), settings, gate

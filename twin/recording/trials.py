@@ -76,8 +76,11 @@ def score_samples(times_s: ArrayLike, tips_m: ArrayLike, stone_m: ArrayLike) -> 
 
 
 class LiveTrials:
-    """A tick observer that records a live session's trials (module docstring). Cheap on the
-    loop's thread: it appends the tip and, at a trial's end, hands the samples to the recorder."""
+    """A tick observer that records a live session's trials (module docstring). In the twin node
+    it follows the recorder's ticks on the writer thread (``SessionRecorder.record_loop``: its
+    records are written right after the tick that made them); :meth:`finish` goes there too
+    (``recorder.on_writer(trials.finish)``). Cheap either way: it appends the tip and, at a
+    trial's end, hands the samples to the recorder."""
 
     def __init__(
         self,

@@ -78,6 +78,8 @@ BASE_FRAME = "base_link"
 TIP_FRAME = "tool_tip"
 
 DEFAULT_QUEUE_CAPACITY = 200_000
+#: what a failed queue item was, for the RECORDING_LOST sentence (the others name their topic or key)
+_WHAT = {"later": "tick (its report could not be built)", "do": "writer-thread call's"}
 _BATCHES = ("batch", "keyed")  # queue items that carry several records (item[3] is their list)
 DEFAULT_MIN_FREE_BYTES = 64 * 1024 * 1024
 DEFAULT_CHUNK_SIZE_BYTES = 256 * 1024
@@ -312,6 +314,8 @@ class SessionRecorder:
         self._flush_interval_s = float(flush_interval_s)
         self._viz_period_ns = int(1e9 / viz_rate_hz) if viz_rate_hz > 0 else None
         self._queue: deque = deque()
+        self._inline: deque = deque()  # records made on the writer thread (by a tick follower): written next
+        self._tick_followers: list[Callable[[TickReport], None]] = []
         self._accepting = True  # False once closed or failed: every record offered then is refused or lost
         self._lost = 0
         self._lost_reported = 0
@@ -485,6 +489,10 @@ class SessionRecorder:
             self._lost += n
 
     def _put(self, item: tuple) -> None:
+        if threading.current_thread() is self._thread:
+            # a tick follower's record (on the writer thread): written right after the tick that made it
+            self._inline.append(item)
+            return
         if self._accepting and len(self._queue) < self._capacity:
             self._queue.append(item)
         else:
@@ -535,6 +543,37 @@ class SessionRecorder:
             self._queue.append(("tick", report))
         else:
             self._refuse(1)
+
+    def record_tick_later(self, build: Callable[..., TickReport], tick: tuple) -> None:
+        """A tick whose report ``build(*tick)`` makes on the writer thread (``tick``: references to the
+        tick's immutable state; :meth:`twin.live.TwinLoop.add_deferred_tick_observer`), written like
+        :meth:`record_tick` in its place among the records queued around it, then handed to the
+        tick followers. The loop's thread only queues it. A report that cannot be built is a lost
+        record, counted and reported."""
+        if self._accepting and len(self._queue) < self._capacity:
+            self._queue.append(("later", build, tick))
+        else:
+            self._refuse(1)
+
+    def add_tick_follower(self, fn: Callable[[TickReport], None]) -> None:
+        """Call ``fn(report)`` on the writer thread after each tick report is written (in tick order):
+        for what must see every tick and record in step with them (:class:`twin.recording.trials.LiveTrials`).
+        Its records are written right after that tick's. One that raises loses nothing else: it is
+        reported (``RECORDING_LOST``) and the writer goes on."""
+        self._tick_followers.append(fn)
+
+    def record_loop(self, loop: Any, *followers: Callable[[TickReport], None]) -> None:
+        """Record a live loop's ticks (a :class:`twin.live.TwinLoop`): each queued in its place among
+        the tick's bus records (a replay pairs them by the file's order), its report built on the
+        writer thread and handed to ``followers`` there (:meth:`add_tick_follower`)."""
+        for fn in followers:
+            self.add_tick_follower(fn)
+        loop.add_deferred_tick_observer(self.record_tick_later)
+
+    def on_writer(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` on the writer thread after everything queued so far (e.g. ending the trial under
+        way at the end of a session, after its last ticks). Its records are written at once."""
+        self._put(("do", fn))
 
     @property
     def lost(self) -> int:
@@ -647,11 +686,26 @@ class SessionRecorder:
                 return
             self._write_json(topic, obj, int(log_ns), schema)
         elif kind == "tick":
-            report: TickReport = item[1]
-            self._write_json(TOPIC_TICK, tick_json(report), int(report.now_ns), TICK_SCHEMA)
-            if self._viz_period_ns is not None and (self._next_viz_ns is None or report.now_ns >= self._next_viz_ns):
-                self._next_viz_ns = report.now_ns + self._viz_period_ns
-                self._write_viz(report)
+            self._write_tick(item[1])
+        elif kind == "later":
+            report = item[1](*item[2])
+            self._write_tick(report)
+            for fn in self._tick_followers:
+                try:
+                    fn(report)
+                except Exception as exc:  # noqa: BLE001 - a failing follower loses its own records only
+                    with self._lost_lock:
+                        self._lost += 1
+                    text = f"{self.path}: a tick follower failed: {type(exc).__name__}: {exc}"
+                    self._problem("RECORDING_LOST", text)
+        elif kind == "do":
+            item[1]()
+
+    def _write_tick(self, report: TickReport) -> None:
+        self._write_json(TOPIC_TICK, tick_json(report), int(report.now_ns), TICK_SCHEMA)
+        if self._viz_period_ns is not None and (self._next_viz_ns is None or report.now_ns >= self._next_viz_ns):
+            self._next_viz_ns = report.now_ns + self._viz_period_ns
+            self._write_viz(report)
 
     def _write_viz(self, r: TickReport) -> None:
         from twin.recording import foxglove as fx
@@ -704,10 +758,26 @@ class SessionRecorder:
         n = 0
         while self._queue:
             item = self._queue.popleft()
-            n += len(item[3]) if item[0] in _BATCHES else 1
+            n += len(item[3]) if item[0] in _BATCHES else 0 if item[0] == "do" else 1
         if n:
             with self._lost_lock:
                 self._lost += n
+
+    def _write_counted(self, item: tuple) -> bool:
+        """Write one queued item; a record that cannot be encoded is lost, counted and reported. False
+        when the file failed (the recording has stopped)."""
+        try:
+            self._write(item)
+        except OSError as exc:  # disk full, file gone: the recording stops
+            self._fail(exc)
+            return False
+        except Exception as exc:  # noqa: BLE001 - one bad record (the caller's bug) never stops the writer
+            with self._lost_lock:
+                self._lost += len(item[3]) if item[0] in _BATCHES else 1
+            what = item[1] if item[0] in ("json", "call", "bus", *_BATCHES) else _WHAT.get(item[0], item[0])
+            text = f"{self.path}: a {what} record could not be encoded: {type(exc).__name__}: {exc}"
+            self._problem("RECORDING_LOST", text)
+        return True
 
     def _run(self) -> None:
         last_flush = time.monotonic()
@@ -718,21 +788,11 @@ class SessionRecorder:
             slice_end = time.perf_counter() + WRITER_SLICE_S
             while self._queue and self._error is None:
                 item = self._queue.popleft()
-                try:
-                    self._write(item)
-                except OSError as exc:  # disk full, file gone: the recording stops
-                    self._fail(exc)
+                if not self._write_counted(item):
                     break
-                except Exception as exc:  # noqa: BLE001 - one bad record (the caller's bug) never stops the writer
-                    with self._lost_lock:
-                        self._lost += len(item[3]) if item[0] in _BATCHES else 1
-                    what = item[1] if item[0] in ("json", "call", "bus", *_BATCHES) else item[0]
-                    text = f"{self.path}: a {what} record could not be encoded: {type(exc).__name__}: {exc}"
-                    self._problem("RECORDING_LOST", text)
-                    continue
-                last_log_ns = (
-                    item[4] if item[0] in ("bus", *_BATCHES) else item[1].now_ns if item[0] == "tick" else item[3]
-                )
+                while self._inline and self._error is None:  # what a tick follower recorded: right after its tick
+                    self._write_counted(self._inline.popleft())
+                last_log_ns = _log_ns(item, last_log_ns)
                 n += 1
                 if n % 4 == 0 and time.perf_counter() >= slice_end:
                     time.sleep(WRITER_PAUSE_S)  # a real sleep: the GIL goes to the loop thread if it waits
@@ -766,6 +826,20 @@ class SessionRecorder:
         finally:
             self._close_quietly()
             self._done.set()
+
+
+def _log_ns(item: tuple, previous: int | None) -> int | None:
+    """The log time of a queue item (the last one written is what a LOST record is stamped with)."""
+    kind = item[0]
+    if kind in ("bus", *_BATCHES):
+        return item[4]
+    if kind == "tick":
+        return item[1].now_ns
+    if kind == "later":
+        return item[2][0]
+    if kind in ("json", "call"):
+        return item[3]
+    return previous
 
 
 def _stamp(payload: bytes, default_ns: int) -> int:
