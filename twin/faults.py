@@ -31,6 +31,7 @@ import numpy as np
 
 from drivers.auth import AuthKey
 from drivers.falcon.node import CIRCLE_PERIOD_S
+from drivers.meca500.controller import HALT_KINDS
 from drivers.wire import (
     ApprovalAction,
     ApprovedCommand,
@@ -706,10 +707,8 @@ def _first_stop(rig, since_s: float) -> str:
     return min(seen)[1] if seen else "unreported"
 
 
-#: the Meca500 driver's events that halt the arm (drivers/meca500/controller.py, driver.py)
-_DRIVER_STOPS = frozenset(
-    {"STALE_COMMAND", "STOPPED_BY_TWIN", "ROBOT_ERROR", "SAFETY_STOP", "CONNECTION_LOST", "NOT_READY", "ROBOT_PAUSED"}
-)
+#: the Meca500 driver's events that halt the arm
+_DRIVER_STOPS = HALT_KINDS
 
 
 def _genuine_divergence(rig, t_event: float, event, claimed_q: np.ndarray | None) -> str | None:

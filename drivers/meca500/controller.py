@@ -48,6 +48,23 @@ from drivers.guard import Binding, StreamGuard
 from drivers.wire import ApprovalAction, ApprovedCommand, Record, Severity
 from ik.params import DEFAULT_LIMITS, JOINT_SPEED_LIMITS_RAD_S, N_JOINTS, JointLimits
 
+#: every event the driver halts the arm with (:meth:`MotionSupervisor.halt`; its callers in this package use
+#: these names and no other: unit_tests/test_meca500_halt_kinds.py), for whoever names a stop by it
+#: (the fault matrix's cause of a spurious stop)
+HALT_KINDS = frozenset(
+    {
+        "STALE_COMMAND",
+        "STOPPED_BY_TWIN",
+        "STOPPED_BY_OPERATOR",
+        "ROBOT_ERROR",
+        "SAFETY_STOP",
+        "CONNECTION_LOST",
+        "MONITORING_STALE",
+        "NOT_READY",
+        "ROBOT_PAUSED",
+    }
+)
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
