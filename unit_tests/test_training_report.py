@@ -142,3 +142,14 @@ def test_a_latest_trial_whose_recording_is_gone_is_named_and_nothing_is_written(
     out = tmp_path / "r.html"
     assert main(["report", "--db", str(db_path), "--trainee", "T02", "--out", str(out)]) == 2
     assert "its recording" in capsys.readouterr().err and not out.exists()
+
+
+def test_the_reports_table_3_is_the_cohorts_in_the_papers_units():
+    import pytest
+
+    from twin.training import cohort, report
+
+    assert [(a, label) for label, a, _ in report.CRITERIA] == [(a, label) for a, label, _ in cohort.CRITERIA]
+    assert report.PAPER_TABLE3["1"]["path_length_m"] == pytest.approx((257.65, 64.92))
+    assert report.PAPER_TABLE3["3"]["t_tot_s"] == (44.49, 16.83)
+    assert set(report.PAPER_TABLE3) == {g.removeprefix("group") for g in cohort.PAPER_TABLE3}

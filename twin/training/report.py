@@ -23,44 +23,20 @@ from typing import Any
 
 import numpy as np
 
+from twin.training.cohort import CRITERIA as _COHORT_CRITERIA
+from twin.training.cohort import PAPER_TABLE3 as _PAPER_TABLE3_SI
 from twin.training.db import MissingRecordingError, TrainingDB, TrialRecord
 
-#: The criteria as the paper's Table 3 shows them: (label, TrialScore attribute, factor to the unit).
-CRITERIA: tuple[tuple[str, str, float], ...] = (
-    ("t_tot (s)", "t_tot_s", 1.0),
-    ("path length (mm)", "path_length_m", 1e3),
-    ("mean velocity (mm/s)", "mean_velocity_m_s", 1e3),
-    ("mean acceleration (mm/s^2)", "mean_acceleration_m_s2", 1e3),
-    ("mean deviation (mm)", "mean_deviation_m", 1e3),
-    ("targeting accuracy (mm)", "targeting_accuracy_m", 1e3),
-)
+#: The criteria as the paper's Table 3 shows them: (label, TrialScore attribute, factor to the unit),
+#: from the one list in :mod:`twin.training.cohort`.
+CRITERIA: tuple[tuple[str, str, float], ...] = tuple((label, attr, k) for attr, label, k in _COHORT_CRITERIA)
+_FACTOR = {attr: k for attr, _, k in _COHORT_CRITERIA}
 
-#: Table 3 of the paper (mean, std over the last two trials), per group, in the units of CRITERIA.
+#: Table 3 of the paper (mean, std over the last two trials) in the units of CRITERIA, by this
+#: report's group labels ("1", "2", "3"): :data:`twin.training.cohort.PAPER_TABLE3` (SI) converted.
 PAPER_TABLE3: dict[str, dict[str, tuple[float, float]]] = {
-    "1": {
-        "t_tot_s": (52.07, 28.09),
-        "path_length_m": (257.65, 64.92),
-        "mean_velocity_m_s": (5.28, 1.91),
-        "mean_acceleration_m_s2": (22.58, 8.65),
-        "mean_deviation_m": (1.63, 0.32),
-        "targeting_accuracy_m": (1.13, 3.03),
-    },
-    "2": {
-        "t_tot_s": (32.98, 10.89),
-        "path_length_m": (178.32, 29.81),
-        "mean_velocity_m_s": (5.32, 1.49),
-        "mean_acceleration_m_s2": (21.66, 5.12),
-        "mean_deviation_m": (1.28, 0.33),
-        "targeting_accuracy_m": (2.22, 1.26),
-    },
-    "3": {
-        "t_tot_s": (44.49, 16.83),
-        "path_length_m": (232.97, 58.84),
-        "mean_velocity_m_s": (5.31, 2.01),
-        "mean_acceleration_m_s2": (24.53, 11.46),
-        "mean_deviation_m": (1.48, 0.23),
-        "targeting_accuracy_m": (0.72, 0.94),
-    },
+    group.removeprefix("group"): {a: (m * _FACTOR[a], sd * _FACTOR[a]) for a, (m, sd) in table.items()}
+    for group, table in _PAPER_TABLE3_SI.items()
 }
 
 _STYLE = """
