@@ -119,31 +119,27 @@ class _Side:
         self.world = TwinWorld(scene)
         config = LiveConfig(go_home=False)
         bus = self.inner
-        self.recorder = self.trials = None
-        if record_dir is not None:
-            from twin.recording.bus import RecordingBus, default_decode_keys
-            from twin.recording.replay import field_id, live_session_metadata
-            from twin.recording.trials import LiveTrials
-            from twin.recording.writer import SessionRecorder
+        self.recording = self.recorder = None
+        if record_dir is not None:  # as the twin node records
+            from twin.recording.live import LiveRecording
 
-            self.recorder = SessionRecorder.open_session(
+            self.recording = LiveRecording.open(
                 record_dir,
-                "shadow",
-                scene_path=scene.path,
+                self.inner,
+                scene=scene,
                 urdf_path=self.world.urdf_path,
-                field_id=field_id(field),
-                extra_metadata=live_session_metadata(
-                    prefix=self.keys.prefix, stone=None, config=config, gate_config=gate.config, haptics=True
-                ),
+                gate_config=gate.config,
+                config=config,
+                keys=self.keys,
+                field=field,
                 writer_process=name == "recording-child",
             )
-            bus = RecordingBus(self.inner, self.recorder, decode_keys=default_decode_keys(self.keys))
+            bus, self.recorder = self.recording.bus, self.recording.recorder
         self.loop = TwinLoop(bus, scene, config, key=key, keys=self.keys, gate=gate, world=self.world, field=field)
         if shown is not None:  # as the node registers them: the viewer's observer first, on the observers' thread
             self.loop.add_tick_observer(shown, on_thread=True)
-        if self.recorder is not None:
-            self.trials = LiveTrials(self.recorder, scene.stone_centers, stone=None, haptics=True, rate_hz=500.0)
-            self.recorder.record_loop(self.loop, self.trials)
+        if self.recording is not None:
+            self.recording.attach(self.loop)
         self.falcon_enc, self.robot_enc = Encoder("falcon-driver", key), Encoder("meca500-driver", key)
         self.q = tuple(float(x) for x in scene.home_q)
         self.scene = scene
@@ -195,9 +191,8 @@ class _Side:
     def close(self):
         stats = None
         self.loop.close_observers()
-        if self.recorder is not None:
-            self.recorder.on_writer(self.trials.finish)
-            stats = self.recorder.close()
+        if self.recording is not None:
+            stats = self.recording.close()
         self.inner.close()
         self.world.close()
         return stats

@@ -30,10 +30,11 @@ from drivers.wire import (
     RobotState,
 )
 from twin.live import LiveConfig, TwinLoop
-from twin.recording.bus import RecordingBus, default_decode_keys, unpack_unverified
+from twin.recording.bus import unpack_unverified
+from twin.recording.live import LiveRecording
 from twin.recording.reader import open_recording
-from twin.recording.replay import ReplayError, live_session_metadata, replay_recording
-from twin.recording.writer import TOPIC_EVENT, TOPIC_TICK, SessionRecorder
+from twin.recording.replay import ReplayError, replay_recording
+from twin.recording.writer import TOPIC_EVENT, TOPIC_TICK, TOPIC_TRIAL_BEGIN, TOPIC_TRIAL_END, SessionRecorder
 
 READY = int(RobotFlags.CONNECTED | RobotFlags.ACTIVATED | RobotFlags.HOMED | RobotFlags.ARMED)
 PERIOD_NS = 2_000_000
@@ -80,24 +81,22 @@ class Session:
         config.setdefault("go_home", False)
         config.setdefault("haptics", False)
         self.config = LiveConfig(**config)
-        self.recorder = SessionRecorder.open_session(
-            folder,
-            "shadow",
-            scene_path=scene.path,
-            urdf_path=world.urdf_path,
-            field_id=None,
-            extra_metadata=live_session_metadata(
-                prefix=self.keys.prefix, stone=None, config=self.config, gate_config=gate.config, haptics=False
-            ),
-        )
         self.inner = LocalBus()
-        self.bus = RecordingBus(
-            self.inner, self.recorder, clock_ns=self.clock, decode_keys=default_decode_keys(self.keys)
+        self.recording = LiveRecording.open(  # as the twin node records
+            folder,
+            self.inner,
+            scene=scene,
+            urdf_path=world.urdf_path,
+            gate_config=gate.config,
+            config=self.config,
+            keys=self.keys,
+            clock_ns=self.clock,
         )
+        self.recorder, self.bus = self.recording.recorder, self.recording.bus
         self.loop = TwinLoop(
             self.bus, scene, self.config, key=self.key, keys=self.keys, gate=gate, world=world, clock_ns=self.clock
         )
-        self.recorder.record_loop(self.loop)
+        self.recording.attach(self.loop)
         self.falcon_enc = Encoder("falcon-driver", self.key)
         self.robot_enc = Encoder("meca500-driver", self.key)
         self.operator_enc = Encoder("operator", self.key)
@@ -154,7 +153,7 @@ class Session:
     def close(self):
         self.loop.stop()
         self.inner.flush()
-        stats = self.recorder.close()
+        stats = self.recording.close()
         self.inner.close()
         return stats
 
@@ -181,6 +180,26 @@ def test_the_session_pushes_the_tool_into_the_kidney_near_the_angle_limit(record
     )
     assert any(t["rcm_m"] is not None for t in ticks)
     assert s.moves > 1000
+
+
+def test_the_sessions_trial_is_recorded_from_its_first_engaged_tick_with_its_criteria_at_the_end(recorded):
+    from twin.recording.trials import recorded_trials
+
+    path, _ = recorded
+    rec = open_recording(path)
+    ticks = list(rec.json(TOPIC_TICK))
+    first_engaged = next(t for t, obj in ticks if obj["rcm_m"] is not None)
+    ((begin_ns, begin),) = list(rec.json(TOPIC_TRIAL_BEGIN))
+    ((end_ns, end),) = list(rec.json(TOPIC_TRIAL_END))  # the session ends inside it: closing ended it
+    assert begin_ns == first_engaged and begin["trial"] == end["trial"] == "trial-live-1"
+    assert end_ns == ticks[-1][0] and end["samples"] == sum(1 for _, o in ticks if o["rcm_m"] is not None)
+    assert end["score"] is not None and end["score"]["path_length_m"] > 0.0, end
+    # in the file, the trial's begin comes right after the tick that began it (written on the writer thread)
+    order = [(m.topic, m.log_time_ns) for m in rec.records((TOPIC_TICK, TOPIC_TRIAL_BEGIN))]
+    i = order.index((TOPIC_TRIAL_BEGIN, begin_ns))
+    assert order[i - 1] == (TOPIC_TICK, begin_ns)
+    (trial,) = recorded_trials(rec)
+    assert trial.score_source == "recorded" and trial.score.path_length_m == end["score"]["path_length_m"]
 
 
 def test_the_replay_of_a_recorded_session_approves_exactly_what_was_approved(recorded):

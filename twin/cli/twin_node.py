@@ -187,8 +187,7 @@ def run(args: argparse.Namespace) -> int:
 
     if TYPE_CHECKING:
         from drivers.bus import Bus
-        from twin.recording.trials import LiveTrials
-        from twin.recording.writer import SessionRecorder
+        from twin.recording.live import LiveRecording
 
     try:
         key = resolve_key_file(args.key_file)
@@ -225,56 +224,51 @@ def run(args: argparse.Namespace) -> int:
         return 2
     world = TwinWorld(scene, gui=args.gui)
     keys = Keys(args.prefix)
-    recorder: SessionRecorder | None = None
-    trials: LiveTrials | None = None
+    recording: LiveRecording | None = None
     problems: list = []  # set once the loop exists: the recorder's problems go out as twin events
     if not args.no_record:
-        from twin.recording.bus import RecordingBus, default_decode_keys
-        from twin.recording.replay import field_id, live_session_metadata
-        from twin.recording.trials import LiveTrials
-        from twin.recording.writer import RecordingError, SessionRecorder
+        from twin.recording.live import LiveRecording
+        from twin.recording.writer import RecordingError
+
+        def on_problem(code: str, text: str) -> None:
+            for fn in problems:
+                fn(code, text)
 
         try:
-            recorder = SessionRecorder.open_session(
+            recording = LiveRecording.open(
                 args.sessions_dir,
-                "shadow",
-                scene_path=scene.path,
+                bus,
+                scene=scene,
                 urdf_path=world.urdf_path,
-                field_id=field_id(field),
-                extra_metadata=live_session_metadata(
-                    prefix=args.prefix,
-                    stone=args.stone,
-                    config=config,
-                    gate_config=gate.config,
-                    haptics=field is not None,
-                    argv=tuple(sys.argv[1:]),
-                ),
-                on_problem=lambda code, text: [fn(code, text) for fn in problems],
+                gate_config=gate.config,
+                config=config,
+                keys=keys,
+                field=field,
+                stone=args.stone,
+                argv=sys.argv[1:],
+                on_problem=on_problem,
             )
         except RecordingError as exc:
             print(f"twin-node: {exc}", file=sys.stderr)
             bus.close()
             world.close()
             return 2
-        bus = RecordingBus(bus, recorder, decode_keys=default_decode_keys(keys))
+        bus = recording.bus
     loop = TwinLoop(bus, scene, config, key=key, keys=keys, gate=gate, world=world, field=field)
     if viewer is not None:
         # the viewer's observer on a thread of its own: the loop's thread only hands each tick over
         # (bench_session_overhead)
         loop.add_tick_observer(viewer.observe, on_thread=True)
-    if recorder is not None:
+    if recording is not None:
         problems.append(
             lambda code, text: loop.event(
                 Severity.ERROR if code == "RECORDING_FAILED" else Severity.WARNING, code, text
             )
         )
-        trials = LiveTrials(
-            recorder, scene.stone_centers, stone=args.stone, haptics=field is not None, rate_hz=config.rate_hz
-        )
         # the recording's ticks are queued in their place among the tick's bus records (the replay relies on
         # the file's order); the recorder's writer thread builds their reports and runs the trials on them
-        recorder.record_loop(loop, trials)
-        print(f"twin-node: recording the session to {recorder.path}", flush=True)
+        recording.attach(loop)
+        print(f"twin-node: recording the session to {recording.path}", flush=True)
     loop.event(
         Severity.INFO, "TWIN_READY", f"twin node ready at {config.rate_hz:g} Hz, haptics {'on' if field else 'off'}"
     )
@@ -291,12 +285,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"twin-node: stopped; {json.dumps(stats)}", flush=True)
         if args.stats_json is not None:
             args.stats_json.write_text(json.dumps(stats, indent=2) + "\n")
-        if trials is not None and recorder is not None:
-            recorder.on_writer(trials.finish)  # after the last tick's report, on the thread that runs the trials
-        if recorder is not None:
-            rs = recorder.close()
+        if recording is not None:
+            rs = recording.close()  # the trial under way ends after the last tick's report
             print(
-                f"twin-node: recording closed: {rs.records} records in {recorder.path}"
+                f"twin-node: recording closed: {rs.records} records in {recording.path}"
                 + (f"; {rs.lost} LOST" if rs.lost else "")
                 + (f"; {rs.error}" if rs.error else ""),
                 flush=True,

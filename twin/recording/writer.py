@@ -576,6 +576,10 @@ class SessionRecorder:
         self._put(("do", fn))
 
     @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
     def lost(self) -> int:
         return self._lost
 
