@@ -19,7 +19,7 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 
 test: lint
-	$(PY) -m pytest unit_tests hil_tests -q
+	$(PY) -m pytest unit_tests hil_tests -q --durations=15
 	# the pure-Python IK fallback (used where no C compiler built ik._ckernel) gets the same ik tests
 	PCNL_IK_PURE_PYTHON=1 $(PY) -m pytest unit_tests/test_ik_kinematics.py unit_tests/test_ik_reparam.py unit_tests/test_ik_rcm.py unit_tests/test_ik_limits_experiment.py -q
 
