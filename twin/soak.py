@@ -3,6 +3,8 @@
 Runs a :class:`twin.faults.FaultMatrix` rig (a circling Falcon keeps the arm moving) and, until
 ``duration_s`` is up, waits a random few seconds of teleoperation and injects a random fault of
 :data:`SOAK_FAULTS` (each run recovers as the matrix does: nodes restarted, the operator re-arms).
+The warm-up is ``warmup_s`` of teleoperation, then every fault once in a random order
+(:func:`warmup_round`; judged like the rest); the memory baseline is taken after it.
 At the end the Meca500 driver is stopped with SIGTERM so that it writes its counters, and the
 summary checks:
 
@@ -12,8 +14,8 @@ summary checks:
   process received them) and 0 accepted out of order;
 - the resident memory of each node that lived through the whole soak (the twin, the Meca500
   driver, the mock robot) grew by at most ``max_rss_growth`` from its value after the warm-up
-  (90 s: long enough for the bounded buffers to fill, the mock's 60 s motion record and the
-  twin's 40 s of tick timings);
+  (long enough for the bounded buffers to fill, the mock's 60 s motion record and the twin's 40 s
+  of tick timings, and for what each fault allocates the first time it happens);
 - the approvals the driver received had no sequence gap and none was accepted out of order (the
   driver's own counters). Gaps seen by this process (an observer that Zenoh may drop samples to
   when it falls behind: congestion control "drop") are reported, not judged.
@@ -49,6 +51,7 @@ class SoakSummary:
     approvals_out_of_order: int = 0
     listener_gaps: int = 0
     rss_growth: dict = field(default_factory=dict)  # node -> fraction
+    rss_samples: tuple = ()  # (s since the start, {node: RSS bytes or None}) after each measured fault
     spurious_stops: int = 0
     spurious_causes: dict = field(default_factory=dict)  # the first stop reported after the re-arm -> count
     max_rss_growth: float = 0.05
@@ -93,13 +96,48 @@ def _listener_gaps(rig) -> int:
     return gaps
 
 
+def warmup_round(rng: random.Random) -> list[str]:
+    """Every soak fault once, in a random order: the warm-up before the memory baseline. What a fault
+    allocates the first time it happens (buffers that grow to a burst's size and stay: after the twin's
+    first SIGSTOP or flood, 3-4 MB each, then flat) is then in the baseline, and growth after it is
+    what the soak judges: memory that keeps growing with faults."""
+    order = list(SOAK_FAULTS)
+    rng.shuffle(order)
+    return order
+
+
 def run_soak(
-    duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 90.0, max_rss_growth: float = 0.05, progress=print
+    duration_s: float, seed: int = 1, log_dir=None, warmup_s: float = 30.0, max_rss_growth: float = 0.05, progress=print
 ) -> SoakSummary:
     rng = random.Random(seed)
     fm = FaultMatrix.start(log_dir, flood_s=2.0)
     rig = fm.rig
     stats_path = rig.log_dir / "driver-stats.json"
+    counts: dict[str, int] = {}
+    failures: list[FaultResult] = []
+    rss_samples: list[tuple[float, dict]] = []
+
+    def inject(name: str, phase: str) -> None:
+        pause = rng.uniform(2.0, 8.0)
+        t_pause = time.monotonic()
+        wait_until(
+            lambda: time.monotonic() - t_pause >= pause,
+            pause + 5.0,
+            "teleoperation between faults",
+        )
+        try:
+            r = fm.run(name)
+        except Exception as exc:  # broad on purpose: an unrecoverable fault is a failure, reported
+            r = FaultResult(name, "stop", detail=f"{type(exc).__name__}: {str(exc)[:300]}")
+        counts[name] = counts.get(name, 0) + 1
+        if not r.ok:
+            failures.append(r)
+        progress(
+            f"  {time.monotonic() - t_start:6.0f} s  {phase}{name}: {'ok' if r.ok else 'FAILED'}"
+            + (f", at rest after {r.time_to_rest_s * 1e3:.0f} ms" if r.time_to_rest_s is not None else "")
+            + ("" if r.ok else f" ({r.detail})")
+        )
+
     try:
         # the driver that lives through the soak writes its counters at the end
         rig.nodes["meca500-driver"].stop()
@@ -107,31 +145,17 @@ def run_soak(
         rig.start_driver()
         fm.ready()
         t_start = time.monotonic()
+        # the warm-up: teleoperation (the bounded buffers fill: the mock's 60 s motion record, the twin's
+        # 40 s of tick timings; the fault round takes minutes more), then every fault once
         wait_until(lambda: time.monotonic() - t_start >= warmup_s, warmup_s + 5.0, "the warm-up")
-        rss0 = {n: (rig.nodes[n].pid, rig.nodes[n].rss_bytes()) for n in LONG_LIVED}
-        counts: dict[str, int] = {}
-        failures: list[FaultResult] = []
+        for name in warmup_round(rng):
+            inject(name, "warm-up: ")
+        rss0 = {n: (fm.rig.nodes[n].pid, fm.rig.nodes[n].rss_bytes()) for n in LONG_LIVED}
+        progress(f"  {time.monotonic() - t_start:6.0f} s  the memory baseline (after the warm-up)")
         while time.monotonic() - t_start < duration_s:
-            pause = rng.uniform(2.0, 8.0)
-            t_pause = time.monotonic()
-            wait_until(
-                lambda t_pause=t_pause, pause=pause: time.monotonic() - t_pause >= pause,
-                pause + 5.0,
-                "teleoperation between faults",
-            )
-            name = rng.choice(SOAK_FAULTS)
-            try:
-                r = fm.run(name)
-            except Exception as exc:  # broad on purpose: an unrecoverable fault is a failure, reported
-                r = FaultResult(name, "stop", detail=f"{type(exc).__name__}: {str(exc)[:300]}")
-            counts[name] = counts.get(name, 0) + 1
-            if not r.ok:
-                failures.append(r)
-            progress(
-                f"  {time.monotonic() - t_start:6.0f} s  {name}: {'ok' if r.ok else 'FAILED'}"
-                + (f", at rest after {r.time_to_rest_s * 1e3:.0f} ms" if r.time_to_rest_s is not None else "")
-                + ("" if r.ok else f" ({r.detail})")
-            )
+            inject(rng.choice(SOAK_FAULTS), "")
+            rss = {n: node.rss_bytes() if (node := fm.rig.nodes.get(n)) else None for n in LONG_LIVED}
+            rss_samples.append((time.monotonic() - t_start, rss))
         if fm.rig is not rig:  # the rig had to be replaced: its counters and memory are not the soak's
             causes = "; ".join(fm.rig_restart_causes)[:600]
             failures.append(
@@ -155,6 +179,7 @@ def run_soak(
             approvals_out_of_order=int(stats.get("approvals_out_of_order", -1)),
             listener_gaps=gaps,
             rss_growth=growth,
+            rss_samples=tuple(rss_samples),
             spurious_stops=fm.spurious_stops,
             spurious_causes=dict(fm.spurious_causes),
             max_rss_growth=max_rss_growth,

@@ -16,7 +16,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, default=10.0, help="how long to run (default %(default)s)")
     p.add_argument("--seed", type=int, default=1, help="seed of the fault schedule (default %(default)s)")
     p.add_argument(
-        "--warmup-s", type=float, default=90.0, help="teleoperation before the memory baseline (default %(default)s)"
+        "--warmup-s",
+        type=float,
+        default=30.0,
+        help="teleoperation before the warm-up's round of every fault once; the memory baseline follows it "
+        "(default %(default)s)",
     )
     p.add_argument("--out", type=Path, default=None, help="keep the nodes' logs and a summary.json here")
 
@@ -43,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
                     "faults": summary.faults,
                     "failures": [f.fault + ": " + f.detail for f in summary.failures],
                     "rss_growth": summary.rss_growth,
+                    "rss_samples": [{"t_s": round(t, 1), "rss_bytes": rss} for t, rss in summary.rss_samples],
                     "spurious_stops": summary.spurious_stops,
                     "spurious_causes": summary.spurious_causes,
                 },
