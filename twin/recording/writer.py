@@ -558,8 +558,9 @@ class SessionRecorder:
     def add_tick_follower(self, fn: Callable[[TickReport], None]) -> None:
         """Call ``fn(report)`` on the writer thread after each tick report is written (in tick order):
         for what must see every tick and record in step with them (:class:`twin.recording.trials.LiveTrials`).
-        Its records are written right after that tick's. One that raises loses nothing else: it is
-        reported (``RECORDING_LOST``) and the writer goes on."""
+        The records it makes with :meth:`record_json`, :meth:`record_computed` or :meth:`on_writer`
+        are written right after that tick's. One that raises loses nothing else: it is reported
+        (``RECORDING_LOST``) and the writer goes on."""
         self._tick_followers.append(fn)
 
     def record_loop(self, loop: Any, *followers: Callable[[TickReport], None]) -> None:
@@ -760,9 +761,10 @@ class SessionRecorder:
     def _drop_queued(self) -> None:
         """Count what is still queued as lost (after a write error: it can no longer be written)."""
         n = 0
-        while self._queue:
-            item = self._queue.popleft()
-            n += len(item[3]) if item[0] in _BATCHES else 0 if item[0] == "do" else 1
+        for q in (self._inline, self._queue):  # a tick follower's records made before the error, then the queue
+            while q:
+                item = q.popleft()
+                n += len(item[3]) if item[0] in _BATCHES else 0 if item[0] == "do" else 1
         if n:
             with self._lost_lock:
                 self._lost += n
