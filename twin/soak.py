@@ -98,9 +98,9 @@ def _listener_gaps(rig) -> int:
 
 def warmup_round(rng: random.Random) -> list[str]:
     """Every soak fault once, in a random order: the warm-up before the memory baseline. What a fault
-    allocates the first time it happens (buffers that grow to a burst's size and stay: after the twin's
-    first SIGSTOP or flood, 3-4 MB each, then flat) is then in the baseline, and growth after it is
-    what the soak judges: memory that keeps growing with faults."""
+    allocates the first time it happens (a buffer that grows to a burst's size and stays) is then in
+    the baseline, and growth after it is what the soak judges: memory that keeps growing with faults
+    (the twin's still did, at its later SIGSTOPs: README, The soak)."""
     order = list(SOAK_FAULTS)
     rng.shuffle(order)
     return order
