@@ -279,24 +279,26 @@ class FaultMatrix:
     def _node(self, name: str):
         return self.rig.nodes[name]
 
-    def _restart(self, name: str):
-        return {
+    def _restart(self, name: str) -> None:
+        {
             "twin-node": self.rig.start_twin,
             "meca500-driver": self.rig.start_driver,
             "falcon-driver": self.rig.start_falcon,
-        }[name]
+        }[name]()
+
+    # the injection and the recovery look the node up when they run: _stop_fault's ready() may have
+    # replaced the whole rig in between (a node bound before it would be the closed rig's)
 
     def _kill(self, name: str) -> FaultResult:
         node = name.split(" ", 2)[2]
         node = {"twin": "twin-node", "falcon": "falcon-driver", "meca500 driver": "meca500-driver"}[node]
-        return self._stop_fault(name, lambda: self._node(node).kill(), self._restart(node))
+        return self._stop_fault(name, lambda: self._node(node).kill(), lambda: self._restart(node))
 
     def _pause(self, name: str) -> FaultResult:
         node = {"twin": "twin-node", "falcon": "falcon-driver", "meca500 driver": "meca500-driver"}[
             name.split(" ", 1)[1]
         ]
-        n = self._node(node)
-        return self._stop_fault(name, n.pause, n.resume)
+        return self._stop_fault(name, lambda: self._node(node).pause(), lambda: self._node(node).resume())
 
     def _unplug(self, name: str) -> FaultResult:
         self.ready()  # first: it may replace a rig that cannot be brought back

@@ -64,6 +64,62 @@ def test_the_time_to_rest_counts_from_the_fault_not_from_a_slow_first_query_befo
     assert abs(result.time_to_rest_s - STOP_S) < 0.005, result
 
 
+class _Node:
+    def __init__(self, rig: _ArmAfterFault, name: str) -> None:
+        self.rig, self.name = rig, name
+
+    def kill(self) -> None:
+        self.rig.calls.append(f"kill {self.name}")
+        self.rig.inject()
+
+    def pause(self) -> None:
+        self.rig.calls.append(f"pause {self.name}")
+        self.rig.inject()
+
+    def resume(self) -> None:
+        self.rig.calls.append(f"resume {self.name}")
+
+
+class _ReplaceableRig(_ArmAfterFault):
+    """A rig with nodes, which the harness's first ready() replaces with a new one (a rig that could not be
+    brought back)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.queries = 1  # no slow first query here
+        self.calls: list[str] = []
+        self.nodes = {n: _Node(self, n) for n in ("twin-node", "meca500-driver", "falcon-driver")}
+
+    def start_twin(self) -> None:
+        self.calls.append("start twin-node")
+
+    def start_driver(self) -> None:
+        self.calls.append("start meca500-driver")
+
+    def start_falcon(self) -> None:
+        self.calls.append("start falcon-driver")
+
+
+@pytest.mark.parametrize(
+    ("fault", "want"),
+    [
+        ("kill -9 twin", ["kill twin-node", "start twin-node"]),
+        ("SIGSTOP twin", ["pause twin-node", "resume twin-node"]),
+    ],
+)
+def test_a_fault_is_injected_into_and_recovered_on_the_rig_that_replaced_a_broken_one(fault, want):
+    old, new = _ReplaceableRig(), _ReplaceableRig()
+    fm = FaultMatrix(old, quiet_s=0.0)  # type: ignore[arg-type]
+
+    def ready(operator_stopped=False):
+        fm.rig = new  # the first call replaces the rig; the later ones find it ready
+
+    fm.ready = ready  # type: ignore[method-assign]
+    fm.waiting_for_operator = lambda: True  # type: ignore[method-assign]
+    fm.run(fault)
+    assert old.calls == [] and new.calls == want
+
+
 class _Approvals:
     """A stand-in for the rig's record of approvals: MOVE commands at ``q``, the last one at 9.9 s."""
 
