@@ -308,6 +308,18 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return False
 
 
+#: Zenoh's link batch and receive buffer (bytes) for every node of the product: our records are under
+#: 1 KB (a larger one is fragmented), and Zenoh's 64 KB default made a node's resident memory climb in
+#: 3-6 MB steps each time it was stopped and resumed while its peers kept sending (the soak's SIGSTOPs;
+#: a bare Zenoh pub/sub node: +15 to +18 MB over six 2 s stops with 64 KB, +3 MB with 8 KB)
+ZENOH_LINK_BATCH_BYTES = 8192
+#: the Zenoh configuration keys that carry it (the product's defaults: also drivers.bus_config.product_defaults)
+ZENOH_LINK_DEFAULTS = {
+    "transport/link/tx/batch_size": ZENOH_LINK_BATCH_BYTES,
+    "transport/link/rx/buffer_size": ZENOH_LINK_BATCH_BYTES,
+}
+
+
 def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = ()):
     """A zenoh.Config for peer mode on loopback only, scouting off.
 
@@ -324,6 +336,8 @@ def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = ()):
     cfg.insert_json5("scouting/gossip/enabled", "false")
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    for key, value in ZENOH_LINK_DEFAULTS.items():
+        cfg.insert_json5(key, json.dumps(value))
     return cfg
 
 

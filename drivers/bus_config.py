@@ -56,7 +56,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers import clock
-from drivers.bus import ZenohBus, is_loopback_endpoint
+from drivers.bus import ZENOH_LINK_DEFAULTS, ZenohBus, is_loopback_endpoint
 from drivers.wire import DEFAULT_PREFIX, Keys, RecordFlags, set_process_flags
 from drivers.zenoh_acl import NODE_ROLES, ROLES, ROUTER_ROLE, allowed_puts, common_name_for, lab_acl
 
@@ -226,6 +226,7 @@ def product_defaults(role: str) -> dict[str, Any]:
         "scouting/gossip/enabled": False,
         "listen/endpoints": [],
         "connect/endpoints": [],
+        **ZENOH_LINK_DEFAULTS,
     }
 
 
@@ -267,6 +268,9 @@ def plan_bus(
     for key, value in product_defaults(role).items():
         if _get(cfg, key) == _get(pristine, key):
             _set(cfg, key, value)
+    tx, rx = _get(cfg, "transport/link/tx/batch_size"), _get(cfg, "transport/link/rx/buffer_size")
+    if isinstance(tx, int) and isinstance(rx, int) and rx < tx:  # a file's larger batches: receive them whole
+        _set(cfg, "transport/link/rx/buffer_size", tx)
     mode = _get(cfg, "mode")
     if mode not in ("peer", "client", "router"):
         raise BusConfigError(f"{where}mode {mode!r} is not peer, client or router")

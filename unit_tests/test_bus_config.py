@@ -116,6 +116,18 @@ def test_the_file_wins_where_it_says_something_and_the_defaults_stay_elsewhere(t
     assert json.loads(cfg.get_json("listen/endpoints")) == []  # Zenoh's default would listen on every interface
 
 
+def test_every_node_uses_the_products_small_link_batches_unless_its_file_sets_its_own(tmp_path):
+    from drivers.bus import ZENOH_LINK_BATCH_BYTES, loopback_config
+
+    for cfg in (plan_bus("twin", listen=["tcp/127.0.0.1:7447"]).config, loopback_config(["tcp/127.0.0.1:7447"])):
+        assert json.loads(cfg.get_json("transport/link/tx/batch_size")) == ZENOH_LINK_BATCH_BYTES
+        assert json.loads(cfg.get_json("transport/link/rx/buffer_size")) == ZENOH_LINK_BATCH_BYTES
+    f = _write(tmp_path, "lab.json5", "{ transport: { link: { tx: { batch_size: 16384 } } } }")
+    cfg = plan_bus("twin", listen=["tcp/127.0.0.1:7447"], config_file=f).config
+    assert json.loads(cfg.get_json("transport/link/tx/batch_size")) == 16384
+    assert json.loads(cfg.get_json("transport/link/rx/buffer_size")) == 16384  # never smaller than a batch
+
+
 def test_a_broken_or_missing_file_is_named(tmp_path):
     bad = _write(tmp_path, "bad.json5", "{ mode: 'peer', listen: ")
     with pytest.raises(BusConfigError, match=r"--zenoh-config .*bad\.json5: not a valid Zenoh configuration"):
