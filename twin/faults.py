@@ -184,6 +184,8 @@ class FaultMatrix:
             self._ready(operator_stopped)
         except TimeoutError as e:
             self.rig_restart_causes.append(str(e).splitlines()[0])
+            if self._log_dir is not None:  # the whole story (the nodes' logs, what each last said), kept
+                (self.rig.log_dir / "restart-cause.txt").write_text(str(e))
             self.rig.close()
             self.rig_restarts += 1
             self.rig = self._new_rig(self._log_dir)
@@ -215,8 +217,14 @@ class FaultMatrix:
                     self.spurious_causes[cause] = self.spurious_causes.get(cause, 0) + 1
                 try:
                     rig.arm()
-                except RearmError:
-                    continue  # refused (the twin stopped it again at once): try again until the deadline
+                except RearmError as exc:
+                    # refused, or halted again at once: try again until the deadline. A halt after the
+                    # resume is a stop nobody injected: counted as spurious, by what the driver said
+                    if str(exc).startswith("halted again"):
+                        self.spurious_stops += 1
+                        cause = "after re-arm: " + str(exc).split(": ", 2)[1]
+                        self.spurious_causes[cause] = self.spurious_causes.get(cause, 0) + 1
+                    continue
                 self._armed_once = True
                 self._armed_at = time.monotonic()
                 operator_stopped = False

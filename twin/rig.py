@@ -408,6 +408,8 @@ class ShadowRig:
         with self._lock:
             status = self.received["status"][-1:]
             events = self.received["twin_event"][-8:]
+            state = self.received["state"][-1:]
+            robot_events = self.received["robot_event"][-8:]
         now = time.monotonic()
         for t, r in status:
             m = r.message
@@ -415,6 +417,15 @@ class ShadowRig:
         for t, r in events:
             m = r.message
             text += f"\n--- twin event {now - t:.2f} s ago: {m.kind}: {m.text}"
+        from drivers.wire import RobotFlags
+
+        for t, r in state:
+            flags = RobotFlags(r.message.flags)
+            names = " ".join(f.name.lower() for f in RobotFlags if f in flags and f.name) or "no flags"
+            text += f"\n--- robot state {now - t:.2f} s ago: {names}"
+        for t, r in robot_events:
+            m = r.message
+            text += f"\n--- robot event {now - t:.2f} s ago: {m.kind}: {m.text}"
         return text
 
     # ------------------------------------------------------------------ observation
@@ -471,6 +482,7 @@ class ShadowRig:
 
     def arm(self, timeout_s: float = 30.0) -> None:
         """The operator's re-arm: reset (robot error, twin latches), then resume; wait until armed."""
+        from drivers.meca500.controller import HALT_KINDS
         from drivers.wire import OperatorOp
 
         t0 = time.monotonic()
@@ -478,11 +490,19 @@ class ShadowRig:
             result = self.console.send(op, timeout_s=timeout_s)
             if not result.ok:
                 raise RearmError(f"operator {op.name} refused: {result.kind}: {result.text}")
-        self.wait(
-            lambda: any(r.message.flags & _flag("ARMED") for _, r in self.get("state", t0)),
-            "the driver armed",
-            timeout_s,
-        )
+        t_resumed = time.monotonic()
+
+        def armed_or_halted():
+            if any(r.message.flags & _flag("ARMED") for _, r in self.get("state", t0)):
+                return ("armed",)
+            # halted again before any state said armed (the driver's next tick found a fault): the
+            # re-arm did not take, and waiting for it would wait out the timeout
+            halts = [r.message for _, r in self.get("robot_event", t_resumed) if r.message.kind in HALT_KINDS]
+            return halts and ("halted", halts[0])
+
+        got = self.wait(armed_or_halted, "the driver armed", timeout_s)
+        if got[0] == "halted":
+            raise RearmError(f"halted again after the operator's resume: {got[1].kind}: {got[1].text}")
 
     def close(self) -> None:
         for n in reversed(self._all):
