@@ -203,6 +203,7 @@ class FaultMatrix:
             if n is None or not n.alive():
                 start()
         deadline = time.monotonic() + self.timeout_s
+        counted = False  # the stop being re-armed is counted as spurious already
         while True:
             st = rig.last("state")
             if st is None or not st.flags & RobotFlags.ARMED:
@@ -211,20 +212,21 @@ class FaultMatrix:
                     "every node up, waiting for the operator",
                     max(1.0, deadline - time.monotonic()),
                 )
-                if self._armed_once and not operator_stopped:
-                    self.spurious_stops += 1  # a stop nobody injected: a node descheduled past a staleness limit
-                    cause = _first_stop(rig, self._armed_at)
-                    self.spurious_causes[cause] = self.spurious_causes.get(cause, 0) + 1
+                if self._armed_once and not operator_stopped and not counted:
+                    # a stop nobody injected: a node descheduled past a staleness limit (once per stop,
+                    # however many re-arms it then takes)
+                    self._count_spurious(_first_stop(rig, self._armed_at))
+                    counted = True
                 try:
                     rig.arm()
                 except RearmError as exc:
                     # refused, or halted again at once: try again until the deadline. A halt after the
-                    # resume is a stop nobody injected: counted as spurious, by what the driver said
-                    if str(exc).startswith("halted again"):
-                        self.spurious_stops += 1
-                        cause = "after re-arm: " + str(exc).split(": ", 2)[1]
-                        self.spurious_causes[cause] = self.spurious_causes.get(cause, 0) + 1
+                    # resume is a stop nobody injected: counted as spurious (once), by what the driver said
+                    if str(exc).startswith("halted again") and not counted:
+                        self._count_spurious("after re-arm: " + str(exc).split(": ", 2)[1])
+                        counted = True
                     continue
+                counted = False
                 self._armed_once = True
                 self._armed_at = time.monotonic()
                 operator_stopped = False
@@ -248,6 +250,10 @@ class FaultMatrix:
                 raise TimeoutError(
                     f"the rig did not get to a moving, armed arm within {self.timeout_s} s\n{rig.logs()}"
                 )
+
+    def _count_spurious(self, cause: str) -> None:
+        self.spurious_stops += 1
+        self.spurious_causes[cause] = self.spurious_causes.get(cause, 0) + 1
 
     # ------------------------------------------------------------------ stop faults
 

@@ -151,6 +151,7 @@ from drivers.wire import (
     sender_id_for,
 )
 from ik import RcmSolver
+from twin.approvals import ApprovalHistory
 from twin.haptic_link import ABSOLUTE, FollowAnchors, HapticLink, HoldSpring
 from twin.observe import DeferredTickObserver, TickObserver, TickReport, gate_report
 from twin.step_policy import StepDecision, StepOutcome, decide_step
@@ -512,6 +513,8 @@ class TwinLoop:
         self._mirrored_key: tuple[int, int, int] | None = None  # (sender, session, seq) of the sample last mirrored
         self.stage = Stage.WAITING
         self.q_base: np.ndarray | None = None
+        #: the last approvals by seq: the arm is measured against the one the driver acknowledges
+        self.approval_history = ApprovalHistory()
         self._blocked_code: str | None = "START"
         self._last_verdict_pub = -math.inf
         self._last_status_pub = -math.inf
@@ -685,6 +688,7 @@ class TwinLoop:
         self.bus.publish(self.keys.approved_command, data)
         self.publish_s.append(time.perf_counter() - t)  # the transport's share of the tick (stats)
         self.q_base = np.array(qt)
+        self.approval_history.add(self.approval_encoder.last_seq, self.q_base, self._last_tick_ns or 0)
         self.approvals += 1
         return qt
 
@@ -1093,8 +1097,18 @@ class TwinLoop:
             if text is not None and cause is None:
                 cause = ("MIRROR_FAILED", text)
         measured = np.asarray(robot.message.q, dtype=np.float64) if fresh_robot and robot is not None else None
-        if self._latched is None and measured is not None and self.q_base is not None and cause is None:
-            err = float(np.max(np.abs(measured - self.q_base)))
+        if (
+            self._latched is None
+            and robot is not None
+            and measured is not None
+            and self.q_base is not None
+            and (cause is None)
+        ):
+            # against the approval the driver says it applied (not one still on its way: twin.approvals);
+            # the newest when that one is not held
+            oldest_ns = now_ns - int((self.config.valid_for_s + self.config.robot_stale_s) * 1e9)
+            acked = self.approval_history.get(robot.message.approved_seq, oldest_ns)
+            err = float(np.max(np.abs(measured - (self.q_base if acked is None else acked))))
             if err > self.config.divergence_rad:
                 self._latched = ("DIVERGED", divergence_text(err, self.config.divergence_rad))
         if self._latched is None and measured is not None and (cause is not None or self.q_base is None):
@@ -1131,11 +1145,13 @@ class TwinLoop:
                 self.send_stop(cause[0], measured)
             if measured is not None and self._latched is None:
                 self.q_base = measured.copy()
+                self.approval_history.clear()  # re-based: the arm is measured against what follows
             return self._done(t0, cause[0], None, None, (), force)
         # not blocked: both streams are fresh (see _block_cause)
         assert measured is not None and falcon is not None
         if self.q_base is None:
             self.q_base = measured.copy()
+            self.approval_history.clear()
         if self.stage is Stage.WAITING:
             if self.config.go_home and float(np.max(np.abs(measured - self.home_q))) > self.config.home_tolerance_rad:
                 self._set_stage(Stage.HOMING, "moving the arm to the scene's home pose under gate approval")

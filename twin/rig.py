@@ -410,10 +410,14 @@ class ShadowRig:
             events = self.received["twin_event"][-8:]
             state = self.received["state"][-1:]
             robot_events = self.received["robot_event"][-8:]
+            verdicts = self.received["verdict"][-3:]
         now = time.monotonic()
         for t, r in status:
             m = r.message
-            text += f"\n--- twin status {now - t:.2f} s ago: stage {m.stage}, blocked {m.blocked or '-'} ({m.detail})"
+            text += (
+                f"\n--- twin status {now - t:.2f} s ago: stage {m.stage}, phase {m.phase}, follow {m.follow}, "
+                f"blocked {m.blocked or '-'} ({m.detail}); {m.approvals} approvals, {m.rejections} rejections"
+            )
         for t, r in events:
             m = r.message
             text += f"\n--- twin event {now - t:.2f} s ago: {m.kind}: {m.text}"
@@ -423,6 +427,9 @@ class ShadowRig:
             flags = RobotFlags(r.message.flags)
             names = " ".join(f.name.lower() for f in RobotFlags if f in flags and f.name) or "no flags"
             text += f"\n--- robot state {now - t:.2f} s ago: {names}"
+        for t, r in verdicts:
+            m = r.message
+            text += f"\n--- gate verdict {now - t:.2f} s ago: {'ok' if m.ok else 'rejected'} {m.reasons or ''}"
         for t, r in robot_events:
             m = r.message
             text += f"\n--- robot event {now - t:.2f} s ago: {m.kind}: {m.text}"

@@ -207,3 +207,63 @@ def test_the_rigs_stream_since_a_time_is_exactly_what_a_full_scan_finds(lateness
     rig.received = {"state": entries}
     assert rig.get("state", since) == [(t, r) for t, r in entries if t >= since]
     assert rig.tail("state", 20) == entries[-20:]
+
+
+class _HaltedAfterResumeRig:
+    """A stand-in rig that is not armed, whose first ``halts`` re-arms the driver halts again at once
+    (RearmError "halted again ..."), and which is armed and moving after the next one."""
+
+    def __init__(self, halts: int) -> None:
+        from types import SimpleNamespace
+
+        self.halts, self.rearms = halts, 0
+        self.armed = False
+        alive = SimpleNamespace(alive=lambda: True)
+        self.nodes = {n: alive for n in ("twin-node", "meca500-driver", "falcon-driver")}
+        self._ns = SimpleNamespace
+        self.start_twin = self.start_driver = self.start_falcon = lambda: None  # every node is up
+
+    def last(self, name: str):
+        from drivers.wire import RobotFlags
+
+        assert name == "state"
+        return self._ns(flags=int(RobotFlags.ARMED) if self.armed else 0)
+
+    def get(self, name: str, since_s: float = -1.0) -> list:
+        if name == "status":
+            return [(time.monotonic(), self._ns(message=self._ns(stage="teleop", blocked="")))]
+        return []  # no stop event reported: the spurious stop's cause is "unreported"
+
+    def wait(self, predicate, what: str, timeout_s: float = 30.0):
+        return wait_until(predicate, timeout_s, what)
+
+    def arm(self) -> None:
+        from twin.rig import RearmError
+
+        self.rearms += 1
+        if self.rearms <= self.halts:
+            raise RearmError("halted again after the operator's resume: MONITORING_STALE: no new robot sample")
+        self.armed = True
+
+    def arm_moving(self) -> bool:
+        return self.armed
+
+    def logs(self) -> str:
+        return ""
+
+
+@pytest.mark.parametrize(
+    ("operator_stopped", "want"),
+    [
+        (False, {"unreported": 1}),  # a stop nobody injected, then two re-arms halted again: one stop
+        (True, {"after re-arm: MONITORING_STALE": 1}),  # after an injected fault: the halt after the resume
+    ],
+)
+def test_a_stop_that_takes_several_rearms_is_one_spurious_stop(operator_stopped, want):
+    rig = _HaltedAfterResumeRig(halts=2)
+    fm = FaultMatrix(rig, timeout_s=20.0)  # type: ignore[arg-type]
+    fm._armed_once = True
+    fm.waiting_for_operator = lambda: True  # type: ignore[method-assign]
+    fm._ready(operator_stopped=operator_stopped)
+    assert rig.rearms == 3 and rig.armed
+    assert fm.spurious_stops == 1 and fm.spurious_causes == want

@@ -36,6 +36,7 @@ from drivers.wire import (
     TwinStatus,
 )
 from haptics.field_file import baked_content_hash
+from twin.approvals import ApprovalHistory
 from twin.live import LiveConfig, LiveConfigError, Stage, TwinLoop, divergence_of
 from twin.meshtools import inside
 from twin.teleop import AlignMode, Phase
@@ -71,6 +72,7 @@ class Rig:
         self.falcon_enc, self.robot_enc = Encoder("falcon-driver", KEY), Encoder("meca500-driver", KEY)
         self.operator_enc = Encoder("operator", KEY)
         self.approved: list[ApprovedCommand] = []
+        self.approved_seqs: list[int] = []  # the record sequence number of each approval, as the driver sees it
         self.stops: list[ApprovedCommand] = []
         self.status: list[TwinStatus] = []
         self.events: list[Event] = []
@@ -87,8 +89,11 @@ class Rig:
         adec = Decoder(ApprovedCommand, KEY)
 
         def on_approval(b):
-            msg = adec.decode(b).message
+            rec = adec.decode(b)
+            msg = rec.message
             (self.stops if msg.action == ApprovalAction.STOP else self.approved).append(msg)
+            if msg.action != ApprovalAction.STOP:
+                self.approved_seqs.append(rec.seq)
 
         self.bus.subscribe(self.keys.approved_command, on_approval)
 
@@ -105,8 +110,10 @@ class Rig:
         t = time.monotonic_ns() - int(age_s * 1e9) if t_ns is None else t_ns
         self.bus.publish(self.keys.falcon_state, self.falcon_enc.encode(msg, t))
 
-    def arm(self, q, flags: int = READY, age_s: float = 0.0, qd=(0.0,) * 6, t_ns: int | None = None) -> None:
-        msg = RobotState(0.0, tuple(float(v) for v in q), tuple(qd), flags)
+    def arm(
+        self, q, flags: int = READY, age_s: float = 0.0, qd=(0.0,) * 6, t_ns: int | None = None, approved_seq: int = 0
+    ) -> None:
+        msg = RobotState(0.0, tuple(float(v) for v in q), tuple(qd), flags, 0, approved_seq)
         t = time.monotonic_ns() - int(age_s * 1e9) if t_ns is None else t_ns
         self.bus.publish(self.keys.robot_state, self.robot_enc.encode(msg, t))
 
@@ -304,6 +311,62 @@ def test_a_step_into_a_nogo_structure_is_never_approved(default_scene, safety_ga
     for a in rig.approved:
         assert not inside(colon, _tool_points(robot, np.array(a.q))).any()
     assert "GATE_REJECTED" in rig.kinds()
+
+
+def _lagging_arm_run(rig, scene, lag: int, acked: str, ticks: int = 120) -> list:
+    """Homing at 2 rad/s from 0.3 rad away, the measured arm ``lag`` approvals behind the newest (the
+    command path's latency on a moving arm). ``acked``: what the robot states say the driver applied:
+    "lagged" (the approval the arm is at), "none" (seq 0) or "ancient" (one that left the history)."""
+    q0 = np.asarray(scene.home_q) + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    now = time.monotonic_ns()
+    blocked = []
+    for i in range(ticks):
+        k = len(rig.approved) - 1 - lag
+        if k < 0:  # not yet at the first approval, but tracking it
+            q, seq = q0, (rig.approved_seqs[0] if rig.approved_seqs else 0)
+        else:
+            q, seq = np.array(rig.approved[k].q), rig.approved_seqs[k]
+        if acked == "none":
+            seq = 0
+        elif acked == "ancient" and k >= 0:
+            seq = rig.approved_seqs[0]
+        rig.arm(q, flags=READY | int(RobotFlags.MOTION_ENABLED), approved_seq=seq, t_ns=now + i * 2_000_000)
+        rig.falcon(tip_above_home(scene), t_ns=now + i * 2_000_000)
+        blocked.append(rig.tick(now + i * 2_000_000).blocked)
+    return blocked
+
+
+def test_an_arm_behind_approvals_the_driver_has_not_applied_yet_is_not_diverged(default_scene, safety_gate, world):
+    """The arm is measured against the approval the driver acknowledges (RobotState.approved_seq): 20
+    approvals of latency at 2 rad/s put it 0.08 rad behind the newest, but on the one it was sent."""
+    rig = Rig(default_scene, safety_gate, world, go_home=True, home_speed_rad_s=2.0, robot_stale_s=1.0)
+    blocked = _lagging_arm_run(rig, default_scene, lag=20, acked="lagged")
+    q = np.array([a.q for a in rig.approved])
+    assert np.max(np.abs(q[20:] - q[:-20])) > rig.loop.config.divergence_rad  # the lag went past the limit
+    assert "DIVERGED" not in blocked and not rig.stops
+
+
+@pytest.mark.parametrize("acked", ["none", "ancient"])
+def test_an_arm_behind_the_newest_approval_diverges_when_the_driver_acknowledges_none_the_twin_holds(
+    default_scene, safety_gate, world, acked
+):
+    """Without an acknowledged approval among the twin's recent ones (none, or one long gone), the arm
+    is measured against the newest approval, as the strict check always did."""
+    rig = Rig(default_scene, safety_gate, world, go_home=True, home_speed_rad_s=2.0, robot_stale_s=1.0)
+    rig.loop.approval_history = ApprovalHistory(capacity=16)  # "ancient": the first approval leaves it
+    blocked = _lagging_arm_run(rig, default_scene, lag=20, acked=acked)
+    assert "DIVERGED" in blocked and rig.stops
+
+
+def test_an_arm_far_from_the_approval_the_driver_acknowledges_diverges(rig, default_scene):
+    home = np.asarray(default_scene.home_q)
+    rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED))
+    rig.falcon(tip_above_home(default_scene))
+    assert rig.tick().approved is not None
+    pushed = home + np.array([0.08, 0, 0, 0, 0, 0])
+    rig.arm(pushed, flags=READY | int(RobotFlags.MOTION_ENABLED), approved_seq=rig.approved_seqs[-1])
+    rig.falcon(tip_above_home(default_scene))
+    assert rig.tick().blocked == "DIVERGED" and len(rig.stops) == 1
 
 
 def test_homing_moves_the_arm_to_home_under_gate_approval_then_teleop_starts(default_scene, safety_gate, world):
