@@ -38,7 +38,7 @@ from cryptography.hazmat.primitives import serialization
 from drivers import clock, wire
 from drivers.bus import ZenohBus
 from drivers.bus_config import role_config
-from drivers.meca500.mock import fault_request
+from drivers.meca500.mock import fetch_motion_record
 from drivers.wire import Decoder, Keys, OperatorOp, RobotFlags
 from hil_tests.conftest import PYTHON, NodeProcess, free_tcp_port, wait_for_port, wait_until
 from twin.console import OperatorConsole
@@ -341,7 +341,7 @@ class DriverRig:
         return node
 
     def motion(self, since_s: float) -> list:
-        return [np.asarray(q) for _, q in fault_request(self.fault_port, f"record {since_s}")["record"]]
+        return list(fetch_motion_record(self.fault_port, since_s)[:, 1:])
 
     def stop_driver(self) -> dict:
         self.driver.stop(timeout_s=10.0)

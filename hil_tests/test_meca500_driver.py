@@ -26,7 +26,7 @@ import pytest
 from drivers import wire
 from drivers.auth import AuthKey
 from drivers.bus import ZenohBus
-from drivers.meca500.mock import fault_request
+from drivers.meca500.mock import fault_request, fetch_motion_record
 from drivers.wire import (
     ApprovalAction,
     ApprovedCommand,
@@ -253,7 +253,7 @@ class Rig:
         return self.wait(found, f"event {kind}", timeout_s)
 
     def record(self, since_s: float) -> list:
-        return fault_request(self.fault_port, f"record {since_s}")["record"]
+        return [(r[0], r[1:]) for r in fetch_motion_record(self.fault_port, since_s).tolist()]
 
     def fault(self, line: str) -> None:
         assert fault_request(self.fault_port, line)["ok"]

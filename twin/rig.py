@@ -467,9 +467,9 @@ class ShadowRig:
 
     def motion_record(self, since_s: float) -> list:
         """The mock robot's own record of its joints: [(t_mono_s, q (6,) rad)]."""
-        from drivers.meca500.mock import fault_request
+        from drivers.meca500.mock.faults import fetch_motion_record
 
-        return [(t, np.asarray(q)) for t, q in fault_request(self.fault_port, f"record {since_s}")["record"]]
+        return [(float(r[0]), r[1:]) for r in fetch_motion_record(self.fault_port, since_s)]
 
     def fault(self, line: str) -> float:
         """Apply a mock-robot fault; returns when it took effect (the mock's CLOCK_MONOTONIC, s)."""

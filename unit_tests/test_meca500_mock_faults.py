@@ -128,3 +128,24 @@ def test_the_fault_server_offers_the_status_first_error(mock, homed):
         assert fault_request(server.port, "motion_error_status_first x")["ok"] is False
     finally:
         server.close()
+
+
+def test_the_motion_record_read_through_the_fault_server_is_the_mocks_own_bit_for_bit(mock, homed):
+    """``fetch_motion_record`` (one float64 buffer on the wire, not a JSON list per sample) gives every
+    tick of the window, its time and joints exactly as the mock holds them."""
+    from drivers.meca500.mock import fetch_motion_record
+    from twin.rig import wait_until
+
+    since = time.monotonic()
+    homed.send("MoveJoints(10,0,0,0,0,0)")
+    wait_until(lambda: mock.joints_deg()[0] > 9.9, T, "the move done")  # the window holds all of it
+    server = FaultServer(mock, 0)
+    try:
+        rows = fetch_motion_record(server.port, since)
+        want = [(t, q) for t, q, _ in mock.motion_record(since)]
+    finally:
+        server.close()
+    assert rows.shape[1] == 7 and len(rows) > 100
+    n = min(len(rows), len(want))  # the mock ticked on between the two reads
+    assert [(r[0], tuple(r[1:])) for r in rows[:n].tolist()] == want[:n]
+    assert len({tuple(r[1:]) for r in rows.tolist()}) > 1, "the window holds motion"

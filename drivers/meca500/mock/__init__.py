@@ -35,11 +35,12 @@ Layout:
 - :mod:`.commands`: the command table (parsing, argument checks, replies).
 - :mod:`.motion`: :class:`~.motion.SimulatedArm`, the robot's state, queue and motion.
 - :mod:`.pose`: the flange pose of a joint configuration and the inverse (the mock's IK).
-- :mod:`.faults`: :class:`Faults`, :class:`FaultServer` and :func:`fault_request`.
+- :mod:`.faults`: :class:`Faults`, :class:`FaultServer`, :func:`fault_request` and
+  :func:`fetch_motion_record`.
 - :mod:`.node`: ``pcnl-twin mock-meca500``, the mock as a stand-alone process.
 """
 
-from .faults import Faults, FaultServer, fault_request
+from .faults import Faults, FaultServer, fault_request, fetch_motion_record
 from .server import MockMeca500
 
-__all__ = ["FaultServer", "Faults", "MockMeca500", "fault_request"]
+__all__ = ["FaultServer", "Faults", "MockMeca500", "fault_request", "fetch_motion_record"]

@@ -3,17 +3,23 @@
 :class:`Faults` holds the switches a test flips at run time on an in-process mock. For a mock in
 another process (``pcnl-twin mock-meca500 --fault-port F``), :class:`FaultServer` exposes the same
 switches, and the fault injections of :class:`~drivers.meca500.mock.server.MockMeca500`, as one text
-line per request on a loopback TCP port; :func:`fault_request` sends one.
+line per request on a loopback TCP port; :func:`fault_request` sends one, and
+:func:`fetch_motion_record` reads the arm's motion record.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import socket
 import threading
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ik.params import N_JOINTS
 
 if TYPE_CHECKING:
     from .server import MockMeca500
@@ -40,7 +46,10 @@ class FaultServer:
     Requests: ``latency <s>``, ``monitoring on|drop|freeze``, ``refuse on|off``,
     ``disconnect``, ``motion_error [code]``, ``motion_error_status_first [code [delay_s]]``
     (:meth:`MockMeca500.inject_motion_error_status_first`), ``safety_stop on|off``,
-    ``record <since_mono_s>`` (the motion record as ``[[t, [q...]], ...]``),
+    ``record <since_mono_s>`` (the motion record's rows ``t, q (6)`` as base64 of little-endian
+    float64, ``rows_f64_b64``: one buffer, not a Python object per sample: the harness asks for
+    seconds of 1 kHz record after every fault, and a reply built of lists and floats raised the
+    mock's resident memory by 1-2 MB in steps that it never gave back),
     ``status`` (the 2007 tuple and joints).
     """
 
@@ -81,7 +90,8 @@ class FaultServer:
                 m.inject_safety_stop(rest[0] == "on")
             elif op == "record":
                 since = float(rest[0]) if rest else 0.0
-                return {"ok": True, "record": [[t, list(q)] for t, q, _ in m.motion_record(since)]}
+                rows = np.ascontiguousarray(m.motion_rows(since)[:, : 1 + N_JOINTS], dtype="<f8")
+                return {"ok": True, "rows_f64_b64": base64.b64encode(rows.tobytes()).decode("ascii")}
             elif op == "status":
                 return {"ok": True, "status": list(m.status()), "joints_deg": m.joints_deg()}
             else:
@@ -112,6 +122,16 @@ class FaultServer:
         self._stop.set()
         self._thread.join(timeout=2.0)
         self._srv.close()
+
+
+def fetch_motion_record(port: int, since_s: float, timeout_s: float = 5.0) -> np.ndarray:
+    """The mock's motion record since ``since_s`` (CLOCK_MONOTONIC, s) from its fault server: one row
+    per engine tick, ``t_mono_s, q (6, rad)``, oldest first."""
+    reply = fault_request(port, f"record {since_s!r}", timeout_s)
+    if not reply.get("ok"):
+        raise RuntimeError(f"the mock's fault server refused the motion record: {reply}")
+    flat = np.frombuffer(base64.b64decode(reply["rows_f64_b64"]), dtype="<f8")
+    return flat.reshape(-1, 1 + N_JOINTS).astype(np.float64)
 
 
 def fault_request(port: int, line: str, timeout_s: float = 5.0) -> dict:

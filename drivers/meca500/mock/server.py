@@ -113,9 +113,12 @@ class MockMeca500:
 
     def motion_record(self, since_s: float = 0.0) -> list[tuple[float, tuple, tuple]]:
         """(t_mono_s, q rad, qd rad/s) per engine tick, oldest first."""
+        return record_ticks(self.motion_rows(since_s))
+
+    def motion_rows(self, since_s: float = 0.0):
+        """The same as one array, a row per tick: t_mono_s, q (6, rad), qd (6, rad/s)."""
         with self._lock:  # found by bisection: a query of the recent past costs its length, not the record's
-            rows = self.arm.record.rows_since(since_s)
-        return record_ticks(rows)
+            return self.arm.record.rows_since(since_s)
 
     def drop_connection(self) -> None:
         """Sudden disconnect: the socket is shut down without any message."""
