@@ -508,6 +508,8 @@ class TwinLoop:
         self._latched: tuple[str, str] | None = None  # DIVERGED / MEASURED_UNSAFE until the operator resets
         self._session_events: list[tuple[str, str]] = []
         self._field_throttle = Throttle(1.0)
+        #: ticks whose IK step did not converge (the arm held): counted, and reported once an interval
+        self._ik_throttle = Throttle(config.event_interval_s)
         self._operator_throttle = Throttle(config.event_interval_s)
         self._last_operator_refusal = ""  # why the newest refused operator command was refused (bus thread)
         self._mirrored_key: tuple[int, int, int] | None = None  # (sender, session, seq) of the sample last mirrored
@@ -1179,7 +1181,20 @@ class TwinLoop:
         self._follow_note(step.follow)
         if step.event:
             kind = step.event.split(":", 1)[0]
-            if kind != "IK_FAILED":
+            if kind == "IK_FAILED":
+                # the arm holds where the tool cannot reach: say so (a trainee or trainer sees why nothing
+                # moves), once an interval, with what the solver got to
+                n = self._ik_throttle.report(now_s)
+                if n is not None:
+                    self.event(
+                        Severity.WARNING,
+                        "IK_FAILED",
+                        f"the tool cannot reach the tip the grip asks for; the arm holds ({n} tick(s) since "
+                        f"the last report; tip error {step.tip_error_m * 1e3:.2f} mm, constraint error "
+                        f"{step.rcm_error_m * 1e3:.2f} mm)",
+                        n,
+                    )
+            else:
                 self.event(Severity.INFO if kind in ("ENGAGED", "RELEASED") else Severity.WARNING, kind, step.event)
         rcm = step.rcm_point if step.phase is Phase.RCM else None
         if step.q_request is None:
@@ -1388,6 +1403,7 @@ class TwinLoop:
             "approvals": self.approvals,
             "rejections": self.rejections,
             "holds": self.holds,
+            "ik_failures": self._ik_throttle.total,
             "overruns": self.overruns,
             "tick_errors": self.tick_errors,
             "rejected_records": self.rejected_records,

@@ -1136,3 +1136,34 @@ def test_the_operator_command_line_takes_a_value_for_scale_only(capsys):
     assert main(["operator", "scale"]) == 2
     assert main(["operator", "reset", "0.5"]) == 2
     assert "'scale' takes one value" in capsys.readouterr().err
+
+
+def test_a_tip_the_tool_cannot_reach_holds_the_arm_and_says_so_once_an_interval(rig, default_scene):
+    """An IK step that does not converge requests nothing (the arm holds), is counted, and is reported
+    as IK_FAILED at most once per event interval, with the count and what the solver got to."""
+    import dataclasses
+
+    solver = rig.loop.teleop.solver
+    real = solver.solve_free
+
+    def failing(*args, **kw):
+        return dataclasses.replace(real(*args, **kw), converged=False, tip_error=0.0123)
+
+    solver.solve_free = failing
+    home = np.asarray(default_scene.home_q)
+    t0 = time.monotonic_ns()
+    for i in range(50):  # 0.1 s of ticks, inside one 0.2 s event interval
+        t = t0 + i * 2_000_000
+        rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED), t_ns=t)
+        rig.falcon(tip_above_home(default_scene, 0.01), t_ns=t)
+        rig.tick(t)
+    assert rig.approved and all(np.array_equal(a.q, home) for a in rig.approved)  # held where it was
+    reports = [e for e in rig.events if e.kind == "IK_FAILED"]
+    assert len(reports) == 1 and "tip error 12.30 mm" in reports[0].text and "the arm holds" in reports[0].text
+    assert rig.loop.stats()["ik_failures"] == 50
+    t = t0 + 60 * 2_000_000  # the next interval: the count since the last report
+    rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED), t_ns=t + 400_000_000)
+    rig.falcon(tip_above_home(default_scene, 0.01), t_ns=t + 400_000_000)
+    rig.tick(t + 400_000_000)
+    reports = [e for e in rig.events if e.kind == "IK_FAILED"]
+    assert len(reports) == 2 and "(50 tick(s) since the last report" in reports[1].text
