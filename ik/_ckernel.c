@@ -17,7 +17,7 @@
  * by ik.rcm from ik.params.
  *
  * Kernel(alpha, a, d, offset, tool_dir, tool_a, half_range, mid, ups_max)
- * Kernel.run(tip_d, c_d, dc, tool_length, ups, q, k, mu, tol_m, emax, n_max)
+ * Kernel.run(tip_d, c_d, dc, tool_length, ups, q, k, mu, tol_m, emax, n_max, ups_rest, k0, cap)
  *     -> (q_bytes, ups, converged, iterations, tip_error, rcm_error)
  *
  * q_bytes is the best iterate's joints as 6 native doubles (the caller wraps
@@ -181,9 +181,12 @@ task_jacobian(const double tip[3], const double cpt[3], double org[NJ][3], doubl
 }
 
 /* ik.dls.dls_step: du = k Jc^T (Jc Jc^T + mu I)^-1 e, Jc = J diag(dd)
- * (eqs. 12-18), with the sums in the generated code's order. */
+ * (eqs. 12-18), with the sums in the generated code's order.
+ * With dev (ups - ups_rest, else NULL), the posture term of ik.dls.posture_step is added:
+ * -k0 (I - Jc^T A^-1 Jc) dev, its largest component clamped to cap. */
 static void
-dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, double k, double du[NJ])
+dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, double k, double du[NJ],
+         const double *dev, double k0, double cap)
 {
     double c[6][NJ], A[6][6], L[6][6], il[6], y[6], z[6];
     for (int r = 0; r < 6; r++)
@@ -226,6 +229,40 @@ dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, dou
             s = s + c[r][i] * z[r];
         du[i] = k * s;
     }
+    if (dev == NULL)
+        return;
+    /* the posture term: w = Jc dev; A z2 = w (the same factor); n = -k0 (dev - Jc^T z2) */
+    double w[6], y2[6], z2[6], nd[NJ], big = 0.0;
+    for (int r = 0; r < 6; r++) {
+        double s = c[r][0] * dev[0];
+        for (int m = 1; m < NJ; m++)
+            s = s + c[r][m] * dev[m];
+        w[r] = s;
+    }
+    for (int i = 0; i < 6; i++) {
+        double s = w[i];
+        for (int m = 0; m < i; m++)
+            s = s - L[i][m] * y2[m];
+        y2[i] = s * il[i];
+    }
+    for (int i = 5; i >= 0; i--) {
+        double s = y2[i];
+        for (int m = i + 1; m < 6; m++)
+            s = s - L[m][i] * z2[m];
+        z2[i] = s * il[i];
+    }
+    for (int i = 0; i < NJ; i++) {
+        double s = c[0][i] * z2[0];
+        for (int r = 1; r < 6; r++)
+            s = s + c[r][i] * z2[r];
+        nd[i] = -k0 * (dev[i] - s);
+        double a = fabs(nd[i]);
+        if (a > big)
+            big = a;
+    }
+    double scale = big > cap ? cap / big : 1.0;
+    for (int i = 0; i < NJ; i++)
+        du[i] = du[i] + nd[i] * scale;
 }
 
 /* ------------------------------------------------------------------ run() */
@@ -233,8 +270,8 @@ dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, dou
 static PyObject *
 Kernel_run(KernelObject *K, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 11) {
-        PyErr_Format(PyExc_TypeError, "run() takes 11 arguments (tip_d, c_d, dc, tool_length, ups, q, k, mu, tol_m, emax, n_max), got %zd", nargs);
+    if (nargs != 14) {
+        PyErr_Format(PyExc_TypeError, "run() takes 14 arguments (tip_d, c_d, dc, tool_length, ups, q, k, mu, tol_m, emax, n_max, ups_rest, k0, cap), got %zd", nargs);
         return NULL;
     }
     double tip_d[3], c_d[3], dc, Lt, ups[NJ], q[NJ], k, mu, tol, emax;
@@ -252,6 +289,10 @@ Kernel_run(KernelObject *K, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     n_max = PyLong_AsLongLong(args[10]);
     if (n_max == -1 && PyErr_Occurred())
+        return NULL;
+    double ups_rest[NJ], k0 = 0.0, cap = 0.0, dev[NJ];
+    int posture = args[11] != Py_None;
+    if (posture && (read_doubles(args[11], ups_rest, NJ, "ups_rest") || read_double(args[12], &k0) || read_double(args[13], &cap)))
         return NULL;
 
     const double tol2 = tol * tol, UPS_MAX = K->ups_max;
@@ -292,7 +333,11 @@ Kernel_run(KernelObject *K, PyObject *const *args, Py_ssize_t nargs)
         task_jacobian(tip, cpt, org, zax, J);
         for (int i = 0; i < NJ; i++)
             dd[i] = K->hr[i] / (1.0 + ups[i] * ups[i]); /* eq. 14 */
-        dls_step(J, dd, e, mu, k, du);                   /* eqs. 12-18 */
+        int pull = posture && it == 1; /* the posture term: once a solve (a tick's share, however many iterations) */
+        if (pull)
+            for (int i = 0; i < NJ; i++)
+                dev[i] = ups[i] - ups_rest[i];
+        dls_step(J, dd, e, mu, k, du, pull ? dev : NULL, k0, cap); /* eqs. 12-18 (+ posture) */
         for (int i = 0; i < NJ; i++) {
             double u = ups[i] + du[i];
             if (u > UPS_MAX)
@@ -343,7 +388,7 @@ Kernel_run(KernelObject *K, PyObject *const *args, Py_ssize_t nargs)
 
 static PyMethodDef Kernel_methods[] = {
     {"run", (PyCFunction)(void (*)(void))Kernel_run, METH_FASTCALL,
-     "run(tip_d, c_d, dc, tool_length, ups, q, k, mu, tol_m, emax, n_max) -> "
+     "run(tip_d, c_d, dc, tool_length, ups, q, k, mu, tol_m, emax, n_max, ups_rest, k0, cap) -> "
      "(q_bytes, ups, converged, iterations, tip_error, rcm_error): the loop of RcmSolver._run (eqs. 10-18)."},
     {NULL, NULL, 0, NULL},
 };

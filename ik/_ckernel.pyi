@@ -30,6 +30,9 @@ class Kernel:
         tol_m: float,
         emax: float,
         n_max: int,
+        ups_rest: Sequence[float] | None,
+        k0: float,
+        cap: float,
         /,
     ) -> tuple[bytes, tuple[float, ...], bool, int, float, float]:
         """(q_bytes, ups, converged, iterations, tip_error, rcm_error): the loop of RcmSolver._run (eqs. 10-18)."""

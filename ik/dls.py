@@ -66,3 +66,65 @@ def dls_step_reference(
     Jc = np.asarray(J, dtype=float) * np.asarray(dd, dtype=float)[None, :]
     A = Jc @ Jc.T + mu * np.eye(len(e))
     return tuple(k * (Jc.T @ np.linalg.solve(A, np.asarray(e, dtype=float))))
+
+
+def posture_step(
+    J: Sequence[Sequence[float]], dd: Sequence[float], mu: float, dev: Sequence[float], k0: float, cap: float
+) -> list[float]:
+    """The posture term added to :func:`dls_step` when the solver has a rest posture.
+
+    ``-k0 (I - Jc^T (Jc Jc^T + mu I)^-1 Jc) dev`` with ``Jc = J diag(dd)`` and ``dev = ups - ups_rest``
+    (the saturated coordinates' distance from the rest posture), its largest component clamped to
+    ``cap``. The projector is the damped one of eqs. 12-18, so the term moves the joints (almost)
+    only where the task does not see it: the tool's roll about its own axis, which neither task point
+    constrains. Without it that one free direction drifts: the pseudo-inverse is not cyclic (a tip
+    moved round a closed path does not bring the joints back), and the wrist winds up lap after lap.
+    The sums are in ik/_ckernel.c's order (the kernel gives the same bits)."""
+    n = N
+    c = [[J[r][m] * dd[m] for m in range(n)] for r in range(n)]
+    A = [[0.0] * n for _ in range(n)]
+    for r in range(n):
+        for cc in range(r + 1):
+            s = c[r][0] * c[cc][0]
+            for m in range(1, n):
+                s = s + c[r][m] * c[cc][m]
+            A[r][cc] = s + mu if r == cc else s
+    L = [[0.0] * n for _ in range(n)]
+    il = [0.0] * n
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i][j]
+            for m in range(j):
+                s = s - L[i][m] * L[j][m]
+            if i == j:
+                L[i][i] = math.sqrt(s) if s > 0.0 else 1e-150
+                il[i] = 1.0 / L[i][i]
+            else:
+                L[i][j] = s * il[j]
+    w = []
+    for r in range(n):
+        s = c[r][0] * dev[0]
+        for m in range(1, n):
+            s = s + c[r][m] * dev[m]
+        w.append(s)
+    y = [0.0] * n
+    for i in range(n):
+        s = w[i]
+        for m in range(i):
+            s = s - L[i][m] * y[m]
+        y[i] = s * il[i]
+    z = [0.0] * n
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for m in range(i + 1, n):
+            s = s - L[m][i] * z[m]
+        z[i] = s * il[i]
+    nd = []
+    for i in range(n):
+        s = c[0][i] * z[0]
+        for r in range(1, n):
+            s = s + c[r][i] * z[r]
+        nd.append(-k0 * (dev[i] - s))
+    big = max(abs(v) for v in nd)
+    scale = cap / big if big > cap else 1.0
+    return [v * scale for v in nd]

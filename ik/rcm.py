@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .dls import dls_step
+from .dls import dls_step, posture_step
 from .kinematics import (
     TOOL_DIR6,
     FloatArray,
@@ -206,6 +206,14 @@ class RcmSolver:
     tip in phase 1. ``backend``: ``"auto"`` (the C kernel if it is built and
     ``PCNL_IK_PURE_PYTHON`` is not 1, else Python), ``"c"`` (ImportError if
     the kernel is not built) or ``"python"``; ``self.backend`` is the one in use.
+
+    ``posture_q`` (rad, optional): a rest posture. The first iteration of each solve then
+    adds :func:`ik.dls.posture_step`, a pull toward it projected out of the task (gain
+    ``posture_gain``, at most ``posture_step_max`` in the saturated coordinates: once a solve,
+    so that a tick's share of it does not grow with the iterations it takes). Not in the
+    paper: it keeps the one joint direction the two task points leave free (the tool's roll)
+    from drifting when the tip goes round closed paths (the wrist wound up until the solution
+    flipped to another arm configuration). None: eqs. 10-18 alone.
     """
 
     def __init__(
@@ -220,6 +228,9 @@ class RcmSolver:
         max_task_step_m: float = 0.05,
         free_height_m: float = 0.02,
         backend: str = "auto",
+        posture_q: Iterable[float] | None = None,
+        posture_gain: float = 0.002,
+        posture_step_max: float = 1e-4,
     ) -> None:
         self.robot = robot if robot is not None else Meca500()
         if not isinstance(limits, JointLimits):
@@ -230,6 +241,8 @@ class RcmSolver:
             ("tol_m", tol_m),
             ("max_task_step_m", max_task_step_m),
             ("free_height_m", free_height_m),
+            ("posture_gain", posture_gain),
+            ("posture_step_max", posture_step_max),
         ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v}")
@@ -250,6 +263,15 @@ class RcmSolver:
         self._hi = list(limits.upper)
         self._half_range = [(hi - lo) / math.pi for lo, hi in zip(self._lo, self._hi, strict=True)]
         self._mid = [0.5 * (hi + lo) for lo, hi in zip(self._lo, self._hi, strict=True)]
+        self.posture_gain = float(posture_gain)
+        self.posture_step_max = float(posture_step_max)
+        self._ups_rest: list[float] | None = None
+        if posture_q is not None:
+            rest = _vec6(posture_q, "posture_q")
+            self._ups_rest = [
+                joint_to_ups(clamp_inside(rest[i], self._lo[i], self._hi[i]), self._lo[i], self._hi[i])
+                for i in range(6)
+            ]
         # (q array, q list, ups) of the last answer: the warm start of eq. 11 without a tan/atan round trip.
         self._warm: tuple[FloatArray, list[float], list[float] | tuple[float, ...]] | None = None
         # (q, frame-6 origin, R6, tip) of each seed configuration, built on the first cold restart
@@ -386,7 +408,20 @@ class RcmSolver:
             q = None  # the kernel applies eq. 11
         n_max = self.max_iterations if max_iterations is None else int(max_iterations)
         qb, ups_best, converged, it, tip_err, rcm_err = self._kernel.run(
-            tip_d, c_d, dc, self.robot.tool_length, ups, q, self.k, self.mu, self.tol_m, self.max_task_step_m, n_max
+            tip_d,
+            c_d,
+            dc,
+            self.robot.tool_length,
+            ups,
+            q,
+            self.k,
+            self.mu,
+            self.tol_m,
+            self.max_task_step_m,
+            n_max,
+            self._ups_rest,
+            self.posture_gain,
+            self.posture_step_max,
         )
         q_arr = _frombuffer(qb)  # read-only: a view of immutable bytes
         self._warm = (q_arr, q_arr.tolist(), ups_best)
@@ -414,6 +449,7 @@ class RcmSolver:
             ups = [joint_to_ups(clamp_inside(q0[i], lo[i], hi[i]), lo[i], hi[i]) for i in range(6)]
             q = [hr[i] * atan(ups[i]) + mid[i] for i in range(6)]
         k, mu, tol2 = self.k, self.mu, self.tol_m * self.tol_m
+        ups_rest, k0, cap = self._ups_rest, self.posture_gain, self.posture_step_max
         emax = self.max_task_step_m
         n_max = self.max_iterations if max_iterations is None else int(max_iterations)
         best = None
@@ -449,6 +485,9 @@ class RcmSolver:
             J = task_jacobian_rows(tip, cpt, origins, zaxes)
             dd = [hr[i] / (1.0 + ups[i] * ups[i]) for i in range(6)]  # eq. 14
             du = dls_step(J, dd, e, mu, k)  # eqs. 12-18
+            if ups_rest is not None and it == 1:  # the posture term, once a solve (see the class docstring)
+                pn = posture_step(J, dd, mu, [ups[i] - ups_rest[i] for i in range(6)], k0, cap)
+                du = tuple(du[i] + pn[i] for i in range(6))
             new_ups = []
             for i in range(6):
                 u = ups[i] + du[i]

@@ -150,12 +150,20 @@ from drivers.wire import (
     clip_utf8,
     sender_id_for,
 )
-from ik import RcmSolver
 from twin.approvals import ApprovalHistory
 from twin.haptic_link import ABSOLUTE, FollowAnchors, HapticLink, HoldSpring
 from twin.observe import DeferredTickObserver, TickObserver, TickReport, gate_report
 from twin.step_policy import StepDecision, StepOutcome, decide_step
-from twin.teleop import AlignMode, FollowConfig, FollowError, FollowState, FollowUpdate, Phase, Teleop
+from twin.teleop import (
+    AlignMode,
+    FollowConfig,
+    FollowError,
+    FollowState,
+    FollowUpdate,
+    Phase,
+    Teleop,
+    teleop_solver,
+)
 
 if TYPE_CHECKING:
     from twin.gate import Verdict
@@ -443,7 +451,7 @@ class TwinLoop:
         self.keys = keys
         self.robot = scene.robot()
         self.teleop = Teleop(
-            RcmSolver(self.robot, scene.limits),
+            teleop_solver(self.robot, scene.limits, scene.home_q),
             scene.port.center_m,
             period_s=config.period_s,
             follow=config.follow_config(),

@@ -70,12 +70,12 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ik import Meca500, RcmSolver, point_to_segment_distance
+from ik import Meca500, point_to_segment_distance
 from twin.assessment import TrialScore, score_trial
 from twin.observe import Joints, TickObserver, TickReport, Vec3, gate_report
 from twin.recording.writer import TOPIC_TRIAL_BEGIN, TOPIC_TRIAL_END
 from twin.step_policy import StepOutcome, decide_step
-from twin.teleop import FollowConfig, FollowState, Phase, Teleop
+from twin.teleop import FollowConfig, FollowState, Phase, Teleop, teleop_solver
 from twin.trainee import SimulatedTrainee, TraineeParams
 
 if TYPE_CHECKING:
@@ -297,7 +297,7 @@ def run_rehearsal(
         raise ValueError(f"clock_start_s must be finite and >= 0, got {clock_start_s}")
     dt = 1.0 / float(rate_hz)
     robot = Meca500(scene.tool_length_m)
-    solver = RcmSolver(robot, scene.limits)
+    solver = teleop_solver(robot, scene.limits, scene.home_q)
     port = np.asarray(scene.port.center_m, float)
     teleop = Teleop(solver, port, period_s=dt, follow=follow)
     teleop.follow.enable()

@@ -366,6 +366,14 @@ class FollowMode:
         return clutch_hold_force(grip_m, self.clutch_point_m, c.hold_stiffness_n_m, c.hold_max_n)
 
 
+def teleop_solver(robot, limits, rest_q) -> RcmSolver:
+    """The IK both loops teleoperate with: :class:`ik.RcmSolver` with the scene's home pose as its
+    rest posture, so that the tool's free roll does not wind the wrist up over closed paths (the
+    solver's ``posture_q``; measured: a tip circling 20 mm at 5 s a lap turned joints 4 and 6 by
+    0.7 rad in 275 s, then flipped to another arm configuration)."""
+    return RcmSolver(robot, limits, posture_q=rest_q)
+
+
 @dataclass(frozen=True)
 class TeleopStep:
     """One step's outcome. ``q_request`` is None when nothing should be requested."""

@@ -59,6 +59,10 @@ def backend(request):
     return request.param
 
 
+#: the rest postures the agreement tests run with: none (eqs. 10-18 alone) and a home-like pose
+POSTURES = {"none": None, "home": (-0.155, 0.058, -0.162, 0.0, 0.104, -1.571)}
+
+
 def pair(limits=DEFAULT_LIMITS, **kw) -> tuple[RcmSolver, RcmSolver]:
     return RcmSolver(Meca500(), limits, backend="c", **kw), RcmSolver(Meca500(), limits, backend="python", **kw)
 
@@ -108,21 +112,23 @@ def test_cold_solves_with_restarts_agree_with_the_python_loop(needs_kernel, limi
     fractions=st.lists(joint_fraction, min_size=6, max_size=6),
     dc=st.floats(0.0, 0.15),
     q0=st.lists(st.floats(-4.0, 4.0), min_size=6, max_size=6),
+    posture=st.sampled_from(sorted(POSTURES)),
 )
-def test_cold_solves_agree_with_the_python_loop(needs_kernel, limits, fractions, dc, q0):
+def test_cold_solves_agree_with_the_python_loop(needs_kernel, limits, fractions, dc, q0, posture):
     lim = LIMITS[limits]
     q_true = lim.lower_array + np.array(fractions) * (lim.upper_array - lim.lower_array)
     robot = Meca500()
     tip, c = robot.tip(q_true), robot.point_on_tool(q_true, dc)
-    sc, sp = pair(lim)
+    sc, sp = pair(lim, posture_q=POSTURES[posture])
     assert_same(sc.solve(tip, c, q0), sp.solve(tip, c, q0))
     assert_same(sc.solve_free(tip, q0), sp.solve_free(tip, q0))
 
 
+@pytest.mark.parametrize("posture", sorted(POSTURES))
 @pytest.mark.parametrize("limits", sorted(LIMITS))
-def test_warm_tracking_agrees_step_by_step(needs_kernel, limits):
+def test_warm_tracking_agrees_step_by_step(needs_kernel, limits, posture):
     rng = np.random.default_rng(5)
-    sc, sp = pair(LIMITS[limits])
+    sc, sp = pair(LIMITS[limits], posture_q=POSTURES[posture])
     for _ in range(6):
         start = ENTRY + np.r_[rng.uniform(-0.005, 0.005, 2), -rng.uniform(0.02, 0.04)]
         qc = qp = sp.solve(start, ENTRY, sp.solve_free(ENTRY + [0, 0, 0.01], UPRIGHT_GUESS_Q).q).q
@@ -218,10 +224,12 @@ def test_the_kernel_takes_its_geometry_from_the_arguments(needs_kernel):
 
 def test_kernel_rejects_malformed_arguments(needs_kernel):
     k = RcmSolver(backend="c")._kernel
-    good = ([0.1, 0.0, 0.2], [0.1, 0.0, 0.3], 0.05, 0.15, [0.0] * 6, None, 1.0, 1e-6, 1e-7, 0.05, 10)
+    good = ([0.1, 0.0, 0.2], [0.1, 0.0, 0.3], 0.05, 0.15, [0.0] * 6, None, 1.0, 1e-6, 1e-7, 0.05, 10, None, 0.0, 0.0)
     assert k.run(*good)[3] >= 0
-    with pytest.raises(TypeError, match="11 arguments"):
+    with pytest.raises(TypeError, match="14 arguments"):
         k.run(*good[:-1])
+    with pytest.raises(ValueError, match="ups_rest must have 6 values"):
+        k.run(*good[:11], [0.0] * 5, 0.002, 1e-4)
     with pytest.raises(ValueError, match="ups must have 6 values"):
         k.run(*good[:4], [0.0] * 5, *good[5:])
     with pytest.raises(TypeError):

@@ -361,3 +361,42 @@ def test_a_tick_shorter_than_the_period_moves_the_tip_proportionally_less(teleop
     tip = robot.tip(q)
     s = teleop.step(tip + [0.05, 0, 0], q, dt_s=0.001)
     assert np.linalg.norm(robot.tip(s.q_request) - tip) == pytest.approx(teleop.max_tip_speed_m_s * 0.001, abs=1e-6)
+
+
+def _circle_laps(teleop, scene, laps: int) -> np.ndarray:
+    """The tip led round the mock hand's circle (20 mm, 5 s a lap) in the free phase, a perfect arm;
+    the joints after every lap."""
+    from drivers.falcon.mapping import DEFAULT_MAPPING
+    from drivers.falcon.node import CIRCLE_PERIOD_S, CIRCLE_RADIUS_M
+
+    teleop.follow.enable()  # ALIGNING: the tip catches up with the grip (a circling grip is never still)
+    q = np.asarray(scene.home_q, dtype=float)
+    w, r, per_lap = 2 * math.pi / CIRCLE_PERIOD_S, CIRCLE_RADIUS_M, round(CIRCLE_PERIOD_S / teleop.period_s)
+    after = []
+    for i in range(laps * per_lap + 1):
+        t = i * teleop.period_s
+        grip = DEFAULT_MAPPING.to_workspace([r * math.sin(w * t), r * (1 - math.cos(w * t)), 0.125])
+        step = teleop.operate(grip, q, t)
+        assert step.q_request is not None, f"the IK failed at {t:.3f} s"
+        q = np.asarray(step.q_request)
+        if i % per_lap == 0:
+            after.append(q)
+    return np.array(after)
+
+
+def test_a_tip_led_round_a_closed_path_brings_the_joints_back_lap_after_lap(default_scene):
+    """The teleoperation IK has the scene's home pose as its rest posture: over ten laps of a circle the
+    joints return to where the first lap left them (six laps). The paper's IK alone (no rest posture) is not
+    cyclic: the free roll winds joints 4 and 6 up a little every lap (the soak's arm flipped to another
+    configuration after some 55 laps)."""
+    from twin.teleop import teleop_solver
+
+    port = default_scene.port.center_m
+    with_rest = _circle_laps(
+        Teleop(teleop_solver(default_scene.robot(), default_scene.limits, default_scene.home_q), port),
+        default_scene,
+        6,
+    )
+    alone = _circle_laps(Teleop(RcmSolver(default_scene.robot(), default_scene.limits), port), default_scene, 6)
+    assert np.max(np.abs(with_rest[-1] - with_rest[1])) < 2e-3
+    assert np.max(np.abs(alone[-1] - alone[1])) > 0.03  # the drift the rest posture removes (0.07 rad)
