@@ -1197,9 +1197,8 @@ class TwinLoop:
                     self.event(
                         Severity.WARNING,
                         "IK_FAILED",
-                        f"the tool cannot reach the tip the grip asks for; the arm holds ({n} tick(s) since "
-                        f"the last report; tip error {step.tip_error_m * 1e3:.2f} mm, constraint error "
-                        f"{step.rcm_error_m * 1e3:.2f} mm)",
+                        f"IK cannot reach the tip (tip error {step.tip_error_m * 1e3:.2f} mm, constraint "
+                        f"{step.rcm_error_m * 1e3:.2f} mm): arm held; {n} tick(s) since the last report",
                         n,
                     )
             else:

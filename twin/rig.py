@@ -21,6 +21,7 @@ from __future__ import annotations
 import bisect
 import functools
 import itertools
+import math
 import os
 import signal
 import socket
@@ -426,7 +427,8 @@ class ShadowRig:
         for t, r in state:
             flags = RobotFlags(r.message.flags)
             names = " ".join(f.name.lower() for f in RobotFlags if f in flags and f.name) or "no flags"
-            text += f"\n--- robot state {now - t:.2f} s ago: {names}"
+            q_deg = ", ".join(f"{math.degrees(v):.1f}" for v in r.message.q)
+            text += f"\n--- robot state {now - t:.2f} s ago: {names}; q = [{q_deg}] deg"
         for t, r in verdicts:
             m = r.message
             text += f"\n--- gate verdict {now - t:.2f} s ago: {'ok' if m.ok else 'rejected'} {m.reasons or ''}"

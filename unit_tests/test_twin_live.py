@@ -1159,11 +1159,12 @@ def test_a_tip_the_tool_cannot_reach_holds_the_arm_and_says_so_once_an_interval(
         rig.tick(t)
     assert rig.approved and all(np.array_equal(a.q, home) for a in rig.approved)  # held where it was
     reports = [e for e in rig.events if e.kind == "IK_FAILED"]
-    assert len(reports) == 1 and "tip error 12.30 mm" in reports[0].text and "the arm holds" in reports[0].text
+    assert len(reports) == 1 and "tip error 12.30 mm, constraint" in reports[0].text
+    assert reports[0].text.endswith("arm held; 1 tick(s) since the last report")  # the whole sentence fits
     assert rig.loop.stats()["ik_failures"] == 50
     t = t0 + 60 * 2_000_000  # the next interval: the count since the last report
     rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED), t_ns=t + 400_000_000)
     rig.falcon(tip_above_home(default_scene, 0.01), t_ns=t + 400_000_000)
     rig.tick(t + 400_000_000)
     reports = [e for e in rig.events if e.kind == "IK_FAILED"]
-    assert len(reports) == 2 and "(50 tick(s) since the last report" in reports[1].text
+    assert len(reports) == 2 and reports[1].text.endswith("; 50 tick(s) since the last report")
