@@ -5,9 +5,10 @@ hand (:meth:`twin.rig.FalconScript.clutching`) means the tip to go from the home
 engage the rcm there (CENTER), and go in to the lower stone. It clutches twice (the FORWARD button held
 1.6 s): once outside, in the vertical phase, and once inside, through the rcm; each time it moves the
 grip 15 mm while the button is held, as a trainee repositions the hand. With the follow mode's relative
-mapping the arm holds during each clutch, does not move when the clutch is released (the mapping
-re-anchors: no jump, no catch-up toward where the grip now is), and still reaches the stone, while the
-grip ends 21 mm away from it.
+mapping the arm holds during each clutch, moves no more than the hand itself when the clutch is released
+(the mapping re-anchors: no jump, no catch-up toward where the grip now is; on a loaded machine the mock's
+hand model may still be settling onto its repositioning then, measured 1.07 mm in 0.25 s once), and still
+reaches the stone, while the grip ends 21 mm away from it.
 
 Timing: the waypoints count from the Falcon's homing gesture (1.5 s + 0.6 s of mock time); the hand
 rests at the tip's home position for 12 s, long enough for the operator's resume and the twin's homing
@@ -107,7 +108,7 @@ def test_the_twin_hands_over_then_the_hand_clutches_twice_once_in_each_phase(run
     assert len(clutch_windows(rig, t_start)) == 2
 
 
-def test_the_arm_holds_while_clutched_and_does_not_move_when_the_clutch_is_released(run):
+def test_the_arm_holds_while_clutched_and_moves_no_more_than_the_hand_when_it_is_released(run):
     rig, t_start, times, tips = run.rig, run.t_start, run.times, run.tips
     falcon = rig.get("falcon", t_start)
     for press, release in clutch_windows(rig, t_start):
@@ -118,17 +119,22 @@ def test_the_arm_holds_while_clutched_and_does_not_move_when_the_clutch_is_relea
         assert len(during) > 20 and len(after) > 5
         moved_during = np.linalg.norm(during - during[0], axis=1).max()
         moved_after = np.linalg.norm(after - after[0], axis=1).max()
+        # the hand itself after the release (the mock's hand model may still be settling onto the end of
+        # its repositioning on a loaded machine): with the relative mapping at scale 1 the tip may follow
+        # that much, and no more
+        grips_after = np.array([r.message.position_workspace_m for t, r in falcon if release <= t <= release + 0.25])
+        grip_after = np.linalg.norm(grips_after - grips_after[0], axis=1).max() if len(grips_after) else 0.0
         before = tips[(times >= press - 0.2) & (times <= press)]
         settling = np.linalg.norm(before[-1] - before[0]) if len(before) > 1 else float("nan")
         text = (
             f"clutch at {press - t_start:.2f} s: the tip moved {moved_during * 1e3:.2f} mm while clutched, "
-            f"{moved_after * 1e3:.2f} mm in the 0.25 s after the release ({settling * 1e3:.2f} mm in the 0.2 s "
-            "before the press)"
+            f"{moved_after * 1e3:.2f} mm in the 0.25 s after the release, the grip {grip_after * 1e3:.2f} mm "
+            f"({settling * 1e3:.2f} mm in the 0.2 s before the press)"
         )
         print(text)
         # the grip moved 15 mm; an absolute mapping would drive the tip toward it at 50 mm/s (12 mm in 0.25 s)
         assert moved_during < 1e-3, text  # held (the arm settles onto the held command)
-        assert moved_after < 5e-4, text  # no jump, no catch-up at the release
+        assert moved_after < grip_after + 5e-4, text  # no jump, no catch-up at the release
 
 
 def test_the_arm_path_has_no_jump_and_the_trial_reaches_the_stone_away_from_the_grip(run):
