@@ -180,6 +180,25 @@ task_jacobian(const double tip[3], const double cpt[3], double org[NJ][3], doubl
     }
 }
 
+/* x = (L L^T)^-1 b: L y = b, then L^T x = y (il: the inverses of L's diagonal). */
+static void
+chol_solve(double L[6][6], const double il[6], const double b[6], double x[6])
+{
+    double y[6];
+    for (int i = 0; i < 6; i++) {
+        double s = b[i];
+        for (int m = 0; m < i; m++)
+            s = s - L[i][m] * y[m];
+        y[i] = s * il[i];
+    }
+    for (int i = 5; i >= 0; i--) {
+        double s = y[i];
+        for (int m = i + 1; m < 6; m++)
+            s = s - L[m][i] * x[m];
+        x[i] = s * il[i];
+    }
+}
+
 /* ik.dls.dls_step: du = k Jc^T (Jc Jc^T + mu I)^-1 e, Jc = J diag(dd)
  * (eqs. 12-18), with the sums in the generated code's order.
  * With dev (ups - ups_rest, else NULL), the posture term of ik.dls.posture_step is added:
@@ -188,7 +207,7 @@ static void
 dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, double k, double du[NJ],
          const double *dev, double k0, double cap)
 {
-    double c[6][NJ], A[6][6], L[6][6], il[6], y[6], z[6];
+    double c[6][NJ], A[6][6], L[6][6], il[6], z[6];
     for (int r = 0; r < 6; r++)
         for (int cc = 0; cc < NJ; cc++)
             c[r][cc] = J[r][cc] * dd[cc];
@@ -211,18 +230,7 @@ dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, dou
                 L[i][j] = s * il[j];
             }
         }
-    for (int i = 0; i < 6; i++) {
-        double s = e[i];
-        for (int m = 0; m < i; m++)
-            s = s - L[i][m] * y[m];
-        y[i] = s * il[i];
-    }
-    for (int i = 5; i >= 0; i--) {
-        double s = y[i];
-        for (int m = i + 1; m < 6; m++)
-            s = s - L[m][i] * z[m];
-        z[i] = s * il[i];
-    }
+    chol_solve(L, il, e, z);
     for (int i = 0; i < NJ; i++) {
         double s = c[0][i] * z[0];
         for (int r = 1; r < 6; r++)
@@ -232,25 +240,14 @@ dls_step(double J[6][NJ], const double dd[NJ], const double e[6], double mu, dou
     if (dev == NULL)
         return;
     /* the posture term: w = Jc dev; A z2 = w (the same factor); n = -k0 (dev - Jc^T z2) */
-    double w[6], y2[6], z2[6], nd[NJ], big = 0.0;
+    double w[6], z2[6], nd[NJ], big = 0.0;
     for (int r = 0; r < 6; r++) {
         double s = c[r][0] * dev[0];
         for (int m = 1; m < NJ; m++)
             s = s + c[r][m] * dev[m];
         w[r] = s;
     }
-    for (int i = 0; i < 6; i++) {
-        double s = w[i];
-        for (int m = 0; m < i; m++)
-            s = s - L[i][m] * y2[m];
-        y2[i] = s * il[i];
-    }
-    for (int i = 5; i >= 0; i--) {
-        double s = y2[i];
-        for (int m = i + 1; m < 6; m++)
-            s = s - L[m][i] * z2[m];
-        z2[i] = s * il[i];
-    }
+    chol_solve(L, il, w, z2);
     for (int i = 0; i < NJ; i++) {
         double s = c[0][i] * z2[0];
         for (int r = 1; r < 6; r++)

@@ -218,13 +218,15 @@ def test_bad_records_are_counted_and_never_acted_on(rig, default_scene):
     assert "BAD_RECORD" in rig.kinds()
 
 
-def test_divergence_of_the_measured_arm_stops_the_arm_and_latches_until_the_operator_resets(rig, default_scene):
+@pytest.mark.parametrize("acked", [False, True], ids=["no-acknowledged-approval", "far-from-the-acknowledged-one"])
+def test_divergence_of_the_measured_arm_stops_the_arm_and_latches_until_the_operator_resets(rig, default_scene, acked):
     home = np.asarray(default_scene.home_q)
     rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED))
     rig.falcon(tip_above_home(default_scene))
     assert rig.tick().approved is not None
     pushed = home + np.array([0.08, 0, 0, 0, 0, 0])
-    rig.arm(pushed, flags=READY | int(RobotFlags.MOTION_ENABLED))
+    seq = rig.approved_seqs[-1] if acked else 0  # the driver says it applied the approval, or says nothing
+    rig.arm(pushed, flags=READY | int(RobotFlags.MOTION_ENABLED), approved_seq=seq)
     rig.falcon(tip_above_home(default_scene))
     assert rig.tick().blocked == "DIVERGED" and len(rig.stops) == 1
     # the sentence gives the divergence, and the fault harness reads it back (twin.faults: a latch explained by
@@ -356,17 +358,6 @@ def test_an_arm_behind_the_newest_approval_diverges_when_the_driver_acknowledges
     rig.loop.approval_history = ApprovalHistory(capacity=16)  # "ancient": the first approval leaves it
     blocked = _lagging_arm_run(rig, default_scene, lag=20, acked=acked)
     assert "DIVERGED" in blocked and rig.stops
-
-
-def test_an_arm_far_from_the_approval_the_driver_acknowledges_diverges(rig, default_scene):
-    home = np.asarray(default_scene.home_q)
-    rig.arm(home, flags=READY | int(RobotFlags.MOTION_ENABLED))
-    rig.falcon(tip_above_home(default_scene))
-    assert rig.tick().approved is not None
-    pushed = home + np.array([0.08, 0, 0, 0, 0, 0])
-    rig.arm(pushed, flags=READY | int(RobotFlags.MOTION_ENABLED), approved_seq=rig.approved_seqs[-1])
-    rig.falcon(tip_above_home(default_scene))
-    assert rig.tick().blocked == "DIVERGED" and len(rig.stops) == 1
 
 
 def test_homing_moves_the_arm_to_home_under_gate_approval_then_teleop_starts(default_scene, safety_gate, world):
