@@ -174,6 +174,45 @@ def task_jacobian_rows(
     return rows
 
 
+# ---------------------------------------------------------------------- reach (the elbow)
+# The MDH table has no shoulder offset (a_0 = a_1 = 0): joint 2's axis meets the base axis at the
+# shoulder, and the wrist centre (frames 4 and 5, where joints 4-6 meet) lies in the arm's plane.
+# The shoulder-to-wrist distance is then the law of cosines of the upper arm (a_2) and the
+# forearm (a_3 and d_4 of the table) about the elbow.
+
+#: The shoulder: where joint 2's axis meets the base axis (base frame, m).
+SHOULDER_M: Vec3 = (0.0, 0.0, MDH[0].d_m)
+_UPPER_ARM_M: float = MDH[2].a_m
+_FOREARM_M: float = math.hypot(MDH[3].a_m, MDH[3].d_m)
+#: The longest shoulder-to-wrist distance (m): the arm stretched, the elbow singularity. There the
+#: task Jacobian loses the radial direction, and a tip that must come back inward cannot (its
+#: first-order motion is zero), so the teleoperation keeps the elbow a margin from it
+#: (``twin.teleop.ELBOW_MARGIN_RAD``).
+WRIST_REACH_MAX_M: float = _UPPER_ARM_M + _FOREARM_M
+#: Joint 3's angle at the stretch (rad): the forearm's direction offset by the elbow's link angle.
+ELBOW_STRETCH_Q3_RAD: float = -0.5 * math.pi + math.atan2(MDH[3].a_m, MDH[3].d_m)
+
+
+def wrist_centre(q: Sequence[float]) -> Vec3:
+    """The wrist centre of ``q`` (base frame, m): the common origin of frames 4 and 5."""
+    return cached_frame_poses(q)[4][1]
+
+
+def wrist_reach_m(q: Sequence[float]) -> float:
+    """The shoulder-to-wrist distance of ``q`` (m); at most :data:`WRIST_REACH_MAX_M`."""
+    return math.dist(wrist_centre(q), SHOULDER_M)
+
+
+def wrist_reach_limit_m(elbow_margin_rad: float) -> float:
+    """The shoulder-to-wrist distance (m) with the elbow bent ``elbow_margin_rad`` from the stretch
+    (``|q3 - ELBOW_STRETCH_Q3_RAD|``): the law of cosines of the upper arm and the forearm."""
+    m = float(elbow_margin_rad)
+    if not (math.isfinite(m) and 0.0 <= m <= math.pi):
+        raise ValueError(f"elbow_margin_rad must be in [0, pi], got {elbow_margin_rad}")
+    a, b = _UPPER_ARM_M, _FOREARM_M
+    return math.sqrt(a * a + b * b + 2.0 * a * b * math.cos(m))
+
+
 def _as_q(q: npt.ArrayLike, name: str = "q") -> list[float]:
     # the loops' own joint vectors (float64 arrays, wire tuples) without numpy's checks (microseconds each)
     fast: list[float] | None = None

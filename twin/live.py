@@ -518,6 +518,8 @@ class TwinLoop:
         self._field_throttle = Throttle(1.0)
         #: ticks whose IK step did not converge (the arm held): counted, and reported once an interval
         self._ik_throttle = Throttle(config.event_interval_s)
+        #: ticks the teleoperation's reach or joint-speed limit shaped or held (twin.teleop): likewise
+        self._limit_throttles = {kind: Throttle(config.event_interval_s) for kind in ("REACH_LIMIT", "SPEED_LIMIT")}
         self._operator_throttle = Throttle(config.event_interval_s)
         self._last_operator_refusal = ""  # why the newest refused operator command was refused (bus thread)
         self._mirrored_key: tuple[int, int, int] | None = None  # (sender, session, seq) of the sample last mirrored
@@ -1201,6 +1203,14 @@ class TwinLoop:
                         f"{step.rcm_error_m * 1e3:.2f} mm): arm held; {n} tick(s) since the last report",
                         n,
                     )
+            elif kind in self._limit_throttles:
+                # at the edge of the reach (the tool slides along it, or holds) or of the joints' speed: a
+                # trainee pushing past it would otherwise raise one event a tick
+                n = self._limit_throttles[kind].report(now_s)
+                if n is not None:
+                    held = "arm held" if step.q_request is None else "the tool slides along it"
+                    text = step.event.split(":", 1)[-1].split(";")[0]
+                    self.event(Severity.WARNING, kind, f"{text}: {held}; {n} tick(s) since the last report", n)
             else:
                 self.event(Severity.INFO if kind in ("ENGAGED", "RELEASED") else Severity.WARNING, kind, step.event)
         rcm = step.rcm_point if step.phase is Phase.RCM else None
@@ -1411,6 +1421,8 @@ class TwinLoop:
             "rejections": self.rejections,
             "holds": self.holds,
             "ik_failures": self._ik_throttle.total,
+            "reach_limited": self._limit_throttles["REACH_LIMIT"].total,
+            "speed_limited": self._limit_throttles["SPEED_LIMIT"].total,
             "overruns": self.overruns,
             "tick_errors": self.tick_errors,
             "rejected_records": self.rejected_records,

@@ -18,6 +18,20 @@ Phases:
 A target the IK cannot reach does not produce a request: the step reports
 ``ik_converged=False`` and the loop holds the arm where it is.
 
+Two limits keep the arm where the IK behaves (not in the paper; measured on the mock
+Falcon's circle, the arm stretched and stuck there, or asked for joint steps of 20 rad/s):
+
+- **Reach**: the elbow stays ``elbow_margin_rad`` (default :data:`ELBOW_MARGIN_RAD`) from the
+  stretched arm (``ik.kinematics.WRIST_REACH_MAX_M``). In the FREE phase the target's step is
+  projected so that the wrist centre does not leave that reach: a hand beyond it slides the tool
+  along the edge (event ``REACH_LIMIT``), and it follows again as soon as the hand comes back.
+  In the RCM phase a step that would take the wrist past it is held (``REACH_LIMIT``).
+- **Joint speed**: a step whose joints would move faster than ``joint_speed_fraction`` (default
+  :data:`JOINT_SPEED_FRACTION`) of ``ik.params.JOINT_SPEED_LIMITS_RAD_S`` is solved again for a
+  shorter tip step; if that is still too fast the arm holds (``SPEED_LIMIT``). The gate refuses a
+  step over the full limits (``JOINT_SPEED``), and a refused step would be asked again, unchanged,
+  every tick.
+
 The operator's target is shaped before the IK, as a sheath shapes a real
 tool (:meth:`Teleop.shape_target`): the tip moves at most ``max_tip_speed_m_s``
 per tick, and in the RCM phase the tip's motion across the shaft is limited
@@ -76,6 +90,17 @@ import numpy as np
 import numpy.typing as npt
 
 from ik import RcmSolver
+from ik.kinematics import SHOULDER_M, wrist_centre, wrist_reach_limit_m, wrist_reach_m
+from ik.params import JOINT_SPEED_LIMITS_RAD_S
+
+#: The teleoperation keeps joint 3 this far from the stretched arm (rad; 10 degrees, beyond the mock
+#: Falcon's circle). Near it the elbow is slow to move the tip radially: at the margin 0.05 m/s (the
+#: default cap) would need 4.4 rad/s, so :data:`JOINT_SPEED_FRACTION` slows the tip to 18 mm/s there.
+ELBOW_MARGIN_RAD: float = math.radians(10.0)
+#: A teleoperation step moves each joint at most this fraction of its speed limit.
+JOINT_SPEED_FRACTION: float = 0.5
+#: The reach the RCM phase may exceed before a step is held (m): the FK's rounding and the roll's share.
+REACH_TOLERANCE_M: float = 1e-4
 
 
 class Phase(Enum):
@@ -402,14 +427,26 @@ class Teleop:
         max_tip_speed_m_s: float = 0.05,
         max_pivot_rate_rad_s: float = 0.5,
         follow: FollowConfig = FollowConfig(),
+        elbow_margin_rad: float = ELBOW_MARGIN_RAD,
+        joint_speed_fraction: float = JOINT_SPEED_FRACTION,
     ) -> None:
         for name, v in (
             ("period_s", period_s),
             ("max_tip_speed_m_s", max_tip_speed_m_s),
             ("max_pivot_rate_rad_s", max_pivot_rate_rad_s),
+            ("elbow_margin_rad", elbow_margin_rad),
+            ("joint_speed_fraction", joint_speed_fraction),
         ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v}")
+        if elbow_margin_rad >= 0.5 * math.pi:
+            raise ValueError(f"elbow_margin_rad must be below pi/2, got {elbow_margin_rad}")
+        if joint_speed_fraction > 1.0:
+            raise ValueError(f"joint_speed_fraction must be at most 1 (the gate's limit), got {joint_speed_fraction}")
+        self.reach_limit_m = wrist_reach_limit_m(elbow_margin_rad)
+        self.joint_speed_fraction = float(joint_speed_fraction)
+        self._step_max_rad_s = tuple(self.joint_speed_fraction * v for v in JOINT_SPEED_LIMITS_RAD_S)
+        self._reach_limited = False  # set by shape_target when it projected the step (FREE phase)
         self.period_s = float(period_s)
         self.max_tip_speed_m_s = float(max_tip_speed_m_s)
         self.max_pivot_rate_rad_s = float(max_pivot_rate_rad_s)
@@ -446,15 +483,42 @@ class Teleop:
         event = ""
         if button_pressed:
             event = self._toggle(q_current)
-        target = self.shape_target(target, q_current, dt_s, tip_m=tip_m)
-        if self.phase is Phase.FREE:
-            r = self.solver.solve_free(target, q_current)
-        else:
-            r = self.solver.solve(target, self._rcm_entry(), q_current)
-        ok = r.converged or (r.tip_error <= self.max_tip_error_m and r.rcm_error <= self.max_tip_error_m)
-        if not ok:
+        dt = self.period_s if dt_s is None else float(dt_s)
+        tip = self.solver.robot.tip(q_current) if tip_m is None else tip_m
+        target = self.shape_target(target, q_current, dt, tip_m=tip)
+        limited = self._reach_limited
+        r = self._solve(target, q_current)
+        if not self._solved(r):
             return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
+        ratio = self._speed_ratio(r.q, q_current, dt)
+        if ratio > 1.0:  # too fast for the joints (near a singularity): a shorter tip step, once
+            r = self._solve(tip + (target - tip) * (0.9 / ratio), q_current)
+            if not self._solved(r):
+                return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
+            ratio = self._speed_ratio(r.q, q_current, dt)
+            if ratio > 1.0:
+                why = f"SPEED_LIMIT:the step needs {ratio * self.joint_speed_fraction:.2f} x a joint's speed limit"
+                return TeleopStep(self.phase, None, self.entry, True, r.tip_error, r.rcm_error, event or why)
+        reach = wrist_reach_m(r.q.tolist())
+        if reach > self.reach_limit_m + REACH_TOLERANCE_M and reach > wrist_reach_m(q_current.tolist()):
+            why = f"REACH_LIMIT:the arm would stretch to {reach * 1e3:.1f} mm (limit {self.reach_limit_m * 1e3:.1f} mm)"
+            return TeleopStep(self.phase, None, self.entry, True, r.tip_error, r.rcm_error, event or why)
+        if limited and not event:
+            event = "REACH_LIMIT:the tool is at the edge of the arm's reach; it slides along it"
         return TeleopStep(self.phase, r.q, self.entry, True, r.tip_error, r.rcm_error, event)
+
+    def _solve(self, target: np.ndarray, q_current: np.ndarray):
+        if self.phase is Phase.FREE:
+            return self.solver.solve_free(target, q_current)
+        return self.solver.solve(target, self._rcm_entry(), q_current)
+
+    def _solved(self, r) -> bool:
+        return bool(r.converged or (r.tip_error <= self.max_tip_error_m and r.rcm_error <= self.max_tip_error_m))
+
+    def _speed_ratio(self, q_new: np.ndarray, q_current: np.ndarray, dt: float) -> float:
+        """The largest joint step of ``q_current -> q_new`` over what ``joint_speed_fraction`` allows in ``dt``."""
+        pairs = zip(q_new.tolist(), q_current.tolist(), self._step_max_rad_s, strict=True)
+        return max(abs(a - b) / (v * dt) for a, b, v in pairs)
 
     def operate(
         self,
@@ -517,7 +581,27 @@ class Teleop:
         n = _norm3(delta)
         if n > step_max:
             delta = delta * (step_max / n)
+        self._reach_limited = False
+        if self.phase is Phase.FREE:
+            delta = self._within_reach(delta, q_current, step_max)
         return tip + delta
+
+    def _within_reach(self, delta: np.ndarray, q_current: npt.ArrayLike, step_max: float) -> np.ndarray:
+        """``delta`` without the part that takes the wrist centre past :attr:`reach_limit_m` (FREE
+        phase: the tool keeps its orientation, so the wrist moves with the tip); beyond the reach
+        already, the step also moves it back in, by at most ``step_max``."""
+        w = np.array(wrist_centre(np.asarray(q_current, dtype=float).tolist()))
+        radial = w - np.array(SHOULDER_M)
+        reach = _norm3(radial)
+        if reach <= 0.0:
+            return delta
+        n = radial / reach
+        outward = float(np.dot(delta, n))
+        allowed = max(self.reach_limit_m - reach, -step_max)
+        if outward <= allowed:
+            return delta
+        self._reach_limited = True
+        return delta - (outward - allowed) * n
 
     def _toggle(self, q_current: npt.ArrayLike) -> str:
         tip = self.solver.robot.tip(q_current)

@@ -173,3 +173,38 @@ def test_the_tip_as_a_tuple_is_the_tip_of_the_chain_and_refuses_what_tip_refuses
     np.testing.assert_allclose(robot.tip_xyz(np.array(q)), robot.tip(np.array(q)), rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="finite"):
         robot.tip_xyz((*q[:5], float("nan")))
+
+
+@settings(max_examples=200, deadline=None)
+@given(q=q_strategy)
+def test_the_wrist_reach_is_the_law_of_cosines_of_the_elbow_alone_and_never_beyond_the_stretch(q):
+    """The shoulder-to-wrist distance depends on joint 3 only (the table has no shoulder offset), it is
+    the independent product's wrist centre (frame 4), and it peaks at the stretched arm."""
+    from ik.kinematics import (
+        ELBOW_STRETCH_Q3_RAD,
+        SHOULDER_M,
+        WRIST_REACH_MAX_M,
+        wrist_reach_limit_m,
+        wrist_reach_m,
+    )
+
+    T = np.eye(4)
+    for i, row in enumerate(MDH[:4]):  # frame 4, where joints 4-6 meet
+        link = _rotx(row.alpha_rad) @ _trans(row.a_m, 0, 0) @ _rotz(q[i] + row.theta_offset_rad)
+        T = T @ link @ _trans(0, 0, row.d_m)
+    wrist = T[:3, 3]
+    assert wrist_reach_m(q) == pytest.approx(float(np.linalg.norm(wrist - np.array(SHOULDER_M))), abs=1e-12)
+    bend = abs(math.remainder(q[2] - ELBOW_STRETCH_Q3_RAD, 2 * math.pi))
+    assert wrist_reach_m(q) == pytest.approx(wrist_reach_limit_m(bend), abs=1e-12)
+    assert wrist_reach_m(q) <= WRIST_REACH_MAX_M + 1e-12
+    stretched = list(q)
+    stretched[2] = ELBOW_STRETCH_Q3_RAD
+    assert wrist_reach_m(stretched) == pytest.approx(WRIST_REACH_MAX_M, abs=1e-12)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 3.2, float("nan")])
+def test_a_reach_limit_needs_an_elbow_margin_between_zero_and_pi(bad):
+    from ik.kinematics import wrist_reach_limit_m
+
+    with pytest.raises(ValueError, match="elbow_margin_rad"):
+        wrist_reach_limit_m(bad)

@@ -400,3 +400,104 @@ def test_a_tip_led_round_a_closed_path_brings_the_joints_back_lap_after_lap(defa
     alone = _circle_laps(Teleop(RcmSolver(default_scene.robot(), default_scene.limits), port), default_scene, 6)
     assert np.max(np.abs(with_rest[-1] - with_rest[1])) < 2e-3
     assert np.max(np.abs(alone[-1] - alone[1])) > 0.03  # the drift the rest posture removes (0.07 rad)
+
+
+def _speeds_within(q_from, q_to, dt_s, fraction) -> bool:
+    from ik.params import JOINT_SPEED_LIMITS_RAD_S
+
+    step = np.abs(np.asarray(q_to) - np.asarray(q_from))
+    return bool(np.all(step <= fraction * np.array(JOINT_SPEED_LIMITS_RAD_S) * dt_s * (1 + 1e-9)))
+
+
+@pytest.mark.parametrize("shift_m", [(0, 0.01, 0), (0, 0, -0.01), (0, 0.03, 0), (0, 0.05, -0.02), (0.02, 0.02, 0)])
+def test_a_grip_beyond_the_arms_reach_slides_the_tool_along_the_edge_and_follows_again_when_it_comes_back(
+    default_scene, shift_m
+):
+    """The mock hand's circle moved up or out by some millimetres asks for tips the arm cannot reach with a
+    vertical tool. Before the reach limit the arm stretched (joint 3 at -1.264 rad, the elbow singularity),
+    the IK then failed for up to 14 s at a time (the soak's rig restarts: from the stretch a tip that must
+    come back inward cannot) and the steps on the way asked for 20 rad/s, which the gate refuses. Now every
+    tick requests a step, within half the joints' speed limits, the wrist never passes the reach limit, and
+    a grip brought back within reach is followed again."""
+    from drivers.falcon.mapping import DEFAULT_MAPPING
+    from drivers.falcon.node import CIRCLE_PERIOD_S, CIRCLE_RADIUS_M
+    from ik.kinematics import ELBOW_STRETCH_Q3_RAD, wrist_reach_m
+    from twin.teleop import ELBOW_MARGIN_RAD, JOINT_SPEED_FRACTION, teleop_solver
+
+    robot = default_scene.robot()
+    teleop = Teleop(teleop_solver(robot, default_scene.limits, default_scene.home_q), default_scene.port.center_m)
+    teleop.follow.enable()  # ALIGNING, catching up: the circling grip is never still
+    q = np.asarray(default_scene.home_q, dtype=float)
+    w, r, dt = 2 * math.pi / CIRCLE_PERIOD_S, CIRCLE_RADIUS_M, teleop.period_s
+    edge = 0
+    ticks = round(1.5 * CIRCLE_PERIOD_S / dt)
+    for i in range(ticks):
+        t = i * dt
+        grip = DEFAULT_MAPPING.to_workspace(np.array([r * math.sin(w * t), r * (1 - math.cos(w * t)), 0.125]) + shift_m)
+        step = teleop.operate(grip, q, t)
+        assert step.q_request is not None, f"held at {t:.3f} s: {step.event}"
+        assert _speeds_within(q, step.q_request, dt, JOINT_SPEED_FRACTION), f"too fast at {t:.3f} s"
+        q = np.asarray(step.q_request)
+        assert wrist_reach_m(q.tolist()) <= teleop.reach_limit_m + 1e-6
+        assert q[2] - ELBOW_STRETCH_Q3_RAD >= ELBOW_MARGIN_RAD - 1e-3
+        edge += step.event.startswith("REACH_LIMIT")
+    assert edge > 0, "the grip never went beyond the reach: the case tests nothing"
+    home_tip = robot.tip(default_scene.home_q)
+    far = float(np.linalg.norm(robot.tip(q) - home_tip))
+    back = round(far / teleop.max_tip_speed_m_s / dt) + 250
+    for i in range(back):
+        step = teleop.operate(home_tip, q, ticks * dt + i * dt)
+        assert step.q_request is not None, step.event
+        q = np.asarray(step.q_request)
+    assert np.linalg.norm(robot.tip(q) - home_tip) < 1e-5
+
+
+def test_a_step_too_fast_for_the_joints_is_shortened_to_their_speed_fraction(default_scene):
+    robot = default_scene.robot()
+    teleop = Teleop(RcmSolver(robot, default_scene.limits), default_scene.port.center_m, joint_speed_fraction=0.01)
+    q = np.asarray(default_scene.home_q, dtype=float)
+    tip = robot.tip(q)
+    step = teleop.step(tip + [0.0, 0.0, 0.01], q)
+    assert step.q_request is not None and _speeds_within(q, step.q_request, teleop.period_s, 0.01)
+    moved = float(np.linalg.norm(robot.tip(step.q_request) - tip))
+    assert 0 < moved < 0.5 * teleop.max_tip_speed_m_s * teleop.period_s  # shorter than the speed cap's step
+
+
+class _JumpingSolver:
+    """A solver whose answers are 0.2 rad away on joint 1 whatever the target: a branch jump."""
+
+    def __init__(self, solver):
+        self.robot, self._solver = solver.robot, solver
+
+    def solve_free(self, target, q0):
+        r = self._solver.solve_free(target, q0)
+        return dataclasses.replace(r, q=np.asarray(q0, dtype=float) + [0.2, 0, 0, 0, 0, 0])
+
+
+def test_a_step_that_stays_too_fast_when_shortened_holds_the_arm_and_says_why(default_scene):
+    solver = _JumpingSolver(RcmSolver(default_scene.robot(), default_scene.limits))
+    teleop = Teleop(solver, default_scene.port.center_m)
+    q = np.asarray(default_scene.home_q, dtype=float)
+    step = teleop.step(default_scene.robot().tip(q) + [0.0, 0.0, 0.001], q)
+    assert step.q_request is None and step.event.startswith("SPEED_LIMIT:")
+
+
+def test_in_the_rcm_phase_a_step_that_would_stretch_the_arm_past_its_reach_is_held(teleop, default_scene):
+    from ik.kinematics import wrist_reach_m
+
+    port = default_scene.port.center_m
+    q = walk(teleop, default_scene.home_q, port, 600)
+    q = walk(teleop, q, port, 1, press_at=0)
+    assert teleop.phase is Phase.RCM
+    q = walk(teleop, q, port + [0.0, 0.0, -0.03], 700)  # 30 mm in
+    teleop.reach_limit_m = wrist_reach_m(np.asarray(q).tolist()) + 5e-4  # the edge half a millimetre away
+    held = 0
+    for _ in range(600):  # the tip toward the robot: the shaft pivots, the wrist moves out
+        step = teleop.step(port + [-0.04, 0.0, -0.03], q)
+        if step.q_request is None:
+            assert step.event.startswith("REACH_LIMIT:")
+            held += 1
+            continue
+        q = step.q_request
+        assert wrist_reach_m(np.asarray(q).tolist()) <= teleop.reach_limit_m + 1e-4 + 1e-9
+    assert held > 0

@@ -1129,6 +1129,31 @@ def test_the_operator_command_line_takes_a_value_for_scale_only(capsys):
     assert "'scale' takes one value" in capsys.readouterr().err
 
 
+def test_a_grip_beyond_the_arms_reach_keeps_the_arm_moving_along_the_edge_and_says_so_once_an_interval(
+    rig, default_scene
+):
+    """The grip 20 cm above the home tip, out of the arm's reach with a vertical tool: the twin keeps
+    approving motion (the tip slides along the reach limit, twin.teleop) instead of stretching the arm
+    into holds, counts the ticks at the edge and reports them as REACH_LIMIT once an interval."""
+    from ik.kinematics import wrist_reach_m
+
+    q = np.asarray(default_scene.home_q)
+    t0 = time.monotonic_ns()
+    ticks = 900  # 1.8 s: the tip rises at 50 mm/s and meets the edge on the way
+    for i in range(ticks):
+        t = t0 + i * 2_000_000
+        rig.arm(q, flags=READY | int(RobotFlags.MOTION_ENABLED), t_ns=t)
+        rig.falcon(tip_above_home(default_scene, 0.2), t_ns=t)
+        rig.tick(t)
+        q = np.asarray(rig.approved[-1].q)  # a perfect arm
+    assert len(rig.approved) == ticks and wrist_reach_m(q.tolist()) <= rig.loop.teleop.reach_limit_m + 1e-6
+    assert rig.loop.stats()["holds"] == 0  # every tick a gated step of the teleoperation, none a hold
+    reports = [e for e in rig.events if e.kind == "REACH_LIMIT"]
+    at_edge = rig.loop.stats()["reach_limited"]
+    assert at_edge > 100 and 1 <= len(reports) <= at_edge * 0.002 / rig.loop.config.event_interval_s + 1
+    assert "the tool slides along it" in reports[0].text and rig.loop.stats()["ik_failures"] == 0
+
+
 def test_a_tip_the_tool_cannot_reach_holds_the_arm_and_says_so_once_an_interval(rig, default_scene):
     """An IK step that does not converge requests nothing (the arm holds), is counted, and is reported
     as IK_FAILED at most once per event interval, with the count and what the solver got to."""
