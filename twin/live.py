@@ -73,6 +73,9 @@ Every tick (``LiveConfig.rate_hz``, absolute deadlines in a dedicated thread):
    are disabled or the robot state is missing or stale. While the follow mode is CLUTCHED the
    field is off and the force is the clutch's gentle hold toward the clutch point
    (:func:`twin.teleop.clutch_hold_force`; the state of the tick before, so one tick late).
+   Where the grip asks for a tip beyond the arm's reach (the free phase), a soft wall pushes it
+   back (:func:`twin.teleop.reach_wall_force`): added to that force (one tick late), or, with the
+   field rendered at the Falcon, the force record's whole content (the constraint force).
 
 **Follow mode, clutch and scale** (:class:`twin.teleop.FollowMode`, through
 ``Teleop.operate``; states named after CRTK's). The follow mode is DISABLED while the loop is
@@ -559,6 +562,9 @@ class TwinLoop:
         self._observer_throttle = Throttle(1.0)
         self._tick_verdict: Verdict | None = None  # the gate's verdict of this tick's step, for the observers
         self._guidance_args: tuple = (False, None, 0)  # this tick's (guiding, Falcon record, now_ns), for _done
+        #: the teleoperation's wall at the edge of the arm's reach (twin.teleop.reach_wall_force): set by the
+        #: tick's teleoperation step, zero on every tick that does not teleoperate
+        self._wall_force: tuple[float, float, float] = _ZERO3
         self._guidance_inputs: tuple | None = None  # (the follow mode's anchor objects, FollowAnchors, HoldSpring)
         self._observer_drops_seen = 0
         self._last_observer_drop_event = -math.inf
@@ -760,8 +766,8 @@ class TwinLoop:
         return None
 
     def _guide_at_falcon(self, guiding: bool, falcon, now_ns: int) -> tuple[float, float, float]:
-        """Tell the Falcon driver what to render this tick (twin.haptic_link); the force to send
-        with it is the constraint force only (none yet: zero)."""
+        """Tell the Falcon driver what to render this tick (twin.haptic_link); the force record sent
+        with it carries the constraint force only (the reach's wall, twin.teleop.reach_wall_force)."""
         assert self.haptic_link is not None
         follow = self.teleop.follow
         state = follow.state
@@ -1131,6 +1137,7 @@ class TwinLoop:
         # guidance only while the trainee teleoperates: no push on the hand while the arm waits or homes;
         # while clutched, the clutch's gentle hold instead of the field
         guiding = fresh_robot and cause is None and self.stage is Stage.TELEOP
+        wall, self._wall_force = (self._wall_force if guiding else _ZERO3), _ZERO3  # the tick before's, for below
         force: tuple[float, float, float] | None
         if self.haptic_link is not None:
             # the Falcon driver renders the field: its guidance is made in _done, after the command has
@@ -1144,6 +1151,8 @@ class TwinLoop:
                 if hold is not None
                 else self._force(robot if guiding else None)
             )
+            if wall is not _ZERO3 and hold is None:  # the reach's wall, one tick late as the clutch's hold
+                force = (force[0] + wall[0], force[1] + wall[1], force[2] + wall[2])
             self._publish_force(force)
         self._set_blocked(cause)
         if cause is not None:  # no teleoperation motion while blocked; FAULT while a latch holds
@@ -1189,6 +1198,8 @@ class TwinLoop:
             dt_s=dt,
         )
         self._follow_note(step.follow)
+        if guiding:
+            self._wall_force = step.wall_force_n
         if step.event:
             kind = step.event.split(":", 1)[0]
             if kind == "IK_FAILED":
@@ -1208,9 +1219,8 @@ class TwinLoop:
                 # trainee pushing past it would otherwise raise one event a tick
                 n = self._limit_throttles[kind].report(now_s)
                 if n is not None:
-                    held = "arm held" if step.q_request is None else "the tool slides along it"
-                    text = step.event.split(":", 1)[-1].split(";")[0]
-                    self.event(Severity.WARNING, kind, f"{text}: {held}; {n} tick(s) since the last report", n)
+                    text = step.event.split(":", 1)[-1]
+                    self.event(Severity.WARNING, kind, f"{text}; {n} tick(s) since the last report", n)
             else:
                 self.event(Severity.INFO if kind in ("ENGAGED", "RELEASED") else Severity.WARNING, kind, step.event)
         rcm = step.rcm_point if step.phase is Phase.RCM else None
@@ -1276,10 +1286,13 @@ class TwinLoop:
 
     def _done(self, t0, blocked, approved, verdict_ok, codes, force) -> TickResult:
         if force is None:
-            # haptics at the Falcon: the guidance; the force record carries the constraint force only (none
-            # yet); ``force`` is what the driver renders, for the tick's observers (viewer, recording)
+            # haptics at the Falcon: the guidance; the force record carries the constraint force only (the
+            # reach's wall); ``force`` is what the driver renders, for the tick's observers (viewer, recording)
             force = self._guide_at_falcon(*self._guidance_args)
-            self._publish_force(_ZERO3)
+            wall = self._wall_force  # this tick's (the force record carries the constraint force only)
+            self._publish_force(wall)
+            if wall is not _ZERO3:
+                force = (force[0] + wall[0], force[1] + wall[1], force[2] + wall[2])
         self._outbox.flush()  # the tick's telemetry, after its approval or stop
         dt = time.perf_counter() - t0
         self.compute_s.append(dt)

@@ -390,6 +390,11 @@ def run_rehearsal(
             force = baked_field.force_xyz(
                 float(tip[0]), float(tip[1]), float(tip[2]), float(v[0]), float(v[1]), float(v[2])
             )
+        else:  # no field: nothing (not the clutch's hold of a tick before)
+            force = (0.0, 0.0, 0.0)
+        wall = step.wall_force_n
+        if hold is None and wall != (0.0, 0.0, 0.0):  # the reach's wall (twin.teleop.reach_wall_force), as live
+            force = (float(force[0]) + wall[0], float(force[1]) + wall[1], float(force[2]) + wall[2])
         engaged = teleop.phase is Phase.RCM
         if engaged and teleop.entry is not None:
             drift = point_to_segment_distance(teleop.entry, robot.flange(world.q)[:3, 3], tip)

@@ -28,9 +28,10 @@ Falcon's circle, the arm stretched and stuck there, or asked for joint steps of 
   In the RCM phase a step that would take the wrist past it is held (``REACH_LIMIT``).
 - **Joint speed**: a step whose joints would move faster than ``joint_speed_fraction`` (default
   :data:`JOINT_SPEED_FRACTION`) of ``ik.params.JOINT_SPEED_LIMITS_RAD_S`` is solved again for a
-  shorter tip step; if that is still too fast the arm holds (``SPEED_LIMIT``). The gate refuses a
-  step over the full limits (``JOINT_SPEED``), and a refused step would be asked again, unchanged,
-  every tick.
+  shorter tip step (near the stretch, where the tip's radial motion costs the elbow most); if that
+  is still too fast (the constraint's own correction, e.g. a measured pose a little off the
+  vertical after a re-base) the step is taken in part, in joint space, at that fraction
+  (``SPEED_LIMIT``), as the step policy takes the safe part of a step the gate refuses.
 
 The operator's target is shaped before the IK, as a sheath shapes a real
 tool (:meth:`Teleop.shape_target`): the tip moves at most ``max_tip_speed_m_s``
@@ -101,6 +102,35 @@ ELBOW_MARGIN_RAD: float = math.radians(10.0)
 JOINT_SPEED_FRACTION: float = 0.5
 #: The reach the RCM phase may exceed before a step is held (m): the FK's rounding and the roll's share.
 REACH_TOLERANCE_M: float = 1e-4
+#: The wall the grip feels where the mapping asks for a tip beyond the reach (FREE phase): a spring of
+#: this stiffness on the excess (N/m; soft, because it is rendered through the twin, a few milliseconds
+#: late) and at most this force (N).
+REACH_WALL_STIFFNESS_N_M: float = 100.0
+REACH_WALL_MAX_N: float = 2.0
+_NO_WALL: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def reach_wall_force(
+    expected_tip_m: npt.ArrayLike,
+    tip_m: npt.ArrayLike,
+    wrist_m: npt.ArrayLike,
+    reach_limit_m: float,
+    stiffness_n_m: float,
+    max_n: float,
+) -> tuple[float, float, float]:
+    """The force on the grip (N, workspace frame) where the follow mode's ``expected_tip_m`` lies beyond
+    the arm's reach in the FREE phase: the wrist for that tip (``wrist_m`` moved with the tip, as the
+    vertical tool does) farther than ``reach_limit_m`` from the shoulder is pushed back toward it by
+    ``stiffness_n_m`` times the excess, at most ``max_n``. Zero within the reach."""
+    # scalar arithmetic: the loop calls this every tick of the free phase
+    e, t, w = (np.asarray(v, dtype=float).tolist() for v in (expected_tip_m, tip_m, wrist_m))
+    radial = [w[i] + e[i] - t[i] - SHOULDER_M[i] for i in range(3)]
+    r = math.sqrt(radial[0] * radial[0] + radial[1] * radial[1] + radial[2] * radial[2])
+    excess = r - float(reach_limit_m)
+    if not (excess > 0.0 and math.isfinite(r)):
+        return _NO_WALL
+    k = -min(float(stiffness_n_m) * excess, float(max_n)) / r
+    return (k * radial[0], k * radial[1], k * radial[2])
 
 
 class Phase(Enum):
@@ -409,8 +439,10 @@ class TeleopStep:
     ik_converged: bool
     tip_error_m: float
     rcm_error_m: float
-    event: str = ""  # "ENGAGED", "RELEASED", "ENGAGE_REFUSED:<why>", "IK_FAILED"
+    event: str = ""  # "ENGAGED", "RELEASED", "ENGAGE_REFUSED:<why>", "IK_FAILED", "REACH_LIMIT:..", "SPEED_LIMIT:.."
     follow: FollowUpdate | None = None  # Teleop.operate: the follow mode's tick (state, target, transition)
+    #: Teleop.operate: the wall the grip feels beyond the arm's reach (N, workspace frame; :func:`reach_wall_force`)
+    wall_force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class Teleop:
@@ -429,6 +461,8 @@ class Teleop:
         follow: FollowConfig = FollowConfig(),
         elbow_margin_rad: float = ELBOW_MARGIN_RAD,
         joint_speed_fraction: float = JOINT_SPEED_FRACTION,
+        reach_wall_stiffness_n_m: float = REACH_WALL_STIFFNESS_N_M,
+        reach_wall_max_n: float = REACH_WALL_MAX_N,
     ) -> None:
         for name, v in (
             ("period_s", period_s),
@@ -443,6 +477,11 @@ class Teleop:
             raise ValueError(f"elbow_margin_rad must be below pi/2, got {elbow_margin_rad}")
         if joint_speed_fraction > 1.0:
             raise ValueError(f"joint_speed_fraction must be at most 1 (the gate's limit), got {joint_speed_fraction}")
+        for name, v in (("reach_wall_stiffness_n_m", reach_wall_stiffness_n_m), ("reach_wall_max_n", reach_wall_max_n)):
+            if not (math.isfinite(v) and 0.0 <= v <= 1000.0):
+                raise ValueError(f"{name} must be finite and in [0, 1000], got {v}")
+        self.reach_wall_stiffness_n_m = float(reach_wall_stiffness_n_m)
+        self.reach_wall_max_n = float(reach_wall_max_n)
         self.reach_limit_m = wrist_reach_limit_m(elbow_margin_rad)
         self.joint_speed_fraction = float(joint_speed_fraction)
         self._step_max_rad_s = tuple(self.joint_speed_fraction * v for v in JOINT_SPEED_LIMITS_RAD_S)
@@ -496,16 +535,23 @@ class Teleop:
             if not self._solved(r):
                 return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
             ratio = self._speed_ratio(r.q, q_current, dt)
-            if ratio > 1.0:
-                why = f"SPEED_LIMIT:the step needs {ratio * self.joint_speed_fraction:.2f} x a joint's speed limit"
-                return TeleopStep(self.phase, None, self.entry, True, r.tip_error, r.rcm_error, event or why)
-        reach = wrist_reach_m(r.q.tolist())
+        q_request = r.q
+        if ratio > 1.0:
+            # Still too fast: not the tip's step but the constraint's correction (a measured pose a little
+            # off the vertical or the rcm, after a re-base) or a jump. Taken in part, at the speed fraction,
+            # as the step policy takes the safe part of a step the gate refuses (twin.step_policy).
+            q_request = q_current + (r.q - q_current) * (1.0 / ratio)
+            if not event:
+                times = ratio * self.joint_speed_fraction
+                event = f"SPEED_LIMIT:a step of {times:.2f} x a joint's speed limit; taken in part"
+        reach = wrist_reach_m(q_request.tolist())
         if reach > self.reach_limit_m + REACH_TOLERANCE_M and reach > wrist_reach_m(q_current.tolist()):
-            why = f"REACH_LIMIT:the arm would stretch to {reach * 1e3:.1f} mm (limit {self.reach_limit_m * 1e3:.1f} mm)"
+            limit_mm = self.reach_limit_m * 1e3
+            why = f"REACH_LIMIT:the arm would stretch to {reach * 1e3:.1f} mm (limit {limit_mm:.1f} mm); held"
             return TeleopStep(self.phase, None, self.entry, True, r.tip_error, r.rcm_error, event or why)
         if limited and not event:
             event = "REACH_LIMIT:the tool is at the edge of the arm's reach; it slides along it"
-        return TeleopStep(self.phase, r.q, self.entry, True, r.tip_error, r.rcm_error, event)
+        return TeleopStep(self.phase, q_request, self.entry, True, r.tip_error, r.rcm_error, event)
 
     def _solve(self, target: np.ndarray, q_current: np.ndarray):
         if self.phase is Phase.FREE:
@@ -549,7 +595,15 @@ class Teleop:
             event = self._toggle(q_current) if entry_pressed else ""
             return TeleopStep(self.phase, None, self.entry, True, 0.0, 0.0, event, u)
         s = self.step(u.target_m, q_current, entry_pressed, dt_s, tip_m=tip)
-        return TeleopStep(s.phase, s.q_request, s.rcm_point, s.ik_converged, s.tip_error_m, s.rcm_error_m, s.event, u)
+        wall = _NO_WALL
+        if s.phase is Phase.FREE:
+            wrist = wrist_centre(q_current.tolist())
+            wall = reach_wall_force(
+                u.target_m, tip, wrist, self.reach_limit_m, self.reach_wall_stiffness_n_m, self.reach_wall_max_n
+            )
+        return TeleopStep(
+            s.phase, s.q_request, s.rcm_point, s.ik_converged, s.tip_error_m, s.rcm_error_m, s.event, u, wall
+        )
 
     def shape_target(
         self,

@@ -474,12 +474,38 @@ class _JumpingSolver:
         return dataclasses.replace(r, q=np.asarray(q0, dtype=float) + [0.2, 0, 0, 0, 0, 0])
 
 
-def test_a_step_that_stays_too_fast_when_shortened_holds_the_arm_and_says_why(default_scene):
+def test_a_step_that_stays_too_fast_when_shortened_is_taken_in_part_at_the_speed_fraction(default_scene):
+    from twin.teleop import JOINT_SPEED_FRACTION
+
     solver = _JumpingSolver(RcmSolver(default_scene.robot(), default_scene.limits))
     teleop = Teleop(solver, default_scene.port.center_m)
     q = np.asarray(default_scene.home_q, dtype=float)
     step = teleop.step(default_scene.robot().tip(q) + [0.0, 0.0, 0.001], q)
-    assert step.q_request is None and step.event.startswith("SPEED_LIMIT:")
+    assert step.event.startswith("SPEED_LIMIT:") and step.event.endswith("taken in part")
+    assert _speeds_within(q, step.q_request, teleop.period_s, JOINT_SPEED_FRACTION)
+    dq = np.asarray(step.q_request) - q
+    assert dq[0] == pytest.approx(JOINT_SPEED_FRACTION * 150 * math.pi / 180 * teleop.period_s) and not dq[1:].any()
+
+
+def test_a_measured_pose_off_the_vertical_is_brought_back_at_the_speed_fraction_not_held(default_scene):
+    """After a re-base the twin teleoperates from the measured arm, which may be a little off what the IK
+    holds (here joint 5 by 0.2 degrees: the tool tilted). The free phase's first solve corrects the tilt at
+    once; the shortened tip step cannot make that slower, so the correction is taken in part, every tick,
+    until the tool is vertical again (the soak's rigs held for good when it was refused instead)."""
+    from twin.teleop import JOINT_SPEED_FRACTION, teleop_solver
+
+    robot = default_scene.robot()
+    teleop = Teleop(teleop_solver(robot, default_scene.limits, default_scene.home_q), default_scene.port.center_m)
+    q = np.asarray(default_scene.home_q, dtype=float) + [0, 0, 0, 0, math.radians(0.2), 0]
+    target = robot.tip(q)
+    partial = 0
+    for _ in range(50):
+        step = teleop.step(target, q)
+        assert step.q_request is not None and _speeds_within(q, step.q_request, teleop.period_s, JOINT_SPEED_FRACTION)
+        partial += step.event.startswith("SPEED_LIMIT:")
+        q = np.asarray(step.q_request)
+    assert partial > 0
+    np.testing.assert_allclose(robot.tool_axis(q), [0.0, 0.0, -1.0], atol=1e-6)
 
 
 def test_in_the_rcm_phase_a_step_that_would_stretch_the_arm_past_its_reach_is_held(teleop, default_scene):
@@ -501,3 +527,36 @@ def test_in_the_rcm_phase_a_step_that_would_stretch_the_arm_past_its_reach_is_he
         q = step.q_request
         assert wrist_reach_m(np.asarray(q).tolist()) <= teleop.reach_limit_m + 1e-4 + 1e-9
     assert held > 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    expected=st.tuples(*[st.floats(-0.3, 0.4)] * 3),
+    limit=st.floats(0.2, 0.26),
+    k=st.floats(0.0, 500.0),
+    fmax=st.floats(0.0, 5.0),
+)
+def test_the_reach_wall_is_zero_within_the_reach_and_a_bounded_spring_back_beyond_it(expected, limit, k, fmax):
+    from ik.kinematics import SHOULDER_M
+    from twin.teleop import reach_wall_force
+
+    tip, wrist = np.array([0.19, -0.03, 0.17]), np.array([0.12, -0.02, 0.32])  # the home pose's, roughly
+    f = np.array(reach_wall_force(expected, tip, wrist, limit, k, fmax))
+    radial = wrist + np.asarray(expected) - tip - np.asarray(SHOULDER_M)
+    excess = float(np.linalg.norm(radial)) - limit
+    if excess <= 0:
+        assert not f.any()
+        return
+    assert np.linalg.norm(f) == pytest.approx(min(k * excess, fmax), rel=1e-9, abs=1e-12)
+    if np.linalg.norm(f) > 1e-9:
+        np.testing.assert_allclose(f / np.linalg.norm(f), -radial / np.linalg.norm(radial), atol=1e-9)
+
+
+def test_the_rcm_phase_has_no_reach_wall(teleop, default_scene):
+    port = default_scene.port.center_m
+    q = walk(teleop, default_scene.home_q, port, 600)
+    q = walk(teleop, q, port, 1, press_at=0)
+    teleop.follow.enable()
+    teleop.reach_limit_m = 0.1  # every wrist beyond it
+    step = teleop.operate(port + [0.0, 0.0, -0.001], q, 0.0)
+    assert teleop.phase is Phase.RCM and step.wall_force_n == (0.0, 0.0, 0.0)

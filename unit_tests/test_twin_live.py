@@ -1151,7 +1151,49 @@ def test_a_grip_beyond_the_arms_reach_keeps_the_arm_moving_along_the_edge_and_sa
     reports = [e for e in rig.events if e.kind == "REACH_LIMIT"]
     at_edge = rig.loop.stats()["reach_limited"]
     assert at_edge > 100 and 1 <= len(reports) <= at_edge * 0.002 / rig.loop.config.event_interval_s + 1
-    assert "the tool slides along it" in reports[0].text and rig.loop.stats()["ik_failures"] == 0
+    assert reports[0].text.startswith("the tool is at the edge of the arm's reach; it slides along it; ")
+    assert rig.loop.stats()["ik_failures"] == 0
+
+
+@pytest.mark.parametrize("haptics_at", ["falcon", "twin"])
+def test_a_grip_beyond_the_arms_reach_feels_a_wall_pushing_it_back_and_none_within_it(
+    default_scene, safety_gate, world, haptics_at
+):
+    """The force record carries the reach's wall (twin.teleop.reach_wall_force): zero while the grip asks
+    for tips within the reach; beyond it, toward the shoulder, at most REACH_WALL_MAX_N. With the field
+    rendered at the Falcon it is the record's whole content; rendered by the twin it is added to the field's
+    force (the stub field's force is the measured tip: subtracted here)."""
+    from ik.kinematics import SHOULDER_M, wrist_centre
+    from twin.teleop import REACH_WALL_MAX_N
+
+    if haptics_at == "falcon":
+        rig = falcon_rendered_rig(default_scene, safety_gate, world)
+    else:
+        rig = Rig(default_scene, safety_gate, world)
+    robot = default_scene.robot()
+
+    def drive(height_m, ticks, q):
+        walls = []
+        for _ in range(ticks):
+            rig.arm(q)
+            rig.falcon(tip_above_home(default_scene, height_m))
+            rig.tick()
+            field = robot.tip(q) if haptics_at == "twin" else np.zeros(3)  # the stub's force: the measured tip
+            walls.append(np.asarray(rig.forces[-1].force_workspace_n) - field)
+            q = np.asarray(rig.approved[-1].q)
+        return q, walls
+
+    q, walls = drive(0.002, 50, np.asarray(default_scene.home_q))
+    assert rig.loop.stage is Stage.TELEOP and np.max(np.abs(walls[5:])) < 1e-12  # (from the first teleop ticks)
+    q, walls = drive(0.2, 900, q)
+    wall = walls[-1]
+    assert np.linalg.norm(wall) == pytest.approx(REACH_WALL_MAX_N, rel=1e-9)  # 0.1 m beyond: saturated
+    q_before = np.asarray(rig.approved[-2].q)  # the tick's teleoperation started from it
+    grip = tip_above_home(default_scene, 0.2)  # ALIGNING: where the grip asks for the tip
+    expected_wrist = np.asarray(wrist_centre(q_before.tolist())) + grip - robot.tip(q_before)
+    outward = expected_wrist - np.asarray(SHOULDER_M)
+    assert float(np.dot(wall, outward)) < -0.999 * np.linalg.norm(wall) * np.linalg.norm(outward)  # straight back
+    rig.loop.stop()
 
 
 def test_a_tip_the_tool_cannot_reach_holds_the_arm_and_says_so_once_an_interval(rig, default_scene):
