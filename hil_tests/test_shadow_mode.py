@@ -12,7 +12,8 @@ The phases are separate tests on one module-scoped rig, in order, so a failure n
 Start procedure (documented in twin/live.py): the mock starts at q = 0; once the Falcon is
 homed and the robot state is fresh, the twin approves a gate-checked joint move to the scene's
 ``home_q`` at 0.5 rad/s, then teleoperation starts. The scripted grip (workspace frame, seconds
-after the Falcon's homing gesture) rests at P_FOLLOW (the tip must follow it), dives at a point
+after the Falcon's homing gesture) rests at P_FOLLOW (the tip must follow it), rises beyond the
+arm's reach (the tool must slide along the edge, the grip feel the wall), dives at a point
 inside the colon through the skin away from the port (the gate must hold the arm outside), goes
 back over the port where a CENTER press engages the RCM, pushes 90 mm straight in (the tool goes
 in through the sheath until the gate stops it), then pulls out; the twin is killed on the way out.
@@ -44,6 +45,7 @@ pytestmark = pytest.mark.hil
 
 T = 20.0  # seconds: the timeout of every wait in this module
 P_FOLLOW = (0.17, 0.0, 0.18)  # above the phantom, 38 mm from the tip at home
+P_HIGH = (0.17, 0.0, 0.28)  # 110 mm above the home tip: beyond the arm's reach with a vertical tool
 P_NOGO = (0.235, 0.0, 0.075)  # inside the colon (and under the skin, away from the port)
 PORT = load_scene().port  # the one source of the port (base frame): the grip's path goes through it
 
@@ -58,18 +60,20 @@ P_PORT = _along_port_axis(0.0)  # the scene's port centre (the entry point on th
 P_DEEP = _along_port_axis(0.090)  # straight down through the port, 90 mm in: past what the gate allows
 P_OUT = _along_port_axis(-0.060)  # back out along the shaft
 SKIN_TOLERANCE_M = 2e-4  # the gate lets the tip touch the skin (touching is not crossing)
-PRESS_S = 19.0  # waypoint time of the CENTER press, with the grip held at the port
+PRESS_S = 22.0  # waypoint time of the CENTER press, with the grip held at the port
 WAYPOINTS = [
     (0.0, P_FOLLOW),
     (10.0, P_FOLLOW),
-    (12.0, P_NOGO),
-    (14.0, P_NOGO),
-    (15.5, P_ABOVE_PORT),
-    (16.5, P_PORT),
-    (20.0, P_PORT),
-    (22.0, P_DEEP),
+    (11.0, P_HIGH),
+    (13.0, P_HIGH),
+    (15.0, P_NOGO),
+    (17.0, P_NOGO),
+    (18.5, P_ABOVE_PORT),
+    (19.5, P_PORT),
+    (23.0, P_PORT),
     (25.0, P_DEEP),
-    (28.0, P_OUT),
+    (28.0, P_DEEP),
+    (31.0, P_OUT),
 ]
 
 
@@ -142,6 +146,31 @@ def test_2b_the_falcon_driver_renders_the_twins_field_itself(shadow):
     )
     bad = {"GUIDANCE_FIELD_UNKNOWN", "GUIDANCE_FIELD_MISMATCH", "GUIDANCE_FAILED"} & set(rig.events("falcon_event"))
     assert not bad, bad
+
+
+def test_2c_a_grip_beyond_the_arms_reach_slides_the_tool_along_the_edge_and_feels_a_wall(shadow):
+    """The grip 110 mm above the home tip: the arm rises to the edge of its reach and keeps moving along it
+    (no IK_FAILED hold, no stretched arm), the twin says REACH_LIMIT, and the force record pushes the grip
+    back toward the shoulder (the reach's wall, summed with the field by the Falcon driver)."""
+    from ik.kinematics import ELBOW_STRETCH_Q3_RAD
+    from twin.teleop import ELBOW_MARGIN_RAD
+
+    rig = shadow.rig
+    high = np.array(P_HIGH)
+    shadow.wait(lambda: shadow.falcon_at(high), "the grip beyond the reach")
+    t_high = time.monotonic()
+    shadow.wait(lambda: "REACH_LIMIT" in rig.events("twin_event", t_high - 1.0), "the twin at the edge of the reach")
+    shadow.wait(
+        lambda: any(f.message.force_workspace_n[2] < -0.5 for _, f in rig.get("force", t_high)),
+        "a force pushing the grip back down",
+    )
+    shadow.wait(lambda: time.monotonic() - t_high > 1.0, "a second of the grip beyond the reach")
+    assert shadow.falcon_at(high), "the grip had already left: the check proves nothing"
+    assert "IK_FAILED" not in rig.events("twin_event", t_high - 1.0)
+    qs = np.array([q for _, q in rig.motion_record(t_high)])
+    assert np.min(qs[:, 2] - ELBOW_STRETCH_Q3_RAD) > ELBOW_MARGIN_RAD - 0.02  # the elbow never near the stretch
+    tip = shadow.tip()
+    assert tip[2] > P_FOLLOW[2] + 0.02 and np.linalg.norm(tip - high) > 0.03  # risen to the edge, not beyond it
 
 
 def test_3_a_grip_in_the_colon_is_rejected_by_the_gate_and_the_arm_is_held_outside(shadow):

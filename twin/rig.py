@@ -263,6 +263,7 @@ class ShadowRig:
         ("status", "twin_status", "TwinStatus", "twin-node/telemetry"),
         ("falcon_event", "falcon_event", "Event", "falcon-driver"),
         ("guidance", "falcon_guidance", "HapticGuidance", "twin-node/telemetry"),
+        ("force", "falcon_force", "FalconForce", "twin-node/telemetry"),
     )
 
     def __init__(

@@ -531,10 +531,9 @@ class Teleop:
             return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
         ratio = self._speed_ratio(r.q, q_current, dt)
         if ratio > 1.0:  # too fast for the joints (near a singularity): a shorter tip step, once
-            r = self._solve(tip + (target - tip) * (0.9 / ratio), q_current)
-            if not self._solved(r):
-                return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
-            ratio = self._speed_ratio(r.q, q_current, dt)
+            shorter = self._solve(tip + (target - tip) * (0.9 / ratio), q_current)
+            if self._solved(shorter):  # (else the first answer, taken in part below)
+                r, ratio = shorter, self._speed_ratio(shorter.q, q_current, dt)
         q_request = r.q
         if ratio > 1.0:
             # Still too fast: not the tip's step but the constraint's correction (a measured pose a little
