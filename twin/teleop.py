@@ -84,6 +84,7 @@ the grip is still, wherever it is (no catch-up at all).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -110,10 +111,15 @@ REACH_WALL_MAX_N: float = 2.0
 _NO_WALL: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
+def _xyz(v: Sequence[float] | np.ndarray) -> Sequence[float]:
+    """Three floats to index (an array's as a list: indexing an array costs more than the arithmetic)."""
+    return v.tolist() if type(v) is np.ndarray else v  # type: ignore[return-value]
+
+
 def reach_wall_force(
-    expected_tip_m: npt.ArrayLike,
-    tip_m: npt.ArrayLike,
-    wrist_m: npt.ArrayLike,
+    expected_tip_m: Sequence[float] | np.ndarray,
+    tip_m: Sequence[float] | np.ndarray,
+    wrist_m: Sequence[float] | np.ndarray,
     reach_limit_m: float,
     stiffness_n_m: float,
     max_n: float,
@@ -123,14 +129,15 @@ def reach_wall_force(
     vertical tool does) farther than ``reach_limit_m`` from the shoulder is pushed back toward it by
     ``stiffness_n_m`` times the excess, at most ``max_n``. Zero within the reach."""
     # scalar arithmetic: the loop calls this every tick of the free phase
-    e, t, w = (np.asarray(v, dtype=float).tolist() for v in (expected_tip_m, tip_m, wrist_m))
-    radial = [w[i] + e[i] - t[i] - SHOULDER_M[i] for i in range(3)]
-    r = math.sqrt(radial[0] * radial[0] + radial[1] * radial[1] + radial[2] * radial[2])
+    e, t, w = _xyz(expected_tip_m), _xyz(tip_m), _xyz(wrist_m)
+    sx, sy, sz = SHOULDER_M
+    x, y, z = w[0] + e[0] - t[0] - sx, w[1] + e[1] - t[1] - sy, w[2] + e[2] - t[2] - sz
+    r = math.sqrt(x * x + y * y + z * z)
     excess = r - float(reach_limit_m)
     if not (excess > 0.0 and math.isfinite(r)):
         return _NO_WALL
     k = -min(float(stiffness_n_m) * excess, float(max_n)) / r
-    return (k * radial[0], k * radial[1], k * radial[2])
+    return (k * x, k * y, k * z)
 
 
 class Phase(Enum):
@@ -529,11 +536,12 @@ class Teleop:
         r = self._solve(target, q_current)
         if not self._solved(r):
             return TeleopStep(self.phase, None, self.entry, False, r.tip_error, r.rcm_error, event or "IK_FAILED")
-        ratio = self._speed_ratio(r.q, q_current, dt)
+        qc = q_current.tolist()
+        ratio = self._speed_ratio(r.q, qc, dt)
         if ratio > 1.0:  # too fast for the joints (near a singularity): a shorter tip step, once
             shorter = self._solve(tip + (target - tip) * (0.9 / ratio), q_current)
             if self._solved(shorter):  # (else the first answer, taken in part below)
-                r, ratio = shorter, self._speed_ratio(shorter.q, q_current, dt)
+                r, ratio = shorter, self._speed_ratio(shorter.q, qc, dt)
         q_request = r.q
         if ratio > 1.0:
             # Still too fast: not the tip's step but the constraint's correction (a measured pose a little
@@ -544,7 +552,7 @@ class Teleop:
                 times = ratio * self.joint_speed_fraction
                 event = f"SPEED_LIMIT:a step of {times:.2f} x a joint's speed limit; taken in part"
         reach = wrist_reach_m(q_request.tolist())
-        if reach > self.reach_limit_m + REACH_TOLERANCE_M and reach > wrist_reach_m(q_current.tolist()):
+        if reach > self.reach_limit_m + REACH_TOLERANCE_M and reach > wrist_reach_m(qc):
             limit_mm = self.reach_limit_m * 1e3
             why = f"REACH_LIMIT:the arm would stretch to {reach * 1e3:.1f} mm (limit {limit_mm:.1f} mm); held"
             return TeleopStep(self.phase, None, self.entry, True, r.tip_error, r.rcm_error, event or why)
@@ -560,10 +568,15 @@ class Teleop:
     def _solved(self, r) -> bool:
         return bool(r.converged or (r.tip_error <= self.max_tip_error_m and r.rcm_error <= self.max_tip_error_m))
 
-    def _speed_ratio(self, q_new: np.ndarray, q_current: np.ndarray, dt: float) -> float:
+    def _speed_ratio(self, q_new: np.ndarray, q_current: list[float], dt: float) -> float:
         """The largest joint step of ``q_current -> q_new`` over what ``joint_speed_fraction`` allows in ``dt``."""
-        pairs = zip(q_new.tolist(), q_current.tolist(), self._step_max_rad_s, strict=True)
-        return max(abs(a - b) / (v * dt) for a, b, v in pairs)
+        a, vmax = q_new.tolist(), self._step_max_rad_s
+        worst = 0.0
+        for i in range(6):
+            x = abs(a[i] - q_current[i]) / vmax[i]
+            if x > worst:
+                worst = x
+        return worst / dt
 
     def operate(
         self,
@@ -643,18 +656,21 @@ class Teleop:
         """``delta`` without the part that takes the wrist centre past :attr:`reach_limit_m` (FREE
         phase: the tool keeps its orientation, so the wrist moves with the tip); beyond the reach
         already, the step also moves it back in, by at most ``step_max``."""
-        w = np.array(wrist_centre(np.asarray(q_current, dtype=float).tolist()))
-        radial = w - np.array(SHOULDER_M)
-        reach = _norm3(radial)
+        # scalar arithmetic (every tick of the free phase); the wrist is in the FK memo already
+        w = wrist_centre(_xyz(q_current))  # type: ignore[arg-type]
+        nx, ny, nz = w[0] - SHOULDER_M[0], w[1] - SHOULDER_M[1], w[2] - SHOULDER_M[2]
+        reach = math.sqrt(nx * nx + ny * ny + nz * nz)
         if reach <= 0.0:
             return delta
-        n = radial / reach
-        outward = float(np.dot(delta, n))
+        nx, ny, nz = nx / reach, ny / reach, nz / reach
+        dx, dy, dz = delta.tolist()
+        outward = dx * nx + dy * ny + dz * nz
         allowed = max(self.reach_limit_m - reach, -step_max)
         if outward <= allowed:
             return delta
         self._reach_limited = True
-        return delta - (outward - allowed) * n
+        cut = outward - allowed
+        return np.array((dx - cut * nx, dy - cut * ny, dz - cut * nz))
 
     def _toggle(self, q_current: npt.ArrayLike) -> str:
         tip = self.solver.robot.tip(q_current)
