@@ -159,6 +159,7 @@ from twin.observe import DeferredTickObserver, TickObserver, TickReport, gate_re
 from twin.step_policy import StepDecision, StepOutcome, decide_step
 from twin.teleop import (
     AlignMode,
+    Bore,
     FollowConfig,
     FollowError,
     FollowState,
@@ -458,6 +459,7 @@ class TwinLoop:
             scene.port.center_m,
             period_s=config.period_s,
             follow=config.follow_config(),
+            bore=Bore.of_port(scene.port, scene.tool_diameter_m),
         )
         if gate is None:
             from twin.gate import SafetyGate

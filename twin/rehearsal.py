@@ -75,7 +75,7 @@ from twin.assessment import TrialScore, score_trial
 from twin.observe import Joints, TickObserver, TickReport, Vec3, gate_report
 from twin.recording.writer import TOPIC_TRIAL_BEGIN, TOPIC_TRIAL_END
 from twin.step_policy import StepOutcome, decide_step
-from twin.teleop import FollowConfig, FollowState, Phase, Teleop, teleop_solver
+from twin.teleop import Bore, FollowConfig, FollowState, Phase, Teleop, teleop_solver
 from twin.trainee import SimulatedTrainee, TraineeParams
 
 if TYPE_CHECKING:
@@ -299,7 +299,7 @@ def run_rehearsal(
     robot = Meca500(scene.tool_length_m)
     solver = teleop_solver(robot, scene.limits, scene.home_q)
     port = np.asarray(scene.port.center_m, float)
-    teleop = Teleop(solver, port, period_s=dt, follow=follow)
+    teleop = Teleop(solver, port, period_s=dt, follow=follow, bore=Bore.of_port(scene.port, scene.tool_diameter_m))
     teleop.follow.enable()
     stone_c = np.asarray(scene.stone_centers[stone], float)
     notify = _Observers(observers)

@@ -111,6 +111,83 @@ REACH_WALL_MAX_N: float = 2.0
 _NO_WALL: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
+@dataclass(frozen=True)
+class Bore:
+    """The port's sheath bore as the RCM phase's target shaping sees it (SI units, base frame): the
+    collar stands ``collar_length_m`` out of the skin around ``center_m`` (``axis`` into the body);
+    only its bore of ``radius_m`` is free (the gate's ``COLLISION_PORT``). A shaft of
+    ``tool_radius_m`` through a pivot is :meth:`clear` if, on both faces of the collar, its centre
+    line's distance from the axis plus its half-width across the axis (``r / cos(tilt)``) stays
+    ``margin_m`` inside the bore: exact for a pivot on the axis, conservative off it."""
+
+    center_m: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    radius_m: float
+    collar_length_m: float
+    tool_radius_m: float
+    margin_m: float = 1e-4
+
+    @classmethod
+    def of_port(cls, port, tool_diameter_m: float) -> Bore:
+        """From the scene's ``Port`` (``center_m``, ``axis``, ``radius_m``, ``length_m``) and tool."""
+        a = np.asarray(port.axis, dtype=float)
+        a = a / float(np.linalg.norm(a))
+        c = np.asarray(port.center_m, dtype=float)
+        return cls(
+            (float(c[0]), float(c[1]), float(c[2])),
+            (float(a[0]), float(a[1]), float(a[2])),
+            float(port.radius_m),
+            float(port.length_m),
+            0.5 * float(tool_diameter_m),
+        )
+
+    def clear(self, pivot_m: Sequence[float], direction: Sequence[float]) -> bool:
+        """The shaft through ``pivot_m`` along the unit ``direction`` (toward the tip) clears the collar."""
+        c, n = self.center_m, self.axis
+        k = direction[0] * n[0] + direction[1] * n[1] + direction[2] * n[2]  # cos(tilt)
+        if k <= 1e-9:
+            return False  # level with the skin or pointing out of the body: not through the bore
+        v = [pivot_m[i] - c[i] for i in range(3)]
+        alpha = v[0] * n[0] + v[1] * n[1] + v[2] * n[2]
+        half_width = self.tool_radius_m / k
+        for face in (-self.collar_length_m, 0.0):  # the collar's two faces, along the axis into the body
+            t = (face - alpha) / k
+            p = [v[i] + t * direction[i] for i in range(3)]
+            pa = p[0] * n[0] + p[1] * n[1] + p[2] * n[2]
+            off = math.sqrt(max(0.0, p[0] * p[0] + p[1] * p[1] + p[2] * p[2] - pa * pa))
+            if off + half_width > self.radius_m - self.margin_m:
+                return False
+        return True
+
+    def within(self, pivot_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
+        """``target_m`` with the shaft through ``pivot_m`` tilted back toward the port axis, at the same
+        distance from the pivot and azimuth, as far as needed to :meth:`clear` the collar (bisection on
+        the tilt); the target unchanged if it clears, or if not even the axis does."""
+        d = target_m - pivot_m
+        depth = _norm3(d)
+        if depth <= 0.0:
+            return target_m
+        u = d / depth
+        if self.clear(pivot_m.tolist(), u.tolist()):
+            return target_m
+        n = np.array(self.axis)
+        if not self.clear(pivot_m.tolist(), self.axis):
+            return target_m
+        side = u - float(np.dot(u, n)) * n
+        s = _norm3(side)
+        if s <= 0.0:
+            return target_m
+        side = side / s
+        lo, hi = 0.0, math.atan2(s, float(np.dot(u, n)))  # clear at lo, not at hi
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            if self.clear(pivot_m.tolist(), (math.cos(mid) * n + math.sin(mid) * side).tolist()):
+                lo = mid
+            else:
+                hi = mid
+        return pivot_m + depth * (math.cos(lo) * n + math.sin(lo) * side)
+
+
 def _xyz(v: Sequence[float] | np.ndarray) -> Sequence[float]:
     """Three floats to index (an array's as a list: indexing an array costs more than the arithmetic)."""
     return v.tolist() if type(v) is np.ndarray else v  # type: ignore[return-value]
@@ -470,6 +547,7 @@ class Teleop:
         joint_speed_fraction: float = JOINT_SPEED_FRACTION,
         reach_wall_stiffness_n_m: float = REACH_WALL_STIFFNESS_N_M,
         reach_wall_max_n: float = REACH_WALL_MAX_N,
+        bore: Bore | None = None,
     ) -> None:
         for name, v in (
             ("period_s", period_s),
@@ -490,6 +568,7 @@ class Teleop:
         self.reach_wall_stiffness_n_m = float(reach_wall_stiffness_n_m)
         self.reach_wall_max_n = float(reach_wall_max_n)
         self.reach_limit_m = wrist_reach_limit_m(elbow_margin_rad)
+        self.bore = bore  # the RCM phase keeps the shaft in the port's bore (None: the gate alone judges)
         self.joint_speed_fraction = float(joint_speed_fraction)
         self._step_max_rad_s = tuple(self.joint_speed_fraction * v for v in JOINT_SPEED_LIMITS_RAD_S)
         self._reach_limited = False  # set by shape_target when it projected the step (FREE phase)
@@ -632,6 +711,8 @@ class Teleop:
             raise ValueError(f"dt_s must be positive and finite, got {dt_s}")
         robot = self.solver.robot
         tip = robot.tip(q_current) if tip_m is None else tip_m
+        if self.phase is Phase.RCM and self.bore is not None:
+            target = self.bore.within(self._rcm_entry(), target)  # tilted back into the bore: the tool slides
         delta = target - tip
         step_max = self.max_tip_speed_m_s * dt
         if self.phase is Phase.RCM:

@@ -560,3 +560,102 @@ def test_the_rcm_phase_has_no_reach_wall(teleop, default_scene):
     teleop.reach_limit_m = 0.1  # every wrist beyond it
     step = teleop.operate(port + [0.0, 0.0, -0.001], q, 0.0)
     assert teleop.phase is Phase.RCM and step.wall_force_n == (0.0, 0.0, 0.0)
+
+
+def _gate_collar(scene):
+    """The gate's own exact collar check (twin.gate.geometry), the judge of COLLISION_PORT."""
+    from twin.gate.geometry import CollarCheck, CollarTube
+
+    port = scene.port
+    tube = CollarTube.from_mesh(scene.port_mesh.mesh, port.center_m, port.axis, port.radius_m)
+    return CollarCheck(tube, scene.tool_length_m, 0.5 * scene.tool_diameter_m)
+
+
+def _direction(tilt_rad, azimuth_rad, axis):
+    n = np.asarray(axis, dtype=float)
+    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    side = math.cos(azimuth_rad) * a + math.sin(azimuth_rad) * b
+    return math.cos(tilt_rad) * n + math.sin(tilt_rad) * side
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    tilt=st.floats(0.0, 1.2),
+    azimuth=st.floats(-math.pi, math.pi),
+    off=st.tuples(st.floats(-0.003, 0.003), st.floats(-0.003, 0.003)),
+    depth=st.floats(0.001, 0.12),
+)
+def test_a_shaft_the_bore_calls_clear_never_cuts_into_the_collar_by_the_gates_own_check(
+    default_scene, tilt, azimuth, off, depth
+):
+    """The RCM phase's bore (twin.teleop.Bore) is conservative against the gate's exact collar check:
+    whatever it lets the target shaping keep, the gate does not refuse for COLLISION_PORT. Pivots anywhere
+    the entry button accepts (within 3 mm of the port centre on the skin)."""
+    from twin.teleop import Bore
+
+    bore = Bore.of_port(default_scene.port, default_scene.tool_diameter_m)
+    n = np.asarray(default_scene.port.axis)
+    a = np.cross(n, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    pivot = np.asarray(default_scene.port.center_m) + off[0] * a + off[1] * np.cross(n, a)
+    u = _direction(tilt, azimuth, n)
+    if bore.clear(pivot.tolist(), u.tolist()):
+        root = pivot - (default_scene.tool_length_m - depth) * u
+        assert _gate_collar(default_scene).penetration(root.tolist(), u.tolist()) is None
+
+
+def test_the_bore_allows_the_tilt_the_collar_allows_on_the_axis_within_its_margin(default_scene):
+    """On the axis the bore is exact: the largest clear tilt is where the shaft's edge meets the bore on
+    the collar's top face, less the 0.1 mm margin (about 49.7 degrees on the default port)."""
+    from twin.teleop import Bore
+
+    bore = Bore.of_port(default_scene.port, default_scene.tool_diameter_m)
+    pivot = list(default_scene.port.center_m)
+    lo, hi = 0.0, 1.4
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if bore.clear(pivot, _direction(mid, 0.3, bore.axis).tolist()) else (lo, mid)
+    h, r, R = bore.collar_length_m, bore.tool_radius_m, bore.radius_m - bore.margin_m
+    assert h * math.tan(lo) + r / math.cos(lo) == pytest.approx(R, abs=1e-9)
+    root = np.asarray(pivot) - 0.1 * _direction(lo + 0.01, 0.3, bore.axis)
+    assert _gate_collar(default_scene).penetration(root.tolist(), _direction(lo + 0.01, 0.3, bore.axis).tolist())
+
+
+@settings(max_examples=200, deadline=None)
+@given(tilt=st.floats(0.0, 1.4), azimuth=st.floats(-math.pi, math.pi), depth=st.floats(0.001, 0.12))
+def test_a_target_past_the_bore_is_tilted_back_into_it_at_the_same_depth_and_azimuth(
+    default_scene, tilt, azimuth, depth
+):
+    from twin.teleop import Bore
+
+    bore = Bore.of_port(default_scene.port, default_scene.tool_diameter_m)
+    pivot = np.asarray(default_scene.port.center_m)
+    u = _direction(tilt, azimuth, bore.axis)
+    target = pivot + depth * u
+    shaped = bore.within(pivot, target)
+    v = (shaped - pivot) / np.linalg.norm(shaped - pivot)
+    assert np.linalg.norm(shaped - pivot) == pytest.approx(depth, rel=1e-9)
+    assert bore.clear(pivot.tolist(), v.tolist())
+    if bore.clear(pivot.tolist(), u.tolist()):
+        np.testing.assert_array_equal(shaped, target)
+    else:
+        n = np.asarray(bore.axis)
+        s_u, s_v = u - np.dot(u, n) * n, v - np.dot(v, n) * n
+        if np.linalg.norm(s_v) > 1e-9:  # the same azimuth, a smaller tilt
+            np.testing.assert_allclose(s_v / np.linalg.norm(s_v), s_u / np.linalg.norm(s_u), atol=1e-9)
+            assert np.dot(v, n) > np.dot(u, n)
+
+
+def test_a_trainee_heading_for_the_upper_stone_slides_along_the_bore_instead_of_being_refused_by_the_collar(
+    default_scene, safety_gate, world
+):
+    """The upper stone is reached with a steep tool; the simulated trainee tilts it at a shallow depth.
+    Before the bore shaping the gate refused 1812 steps (COLLISION_PORT) and the tool stuck at 50 degrees;
+    now the target is tilted back into the bore, nothing is refused and the stone is reached."""
+    from twin.rehearsal import run_rehearsal
+
+    r = run_rehearsal(default_scene, safety_gate, world, None, "stone_upper", haptics=False, rate_hz=250.0)
+    assert r.reject_codes.get("COLLISION_PORT", 0) == 0, r.reject_codes
+    assert r.score.reached_goal
