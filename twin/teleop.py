@@ -40,7 +40,11 @@ to ``max_pivot_rate_rad_s`` times the insertion depth. At the entry (zero
 depth) the tool can only be pushed in along its axis; the deeper it is, the
 faster it may pivot. Without this, a tiny sideways motion at the entry would
 ask the arm to swing the whole tool at once (the RCM problem is degenerate
-when the tip is at the entry point).
+when the tip is at the entry point). With a :class:`Bore` (both loops pass the
+scene's port), a target that would tilt the shaft into the collar's wall is
+tilted back toward the port axis first, at the same depth and azimuth, so the
+tool slides along the bore instead of the gate refusing the step
+(``COLLISION_PORT``; the bore is conservative against the gate's exact check).
 
 **Follow mode, clutch and scale** (:class:`FollowMode`, driven through
 :meth:`Teleop.operate`, which both loops call). The operating states are named
