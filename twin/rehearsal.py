@@ -276,11 +276,15 @@ def run_rehearsal(
     trial: str | None = None,
     clock_start_s: float = 0.0,
     follow: FollowConfig = DEFAULT_FOLLOW,
+    keep_in_bore: bool = True,
 ) -> RehearsalResult:
     """One simulated trial toward ``stone``; see the module docstring.
 
     ``aim_m`` overrides where the simulated trainee aims (default: the stone's
     centre); tests use it to play a trainee heading into a no-go structure.
+    ``keep_in_bore`` False: the rcm phase's target is not kept in the port's bore
+    (``twin.teleop.Bore``), so that only the gate stands between such a trainee and
+    the structure (the tests of the gate).
     ``observers`` are called after every tick; ``recorder`` records the trial (module
     docstring) under the name ``trial`` (default :func:`trial_name` of the stone and
     haptics), on the simulated clock starting at ``clock_start_s``. A recorder that raises
@@ -299,7 +303,8 @@ def run_rehearsal(
     robot = Meca500(scene.tool_length_m)
     solver = teleop_solver(robot, scene.limits, scene.home_q)
     port = np.asarray(scene.port.center_m, float)
-    teleop = Teleop(solver, port, period_s=dt, follow=follow, bore=Bore.of_port(scene.port, scene.tool_diameter_m))
+    bore = Bore.of_port(scene.port, scene.tool_diameter_m) if keep_in_bore else None
+    teleop = Teleop(solver, port, period_s=dt, follow=follow, bore=bore)
     teleop.follow.enable()
     stone_c = np.asarray(scene.stone_centers[stone], float)
     notify = _Observers(observers)

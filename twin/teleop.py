@@ -42,8 +42,9 @@ faster it may pivot. Without this, a tiny sideways motion at the entry would
 ask the arm to swing the whole tool at once (the RCM problem is degenerate
 when the tip is at the entry point). With a :class:`Bore` (both loops pass the
 scene's port), a target that would tilt the shaft into the collar's wall is
-tilted back toward the port axis first, at the same depth and azimuth, so the
-tool slides along the bore instead of the gate refusing the step
+brought back toward the port axis first (its offset across the axis shortened,
+at the same depth along it), so the tool slides along the bore instead of the
+gate refusing the step
 (``COLLISION_PORT``; the bore is conservative against the gate's exact check).
 
 **Follow mode, clutch and scale** (:class:`FollowMode`, driven through
@@ -164,32 +165,30 @@ class Bore:
         return True
 
     def within(self, pivot_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
-        """``target_m`` with the shaft through ``pivot_m`` tilted back toward the port axis, at the same
-        distance from the pivot and azimuth, as far as needed to :meth:`clear` the collar (bisection on
-        the tilt); the target unchanged if it clears, or if not even the axis does."""
+        """``target_m`` with its offset across the port axis (seen from ``pivot_m``) shortened, at the
+        same depth along the axis and the same azimuth, as far as needed for the shaft to :meth:`clear`
+        the collar (bisection): the tool stays at the steepest tilt the bore allows at the depth the
+        trainee asks for, as a sheath holds it. Unchanged if it clears, if not even the axis does, or
+        if the target is not in the body (at or above the pivot along the axis: pulling the tool out
+        is never turned into pushing it in)."""
         d = target_m - pivot_m
-        depth = _norm3(d)
-        if depth <= 0.0:
-            return target_m
-        u = d / depth
-        if self.clear(pivot_m.tolist(), u.tolist()):
-            return target_m
         n = np.array(self.axis)
-        if not self.clear(pivot_m.tolist(), self.axis):
+        axial = float(np.dot(d, n))
+        if axial <= 0.0 or _norm3(d) <= 0.0:
             return target_m
-        side = u - float(np.dot(u, n)) * n
-        s = _norm3(side)
-        if s <= 0.0:
+        pivot = pivot_m.tolist()
+        if self.clear(pivot, (d / _norm3(d)).tolist()) or not self.clear(pivot, self.axis):
             return target_m
-        side = side / s
-        lo, hi = 0.0, math.atan2(s, float(np.dot(u, n)))  # clear at lo, not at hi
+        across = d - axial * n
+        lo, hi = 0.0, 1.0  # the share of the offset across the axis kept: clear at lo, not at hi
         for _ in range(30):
             mid = 0.5 * (lo + hi)
-            if self.clear(pivot_m.tolist(), (math.cos(mid) * n + math.sin(mid) * side).tolist()):
+            v = axial * n + mid * across
+            if self.clear(pivot, (v / _norm3(v)).tolist()):
                 lo = mid
             else:
                 hi = mid
-        return pivot_m + depth * (math.cos(lo) * n + math.sin(lo) * side)
+        return pivot_m + axial * n + lo * across
 
 
 def _xyz(v: Sequence[float] | np.ndarray) -> Sequence[float]:
@@ -716,7 +715,7 @@ class Teleop:
         robot = self.solver.robot
         tip = robot.tip(q_current) if tip_m is None else tip_m
         if self.phase is Phase.RCM and self.bore is not None:
-            target = self.bore.within(self._rcm_entry(), target)  # tilted back into the bore: the tool slides
+            target = self.bore.within(self._rcm_entry(), target)  # back into the bore: the tool slides along it
         delta = target - tip
         step_max = self.max_tip_speed_m_s * dt
         if self.phase is Phase.RCM:

@@ -62,6 +62,7 @@ def test_a_trainee_heading_for_a_no_go_structure_never_gets_the_tool_into_it(
         rate_hz=250.0,
         aim_m=mesh.centroid,
         max_time_s=40.0,
+        keep_in_bore=False,  # the gate alone (the bore's shaping keeps the tool off the pleura before it)
     )
     assert r.rejected > 0, "the gate never had to step in: the test does not exercise it"
     assert not inside(mesh, r.tip_m).any()

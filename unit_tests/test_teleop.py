@@ -625,27 +625,55 @@ def test_the_bore_allows_the_tilt_the_collar_allows_on_the_axis_within_its_margi
 
 @settings(max_examples=200, deadline=None)
 @given(tilt=st.floats(0.0, 1.4), azimuth=st.floats(-math.pi, math.pi), depth=st.floats(0.001, 0.12))
-def test_a_target_past_the_bore_is_tilted_back_into_it_at_the_same_depth_and_azimuth(
+def test_a_target_past_the_bore_is_brought_back_into_it_at_the_same_depth_and_azimuth(
     default_scene, tilt, azimuth, depth
 ):
+    """Its offset across the port axis is shortened (never lengthened), its depth along the axis kept:
+    the tool stays at the steepest tilt the bore allows at the depth the trainee asks for. A sideways
+    motion at the entry therefore does not push the tool in."""
     from twin.teleop import Bore
 
     bore = Bore.of_port(default_scene.port, default_scene.tool_diameter_m)
     pivot = np.asarray(default_scene.port.center_m)
-    u = _direction(tilt, azimuth, bore.axis)
-    target = pivot + depth * u
+    n = np.asarray(bore.axis)
+    target = pivot + depth * _direction(tilt, azimuth, bore.axis)
     shaped = bore.within(pivot, target)
-    v = (shaped - pivot) / np.linalg.norm(shaped - pivot)
-    assert np.linalg.norm(shaped - pivot) == pytest.approx(depth, rel=1e-9)
-    assert bore.clear(pivot.tolist(), v.tolist())
-    if bore.clear(pivot.tolist(), u.tolist()):
+    d, e = target - pivot, shaped - pivot
+    assert np.dot(e, n) == pytest.approx(np.dot(d, n), abs=1e-12)
+    assert bore.clear(pivot.tolist(), (e / np.linalg.norm(e)).tolist())
+    if bore.clear(pivot.tolist(), (d / np.linalg.norm(d)).tolist()):
         np.testing.assert_array_equal(shaped, target)
     else:
-        n = np.asarray(bore.axis)
-        s_u, s_v = u - np.dot(u, n) * n, v - np.dot(v, n) * n
-        if np.linalg.norm(s_v) > 1e-9:  # the same azimuth, a smaller tilt
-            np.testing.assert_allclose(s_v / np.linalg.norm(s_v), s_u / np.linalg.norm(s_u), atol=1e-9)
-            assert np.dot(v, n) > np.dot(u, n)
+        a_d, a_e = d - np.dot(d, n) * n, e - np.dot(e, n) * n
+        assert np.linalg.norm(a_e) < np.linalg.norm(a_d)
+        if np.linalg.norm(a_e) > 1e-9:  # the same azimuth
+            np.testing.assert_allclose(a_e / np.linalg.norm(a_e), a_d / np.linalg.norm(a_d), atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(tilt=st.floats(math.pi / 2, math.pi), azimuth=st.floats(-math.pi, math.pi), depth=st.floats(0.001, 0.12))
+def test_a_target_out_of_the_body_is_never_shaped_into_it(default_scene, tilt, azimuth, depth):
+    """A target at or above the entry (the trainee pulling the tool out, with any sideways part) is left as
+    it is: tilting it 'back into the bore' would turn pulling out into pushing in."""
+    from twin.teleop import Bore
+
+    bore = Bore.of_port(default_scene.port, default_scene.tool_diameter_m)
+    pivot = np.asarray(default_scene.port.center_m)
+    target = pivot + depth * _direction(tilt, azimuth, bore.axis)
+    np.testing.assert_array_equal(bore.within(pivot, target), target)
+
+
+def test_in_the_rcm_phase_pulling_the_tool_out_sideways_takes_it_out(teleop, default_scene):
+    from twin.teleop import Bore
+
+    robot = default_scene.robot()
+    port = default_scene.port.center_m
+    teleop.bore = Bore.of_port(default_scene.port, default_scene.tool_diameter_m)
+    q = walk(teleop, default_scene.home_q, port, 600)
+    q = walk(teleop, q, port, 1, press_at=0)
+    q = walk(teleop, q, port + [0.0, 0.0, -0.02], 500)  # 20 mm in
+    q = walk(teleop, q, port + [0.01, 0.0, 0.02], 1500)  # out and to the side
+    assert robot.tip(q)[2] > port[2]  # out of the body
 
 
 def test_a_trainee_heading_for_the_upper_stone_slides_along_the_bore_instead_of_being_refused_by_the_collar(
@@ -653,7 +681,7 @@ def test_a_trainee_heading_for_the_upper_stone_slides_along_the_bore_instead_of_
 ):
     """The upper stone is reached with a steep tool; the simulated trainee tilts it at a shallow depth.
     Before the bore shaping the gate refused 1812 steps (COLLISION_PORT) and the tool stuck at 50 degrees;
-    now the target is tilted back into the bore, nothing is refused and the stone is reached."""
+    now the target is brought back into the bore, nothing is refused and the stone is reached."""
     from twin.rehearsal import run_rehearsal
 
     r = run_rehearsal(default_scene, safety_gate, world, None, "stone_upper", haptics=False, rate_hz=250.0)
