@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-stamp
 
 .PHONY: test lint rehearse bench soak unit hil clean
 
-$(STAMP): pyproject.toml setup.py ik/_ckernel.c
+$(STAMP): pyproject.toml setup.py ik/_ckernel.c drivers/meca500/_sendguard.c
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test,lint]'

@@ -1,7 +1,11 @@
-"""Build the optional C kernel of the IK loop (ik/_ckernel.c); everything else is in pyproject.toml.
+"""Build the optional C extensions; everything else is in pyproject.toml.
 
-``optional=True``: without a working C compiler the extension is skipped and
-ik.rcm falls back to its pure-Python loop (same results, slower).
+- ik._ckernel (ik/_ckernel.c): the IK loop. Without it ik.rcm runs its pure-Python loop (same results, slower).
+- drivers.meca500._sendguard (drivers/meca500/_sendguard.c): a velocity command's deadline check and its
+  write in one call. Without it the check is made in Python just before the write (a wider gap for a frozen
+  process; drivers/meca500/send_guard.py).
+
+``optional=True``: without a working C compiler an extension is skipped and its fallback is used.
 """
 
 import sys
@@ -14,4 +18,14 @@ _FLAGS = (
     [] if sys.platform == "win32" else ["-O2", "-std=c99", "-ffp-contract=off", "-fno-fast-math", "-Wall", "-Wextra"]
 )
 
-setup(ext_modules=[Extension("ik._ckernel", sources=["ik/_ckernel.c"], extra_compile_args=_FLAGS, optional=True)])
+setup(
+    ext_modules=[
+        Extension("ik._ckernel", sources=["ik/_ckernel.c"], extra_compile_args=_FLAGS, optional=True),
+        Extension(
+            "drivers.meca500._sendguard",
+            sources=["drivers/meca500/_sendguard.c"],
+            extra_compile_args=_FLAGS,
+            optional=True,
+        ),
+    ]
+)

@@ -277,6 +277,7 @@ class FaultMatrix:
             poll_s=0.05,
             context=rig.logs,
         )[0]
+        t_recover = time.monotonic()
         recover()
         rig.wait(
             self.waiting_for_operator, f"every node up again after {name}, waiting for the operator", self.timeout_s
@@ -284,8 +285,11 @@ class FaultMatrix:
         t_ready = time.monotonic()
         wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
         record = rig.motion_record(t0 + rest + 0.05)
-        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
-        result = FaultResult(name, "stop", rest, moved, detail=f"{len(record)} still samples before the re-arm")
+        moving = [t for t, q in record if float(np.max(np.abs(q - record[0][1]))) > 1e-6]
+        detail = f"{len(record)} still samples before the re-arm"
+        if moving:
+            detail = _motion_before_rearm(rig, moving[0], t0, t_recover, len(record))
+        result = FaultResult(name, "stop", rest, bool(moving), detail=detail)
         # the operator's re-arm; a stop nobody injected after it is re-armed again and counted as spurious
         self.ready(operator_stopped=True)
         return result
@@ -709,6 +713,27 @@ def tracking_error_p95(robot: Meca500, grips, states, lag_s: float = 0.04) -> fl
         if i >= 0:
             errs.append(math.dist(robot.tip_xyz(q), order[i][1]))
     return float(np.percentile(errs, 95)) if errs else math.nan
+
+
+def _motion_before_rearm(rig, t_moved: float, t_fault: float, t_recover: float, n_samples: int) -> str:
+    """What the arm did after it had come to rest and before the re-arm, for the failure's message: when
+    (against the injection and the recovery) and the motion commands the mock received around then."""
+    try:
+        lines = rig.received_commands(t_fault - 0.1)
+    except (OSError, RuntimeError, ValueError) as exc:
+        lines, missing = [], f" (the mock's received commands could not be read: {exc})"
+    else:
+        missing = ""
+    near = [
+        f"{(t - t_fault) * 1e3:+.1f} ms {line}"
+        for t, line in lines
+        if t_moved - 0.2 <= t <= t_moved + 0.05 and not line.startswith(("GetStatusRobot", "GetRtc"))
+    ]
+    return (
+        f"the arm moved {(t_moved - t_fault) * 1e3:.1f} ms after the injection, "
+        f"{(t_moved - t_recover) * 1e3:+.1f} ms from the recovery, in {n_samples} samples before the re-arm; "
+        f"the mock received, from 200 ms before (ms after the injection): {near[-40:]}{missing}"
+    )
 
 
 def _first_stop(rig, since_s: float) -> str:

@@ -474,6 +474,12 @@ class ShadowRig:
 
         return [(float(r[0]), r[1:]) for r in fetch_motion_record(self.fault_port, since_s)]
 
+    def received_commands(self, since_s: float) -> list[tuple[float, str]]:
+        """The command lines the mock robot received since ``since_s``: [(t_mono_s, line)]."""
+        from drivers.meca500.mock.faults import fetch_received
+
+        return fetch_received(self.fault_port, since_s)
+
     def fault(self, line: str) -> float:
         """Apply a mock-robot fault; returns when it took effect (the mock's CLOCK_MONOTONIC, s)."""
         from drivers.meca500.mock import fault_request

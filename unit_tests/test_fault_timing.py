@@ -64,6 +64,41 @@ def test_the_time_to_rest_counts_from_the_fault_not_from_a_slow_first_query_befo
     assert abs(result.time_to_rest_s - STOP_S) < 0.005, result
 
 
+class _ArmMovingAfterRecovery(_ArmAfterFault):
+    """The arm at rest after the fault, then moving again 20 ms after the recovery (a stale command written
+    when the frozen process ran again), with the mock's record of the command it received then."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.queries = 1
+        self.t_recover: float | None = None
+
+    def recover(self) -> None:
+        self.t_recover = time.monotonic()
+
+    def motion_record(self, since_s: float) -> list:
+        out = super().motion_record(since_s)
+        if self.t_recover is None:
+            return out
+        t_again = self.t_recover + 0.02
+        return [(t, q + (0.001 if t >= t_again else 0.0)) for t, q in out]
+
+    def received_commands(self, since_s: float) -> list:
+        assert self.t_recover is not None
+        return [(self.t_recover + 0.019, "MoveJointsVel(1.5,0,0,0,0,0)"), (self.t_recover + 0.019, "GetStatusRobot")]
+
+
+def test_motion_after_the_rest_and_before_the_rearm_fails_and_says_when_and_what_the_robot_received():
+    rig = _ArmMovingAfterRecovery()
+    fm = FaultMatrix(rig, quiet_s=0.1)  # type: ignore[arg-type]
+    fm.ready = lambda operator_stopped=False: None  # type: ignore[method-assign]
+    fm.waiting_for_operator = lambda: True  # type: ignore[method-assign]
+    result = fm._stop_fault("a simulated fault", rig.inject, rig.recover)
+    assert result.moved_before_rearm and not result.ok
+    assert "from the recovery" in result.detail and "MoveJointsVel(1.5,0,0,0,0,0)" in result.detail
+    assert "GetStatusRobot" not in result.detail
+
+
 class _Node:
     def __init__(self, rig: _ArmAfterFault, name: str) -> None:
         self.rig, self.name = rig, name

@@ -312,14 +312,15 @@ def _setup_py_flags() -> list[str]:
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="the gcc/clang warning flags")
-def test_the_kernel_compiles_without_a_warning(tmp_path):
-    """ik/_ckernel.c with setup.py's flags plus -Werror: a new compiler warning fails the suite."""
+@pytest.mark.parametrize("relpath", ["ik/_ckernel.c", "drivers/meca500/_sendguard.c"])
+def test_each_c_extension_compiles_without_a_warning(tmp_path, relpath):
+    """Each C source setup.py builds, with its flags plus -Werror: a new compiler warning fails the suite."""
     if not _c_compiler_available():
         pytest.skip("no C compiler")
     flags = _setup_py_flags()
     assert "-Wall" in flags and "-Wextra" in flags
     cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()
-    source = Path(__file__).resolve().parents[1] / "ik" / "_ckernel.c"
+    source = Path(__file__).resolve().parents[1] / relpath
     cmd = [
         *cc,
         *flags,
@@ -329,8 +330,8 @@ def test_the_kernel_compiles_without_a_warning(tmp_path):
         "-c",
         str(source),
         "-o",
-        str(tmp_path / "_ckernel.o"),
+        str(tmp_path / "out.o"),
     ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, f"{' '.join(cmd)}\n{done.stdout}{done.stderr}"
-    assert (tmp_path / "_ckernel.o").stat().st_size > 0
+    assert (tmp_path / "out.o").stat().st_size > 0

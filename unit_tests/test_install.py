@@ -130,8 +130,9 @@ def test_the_installed_wheel_rehearses_from_any_folder_with_its_own_assets(tmp_p
     missing = {f for f in asset_files - ASSET_GENERATORS if f"assets/{f}" not in shipped}
     assert not missing, f"assets missing from the wheel (add them to [tool.setuptools.package-data]): {sorted(missing)}"
     c_kernel_built_here = any((REPO / "ik").glob("_ckernel*.so"))
-    if c_kernel_built_here:  # a C compiler works on this machine: the wheel must carry the kernel too
+    if c_kernel_built_here:  # a C compiler works on this machine: the wheel must carry both extensions too
         assert any(n.startswith("ik/_ckernel") and n.endswith(".so") for n in shipped), sorted(shipped)
+        assert any(n.startswith("drivers/meca500/_sendguard") and n.endswith(".so") for n in shipped), sorted(shipped)
     shutil.rmtree(source)  # nothing can be read from the copy any more
 
     venv = tmp_path / "venv"

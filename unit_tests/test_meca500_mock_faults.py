@@ -149,3 +149,22 @@ def test_the_motion_record_read_through_the_fault_server_is_the_mocks_own_bit_fo
     n = min(len(rows), len(want))  # the mock ticked on between the two reads
     assert [(r[0], tuple(r[1:])) for r in rows[:n].tolist()] == want[:n]
     assert len({tuple(r[1:]) for r in rows.tolist()}) > 1, "the window holds motion"
+
+
+def test_the_fault_server_gives_the_commands_the_mock_received_since_a_time(mock, homed):
+    from drivers.meca500.mock.faults import fetch_received
+    from twin.rig import wait_until
+
+    since = time.monotonic()
+    homed.send("MoveJointsVel(1,0,0,0,0,0)")
+    homed.send("MoveJointsVel(0,0,0,0,0,0)")
+    wait_until(lambda: mock.received[-1][1] == "MoveJointsVel(0,0,0,0,0,0)", T, "both commands received")
+    server = FaultServer(mock, 0)
+    try:
+        got = fetch_received(server.port, since)
+        later = fetch_received(server.port, time.monotonic() + 1.0)
+    finally:
+        server.close()
+    assert [line for _, line in got] == ["MoveJointsVel(1,0,0,0,0,0)", "MoveJointsVel(0,0,0,0,0,0)"]
+    assert all(t >= since for t, _ in got)
+    assert later == []

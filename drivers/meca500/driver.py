@@ -42,6 +42,7 @@ from drivers.bus import Bus
 from drivers.clock import stamp_ns
 from drivers.guard import Binding, StreamGuard
 from drivers.meca500.controller import ControllerConfig, ErrorReport, EventSpec, Mode, MotionSupervisor, Step
+from drivers.meca500.send_guard import COMPILED as SEND_GUARD_COMPILED
 from drivers.meca500.send_guard import MotionSendGuard, guarded_robot_class
 from drivers.throttle import Throttle
 from drivers.wire import (
@@ -229,6 +230,9 @@ class Meca500Driver:
             "loop_ticks": self.ticks,
             "velocity_commands": self.commands_sent,
             "velocity_commands_not_sent": self.send_guard.dropped,
+            # of those: cleared by the guard's first check, then too late at the write itself
+            "velocity_commands_late_at_write": self.send_guard.expired_at_write,
+            "send_guard_write": "compiled" if SEND_GUARD_COMPILED else "python",
             "approvals_accepted": sup.accepted,
             "approvals_refused": refused,
             "approvals_lost": self.approved_decoder.missed,

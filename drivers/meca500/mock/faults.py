@@ -40,6 +40,10 @@ class Faults:
     refuse_connections: bool = False
 
 
+#: the most command lines one ``received`` request returns (the newest)
+RECEIVED_MAX = 400
+
+
 class FaultServer:
     """One text line per request on 127.0.0.1:port, one JSON line back.
 
@@ -50,7 +54,8 @@ class FaultServer:
     float64, ``rows_f64_b64``: one buffer, not a Python object per sample: the harness asks for
     seconds of 1 kHz record after every fault, and a reply built of lists and floats raised the
     mock's resident memory by 1-2 MB in steps that it never gave back),
-    ``status`` (the 2007 tuple and joints).
+    ``status`` (the 2007 tuple and joints), ``received <since_mono_s>`` (the command lines the mock
+    received since then, ``[t_mono_s, line]``, the newest :data:`RECEIVED_MAX` at most).
     """
 
     def __init__(self, mock: MockMeca500, port: int):
@@ -92,6 +97,10 @@ class FaultServer:
                 since = float(rest[0]) if rest else 0.0
                 rows = np.ascontiguousarray(m.motion_rows(since)[:, : 1 + N_JOINTS], dtype="<f8")
                 return {"ok": True, "rows_f64_b64": base64.b64encode(rows.tobytes()).decode("ascii")}
+            elif op == "received":
+                since = float(rest[0]) if rest else 0.0
+                lines = [[t, ln] for t, ln in list(m.received) if t >= since][-RECEIVED_MAX:]
+                return {"ok": True, "lines": lines}
             elif op == "status":
                 return {"ok": True, "status": list(m.status()), "joints_deg": m.joints_deg()}
             else:
@@ -132,6 +141,14 @@ def fetch_motion_record(port: int, since_s: float, timeout_s: float = 5.0) -> np
         raise RuntimeError(f"the mock's fault server refused the motion record: {reply}")
     flat = np.frombuffer(base64.b64decode(reply["rows_f64_b64"]), dtype="<f8")
     return flat.reshape(-1, 1 + N_JOINTS).astype(np.float64)
+
+
+def fetch_received(port: int, since_s: float, timeout_s: float = 5.0) -> list[tuple[float, str]]:
+    """The command lines the mock received since ``since_s`` (CLOCK_MONOTONIC, s), oldest first."""
+    reply = fault_request(port, f"received {since_s!r}", timeout_s)
+    if not reply.get("ok"):
+        raise RuntimeError(f"the mock's fault server refused the received commands: {reply}")
+    return [(float(t), str(line)) for t, line in reply["lines"]]
 
 
 def fault_request(port: int, line: str, timeout_s: float = 5.0) -> dict:
