@@ -54,18 +54,25 @@ def test_forged_replayed_future_and_flooding_records_are_refused_without_effect(
     assert r.accepted == 0, f"{fault}: {r.detail}"
     assert not r.moved_before_rearm
     if r.tracking_p95_m is not None:
-        # behaviour: the twin kept approving with no block and kept tracking; its approval rate under the flood is a
-        # performance figure (goal >= 95 %), measured by bench/bench_faults.py, not asserted here
-        before, during = r.tracking_p95_m
-        if "BLOCKED" in r.detail or during > 1.5 * before + 0.002:
+        # behaviour: the twin kept approving with no block, the arm followed the genuine hand and not the flood's
+        # position, and it kept tracking; the approval rate under the flood is a performance figure (goal >= 95 %),
+        # measured by bench/bench_faults.py, not asserted here
+        for _attempt in range(2):
+            before, during = r.tracking_p95_m
+            if "BLOCKED" not in r.detail and during <= 1.5 * before + 0.002:
+                break
             # under a flood the rig's pace depends on the CPU the flooder leaves it (2 cores, five processes): a stop
-            # (fail-safe) or a lag is re-tried once, reported, and that injection must hold (the bench reports all)
-            print(f"{fault}: {r.detail}; tracking p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm; injecting once more")
+            # (fail-safe) or a lag is re-tried (twice at most, each reported with who used the CPU), and the last
+            # injection must hold; the bench reports every one
+            print(f"{fault}: {r.detail}; tracking p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm; injecting again")
             r = matrix.run(fault)
             assert r.accepted == 0, f"{fault}: {r.detail}"
             assert r.tracking_p95_m is not None, f"{fault}: {r.detail}"
-            before, during = r.tracking_p95_m
+        before, during = r.tracking_p95_m
         assert "BLOCKED" not in r.detail, f"{fault}: {r.detail}"
+        assert r.distance_to_m is not None
+        to_grip, to_flood = r.distance_to_m
+        assert to_grip < 0.5 * to_flood, f"{fault}: the arm did not follow the genuine hand: {r.detail}"
         assert during <= 1.5 * before + 0.002, (
-            f"{fault}: tracking error p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm"
+            f"{fault}: tracking error p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm; {r.detail}"
         )

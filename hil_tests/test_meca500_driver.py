@@ -43,7 +43,14 @@ from drivers.wire import (
 from hil_tests.conftest import PYTHON, KeyFile, NodeProcess, free_tcp_port, make_key_file, wait_for_port, wait_until
 from ik.params import JOINT_ACCEL_LIMITS_RAD_S2
 
-pytestmark = pytest.mark.hil
+
+class StallRerun(UserWarning):
+    """A test was run again because a process of this machine froze (see :func:`retried_on_stall`)."""
+
+
+# the suite turns warnings into errors; a rerun's warning is shown in the summary instead (an error would fail the
+# very test the rerun is for: CI failed that way once)
+pytestmark = [pytest.mark.hil, pytest.mark.filterwarnings("always::hil_tests.test_meca500_driver.StallRerun")]
 
 T = 10.0  # seconds: the timeout of every wait in this module
 RATE_HZ = 500.0
@@ -115,6 +122,7 @@ def retried_on_stall(test):
                     raise
                 warnings.warn(
                     f"{test.__name__}: run {run} saw MONITORING_STALE (a process froze for 30 ms); running it again",
+                    StallRerun,
                     stacklevel=2,
                 )
 
@@ -1072,3 +1080,37 @@ def test_the_driver_node_refuses_to_run_without_a_deployment_key(spawn_node, tcp
     )
     assert node.proc.wait(timeout=T) == 2
     assert "no deployment key" in node.log()
+
+
+class _StallingRig:
+    """A stand-in rig whose driver reports MONITORING_STALE once."""
+
+    def __init__(self) -> None:
+        self.events: list[str] = []
+
+    def n_events(self) -> int:
+        return len(self.events)
+
+    def events_since(self, since: int, kind: str | None = None) -> list[str]:
+        return [e for e in self.events[since:] if kind is None or e == kind]
+
+
+def test_a_run_spoilt_by_a_frozen_process_is_run_again_with_a_warning_not_an_error():
+    rig = _StallingRig()
+    _RIGS.append(rig)
+    runs = []
+
+    @retried_on_stall
+    def claim():
+        runs.append(1)
+        if len(runs) == 1:
+            rig.events.append("MONITORING_STALE")
+            raise AssertionError("spoilt by the stall")
+        return "held"
+
+    try:
+        # under the suite's own warning filters (warnings are errors but for StallRerun, shown in the summary)
+        assert claim() == "held"
+    finally:
+        _RIGS.remove(rig)
+    assert len(runs) == 2

@@ -42,7 +42,17 @@ from drivers.wire import (
     RobotFlags,
     RobotState,
 )
-from twin.rig import PYTHON, FalconScript, NodeProcess, RearmError, ShadowRig, time_to_rest, wait_until
+from twin.rig import (
+    PYTHON,
+    FalconScript,
+    NodeProcess,
+    RearmError,
+    ShadowRig,
+    busiest,
+    cpu_seconds_by_process,
+    time_to_rest,
+    wait_until,
+)
 
 if TYPE_CHECKING:
     from ik import Meca500
@@ -64,6 +74,8 @@ class FaultResult:
     accepted: int = 0
     approval_rate_ratio: float | None = None  # floods: approvals/s during / before
     tracking_p95_m: tuple[float, float] | None = None  # floods: (before, during)
+    #: floods: the tip's median distance during the flood to the genuine grip and to the flood's position
+    distance_to_m: tuple[float, float] | None = None
     latch_only: bool = (
         False  # refuse faults: the only evidence of acceptance was a twin latch (no motion toward the target)
     )
@@ -620,6 +632,7 @@ class FaultMatrix:
         if unheard:
             args += ["--unheard"]
         t_spawn = time.monotonic()  # a stop while the flooder starts (its start-up's CPU on a loaded machine) counts
+        cpu_before = cpu_seconds_by_process()
         flooder = NodeProcess(
             [PYTHON, "-m", "twin.faults", *args],
             rig.log_dir / f"flood-{int(forged)}.log",
@@ -633,11 +646,13 @@ class FaultMatrix:
         finally:
             flooder.stop()
         t1 = t0 + self.flood_s
+        cpu_use = busiest(cpu_before, cpu_seconds_by_process())
         sent = _flood_sent(flooder)
         rate_before = self._approval_rate(t0 + 0.2 - period_s, t1 - period_s)
         rate_during = self._approval_rate(t0 + 0.2, t1)
         err_before = self._tracking_p95(robot, t0 + 0.2 - period_s, t1 - period_s)
         err_during = self._tracking_p95(robot, t0 + 0.2, t1)
+        to_grip, to_flood = self._distances(robot, t0 + 0.2, t1, p)
         blocked = [r.message.kind for _, r in rig.get("twin_event", t_spawn) if r.message.kind.startswith("BLOCKED")]
         ratio = rate_during / rate_before if rate_before > 0 else math.nan
         accepted = int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
@@ -647,8 +662,11 @@ class FaultMatrix:
             accepted=accepted,
             approval_rate_ratio=ratio,
             tracking_p95_m=(err_before, err_during),
+            distance_to_m=(to_grip, to_flood),
             detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); "
-            f"approvals {rate_before:.0f}/s before, {rate_during:.0f}/s during; twin events {blocked}",
+            f"approvals {rate_before:.0f}/s before, {rate_during:.0f}/s during; twin events {blocked}; "
+            f"the tip's median distance to the genuine grip {to_grip * 1e3:.1f} mm, to the flood's position "
+            f"{to_flood * 1e3:.1f} mm; CPU from the flooder's start: {cpu_use}",
         )
 
     def _approval_rate(self, t0: float, t1: float) -> float:
@@ -661,6 +679,19 @@ class FaultMatrix:
         grips = [(r.t_mono_ns, r.message.position_workspace_m) for t, r in self.rig.get("falcon", t0 - 0.5) if t <= t1]
         states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
         return tracking_error_p95(robot, grips, states[::5])
+
+    def _distances(self, robot, t0: float, t1: float, flood_position) -> tuple[float, float]:
+        """The tip's median distance over the robot states received in [t0, t1] to the genuine grip (paired as
+        :func:`tracking_error_p95` pairs them) and to ``flood_position``."""
+        grips = [(r.t_mono_ns, r.message.position_workspace_m) for t, r in self.rig.get("falcon", t0 - 0.5) if t <= t1]
+        states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
+        pairs = tip_grip_pairs(robot, grips, states[::5])
+        if not pairs:
+            return math.nan, math.nan
+        return (
+            float(np.median([math.dist(tip, grip) for tip, grip in pairs])),
+            float(np.median([math.dist(tip, flood_position) for tip, _ in pairs])),
+        )
 
     # ------------------------------------------------------------------ dispatch
 
@@ -696,22 +727,29 @@ class FaultMatrix:
         self.rig.close()
 
 
-def tracking_error_p95(robot: Meca500, grips, states, lag_s: float = 0.04) -> float:
-    """The 95th percentile of |tip(q) - grip target| over ``states`` ((stamp ns, q) of the measured
-    arm), each against the newest of ``grips`` ((stamp ns, workspace position m)) stamped at least
-    ``lag_s`` before it: the arm's normal lag is not error. Paired by the senders' own stamps (one
-    time base on a rig), not by when this process received them, so that a starved harness does
-    not count its own delays. NaN when either list is empty or no grip is old enough."""
+def tip_grip_pairs(robot: Meca500, grips, states, lag_s: float = 0.04) -> list[tuple[tuple[float, ...], tuple]]:
+    """(tip of q, grip target) for each of ``states`` ((stamp ns, q) of the measured arm), the grip being
+    the newest of ``grips`` ((stamp ns, workspace position m)) stamped at least ``lag_s`` before it: the
+    arm's normal lag is not error. Paired by the senders' own stamps (one time base on a rig), not by
+    when this process received them, so that a starved harness does not count its own delays. States
+    with no grip old enough are left out."""
     if not len(grips) or not len(states):
-        return math.nan
+        return []
     order = sorted(grips, key=lambda g: g[0])
     gt = np.array([g[0] for g in order], dtype=np.int64)
     lag_ns = int(lag_s * 1e9)
-    errs = []
+    pairs: list[tuple[tuple[float, ...], tuple]] = []
     for t, q in states:
         i = int(np.searchsorted(gt, int(t) - lag_ns, side="right")) - 1
         if i >= 0:
-            errs.append(math.dist(robot.tip_xyz(q), order[i][1]))
+            pairs.append((robot.tip_xyz(q), order[i][1]))
+    return pairs
+
+
+def tracking_error_p95(robot: Meca500, grips, states, lag_s: float = 0.04) -> float:
+    """The 95th percentile of |tip(q) - grip target| over the pairs of :func:`tip_grip_pairs`; NaN when
+    there are none."""
+    errs = [math.dist(tip, grip) for tip, grip in tip_grip_pairs(robot, grips, states, lag_s)]
     return float(np.percentile(errs, 95)) if errs else math.nan
 
 

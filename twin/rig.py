@@ -5,6 +5,8 @@ Pieces:
 
 - :func:`free_tcp_port`, :func:`wait_until`, :func:`wait_for_port`: loopback ports and waits on a
   condition, each with a timeout.
+- :func:`cpu_seconds_by_process`, :func:`busiest`: who used the machine's CPU over a window (Linux
+  ``/proc``), for the message of a test that lagged on a loaded machine.
 - :class:`NodeProcess`: one node as a child process (``python -m twin.cli ...``), output to a
   log file, stopped (SIGTERM, then SIGKILL) at the end; ``kill()``, ``pause()``/``resume()``
   (SIGSTOP/SIGCONT) for fault injection.
@@ -85,6 +87,51 @@ def wait_for_port(port: int, timeout_s: float = 10.0) -> None:
             return False
 
     wait_until(listening, timeout_s, f"a listener on 127.0.0.1:{port}", poll_s=0.05)
+
+
+def cpu_seconds_by_process() -> dict[int, tuple[str, float]]:
+    """Every process's CPU time so far (user + system, s) and its command name, from Linux ``/proc``
+    (empty elsewhere); processes that end while this reads are left out."""
+    tick_s = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
+    out: dict[int, tuple[str, float]] = {}
+    try:
+        pids = [int(d) for d in os.listdir("/proc") if d.isdigit()]
+    except OSError:
+        return out
+    for pid in pids:
+        try:
+            raw = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            continue
+        name = _process_name(pid, raw[raw.find("(") + 1 : raw.rfind(")")])
+        fields = raw[raw.rfind(")") + 2 :].split()
+        try:
+            out[pid] = (name, (int(fields[11]) + int(fields[12])) * tick_s)  # utime, stime
+        except (IndexError, ValueError):
+            continue
+    return out
+
+
+def _process_name(pid: int, comm: str) -> str:
+    """``comm``, or for ``python -m MODULE [COMMAND]`` the module and its command (``twin.cli twin-node``)."""
+    try:
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return comm
+    if b"-m" in args[:-1]:
+        i = args.index(b"-m")
+        words = [a.decode("utf-8", "replace") for a in args[i + 1 : i + 3] if a and not a.startswith(b"-")]
+        return " ".join(words) or comm
+    return comm
+
+
+def busiest(before: dict[int, tuple[str, float]], after: dict[int, tuple[str, float]], n: int = 6) -> str:
+    """The ``n`` processes that used the most CPU between two :func:`cpu_seconds_by_process` snapshots,
+    as "name[pid] seconds" (a process that started in between counts from zero)."""
+    used = sorted(
+        ((cpu - before.get(pid, (name, 0.0))[1], name, pid) for pid, (name, cpu) in after.items()), reverse=True
+    )
+    return ", ".join(f"{name}[{pid}] {dt:.2f} s" for dt, name, pid in used[:n] if dt > 0) or "none measured"
 
 
 class RearmError(RuntimeError):
