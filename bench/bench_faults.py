@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         spurious, restarts, causes = fm.spurious_stops, fm.rig_restarts, list(fm.rig_restart_causes)
         spurious_causes = dict(fm.spurious_causes)
+        voided = fm.voided_injections
         fm.close()
     for cause in causes:
         print(f"  rig restarted (could not be brought back): {cause}")
@@ -105,10 +106,19 @@ def main(argv: list[str] | None = None) -> None:
             }
     print_table(
         f"fault matrix ({rounds} rounds, load {os.getloadavg()[0]:.1f}; "
-        f"spurious stops {spurious}; rig restarts {restarts})",
+        f"spurious stops {spurious}; rig restarts {restarts}; injections voided (arm at rest) {voided})",
         ["fault", "n", "rest median ms", "rest max ms", "check", "goal"],
         rows,
     )
+    slow = [
+        r
+        for name in FaultMatrix.STOP_FAULTS
+        for r in results[name]
+        if r.time_to_rest_s is None or r.time_to_rest_s > GOAL_S or r.moved_before_rearm
+    ]
+    for r in slow:  # a miss says what happened
+        rest = "not at rest" if r.time_to_rest_s is None else f"at rest after {r.time_to_rest_s * 1e3:.0f} ms"
+        print(f"  {r.fault}: {rest}: {r.detail}")
     path = write_result(
         "faults",
         {
@@ -118,7 +128,9 @@ def main(argv: list[str] | None = None) -> None:
             "spurious_causes": spurious_causes,
             "rig_restarts": restarts,
             "rig_restart_causes": causes,
+            "voided_injections": voided,
             "faults": out,
+            "misses": [{"fault": r.fault, "rest_s": r.time_to_rest_s, "detail": r.detail} for r in slow],
         },
     )
     print(f"  written {path}")

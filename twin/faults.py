@@ -132,6 +132,8 @@ class FaultMatrix:
     ) -> None:
         self.rig = rig
         self.quiet_s = quiet_s
+        #: injections repeated because the arm was not moving when they hit (a spurious stop just before)
+        self.voided_injections = 0
         self.timeout_s = timeout_s
         self.flood_s = flood_s
         self.flood_hz = flood_hz
@@ -301,6 +303,7 @@ class FaultMatrix:
         detail = f"{len(record)} still samples before the re-arm"
         if moving:
             detail = _motion_before_rearm(rig, moving[0], t0, t_recover, len(record))
+        detail += _stops_between(rig, t0, t0 + rest + 0.05)
         result = FaultResult(name, "stop", rest, bool(moving), detail=detail)
         # the operator's re-arm; a stop nobody injected after it is re-armed again and counted as spurious
         self.ready(operator_stopped=True)
@@ -331,18 +334,48 @@ class FaultMatrix:
         return self._stop_fault(name, lambda: self._node(node).pause(), lambda: self._node(node).resume())
 
     def _unplug(self, name: str) -> FaultResult:
-        self.ready()  # first: it may replace a rig that cannot be brought back
+        # the arm must be moving when the device goes (a spurious stop in the 4 s before voids the injection: an arm
+        # already at rest "comes to rest" at once); tried three times, like the other stop faults
+        for _ in range(3):
+            self.ready()  # first: it may replace a rig that cannot be brought back
+            rig = self.rig
+            t0, moving = self._unplug_once()
+            if moving:
+                break
+            self.voided_injections += 1
+            self._restore_falcon(rig)
+            self.ready(operator_stopped=True)
+        rest = wait_until(
+            lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
+            10.0,
+            "the arm at rest after the unplug",
+            poll_s=0.05,
+            context=rig.logs,
+        )[0]
+        self._restore_falcon(rig)
+        t_ready = time.monotonic()
+        wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
+        record = rig.motion_record(t0 + rest + 0.05)
+        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
+        detail = "injection time = the Falcon's DEVICE_LOST event"
+        if not moving:
+            detail += "; the arm was not moving at the injection in three tries (a spurious stop before each)"
+        result = FaultResult(name, "stop", rest, moved, detail=detail + _stops_between(rig, t0, t0 + rest + 0.05))
+        self.ready(operator_stopped=True)
+        return result
+
+    def _unplug_once(self) -> tuple[float, bool]:
+        """A Falcon whose USB device disappears 4 s into its loop (after homing, re-arming and motion): the
+        injection instant (the Falcon's DEVICE_LOST event, stamped by the Falcon process on the shared clock, or
+        its last state record if that came first), and whether the arm was moving just before it."""
         rig = self.rig
-        old = self._node("falcon-driver")
-        old.stop()
-        # a Falcon whose USB device disappears 4 s into its loop (after homing, re-arming and motion)
+        rig.nodes["falcon-driver"].stop()
         script = FalconScript(hand_path="circle", homing_start_s=0.3, extra=("--mock-unplug-after-s", "4.0"))
         rig.start_falcon(script)
         t_start = time.monotonic()
         rig.wait(self.waiting_for_operator, "the new Falcon homed, waiting for the operator", self.timeout_s)
         rig.arm()
         rig.wait(rig.arm_moving, "the arm moving with the new Falcon", self.timeout_s)
-        # the injection instant: the Falcon's DEVICE_LOST event, stamped by the Falcon process on the shared clock
         lost = rig.wait(
             lambda: next(
                 (
@@ -358,23 +391,16 @@ class FaultMatrix:
         # the device stopped at its last state record (the DEVICE_LOST event may come later)
         last_state = max((r.t_mono_ns for _, r in rig.get("falcon", t_start)), default=lost.t_mono_ns)
         t0 = min(lost.t_mono_ns, last_state) * 1e-9
-        rest = wait_until(
-            lambda: (r := time_to_rest(rig.motion_record(t0 - 0.05), t0, still_for_s=0.15)) is not None and (r,),
-            10.0,
-            "the arm at rest after the unplug",
-            poll_s=0.05,
-            context=rig.logs,
-        )[0]
+        before = rig.motion_record(t0 - 0.05)
+        before = [(t, q) for t, q in before if t <= t0]
+        moving = len(before) > 1 and float(np.max(np.abs(before[-1][1] - before[0][1]))) > 1e-6
+        return t0, moving
+
+    def _restore_falcon(self, rig: ShadowRig) -> None:
+        """A working Falcon again, after an unplug; the rig waiting for the operator."""
         rig.nodes["falcon-driver"].stop()
         rig.start_falcon()
         rig.wait(self.waiting_for_operator, "a Falcon back, waiting for the operator", self.timeout_s)
-        t_ready = time.monotonic()
-        wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
-        record = rig.motion_record(t0 + rest + 0.05)
-        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
-        result = FaultResult(name, "stop", rest, moved, detail="injection time = the Falcon's DEVICE_LOST event")
-        self.ready(operator_stopped=True)
-        return result
 
     def _mock_fault(self, name: str, on: str, off: str | None) -> FaultResult:
         return self._stop_fault(
@@ -772,6 +798,18 @@ def _motion_before_rearm(rig, t_moved: float, t_fault: float, t_recover: float, 
         f"{(t_moved - t_recover) * 1e3:+.1f} ms from the recovery, in {n_samples} samples before the re-arm; "
         f"the mock received, from 200 ms before (ms after the injection): {near[-40:]}{missing}"
     )
+
+
+def _stops_between(rig, t0: float, t1: float) -> str:
+    """The twin's and the driver's events received in [t0, t1] (ms after t0), for a stop's detail: what
+    stopped the arm, and when."""
+    seen = sorted(
+        (t, f"{stream.split('_')[0]} {r.message.kind}")
+        for stream in ("twin_event", "robot_event")
+        for t, r in rig.get(stream, t0)
+        if t <= t1
+    )
+    return "; events: " + (", ".join(f"+{(t - t0) * 1e3:.0f} ms {k}" for t, k in seen[:12]) or "none")
 
 
 def _first_stop(rig, since_s: float) -> str:

@@ -48,6 +48,9 @@ class _ArmAfterFault:
     def logs(self) -> str:
         return ""
 
+    def get(self, name: str, since_s: float = -1.0) -> list:
+        return []  # no events received
+
     def inject(self) -> None:
         self.t_fault = time.monotonic()
 
@@ -302,3 +305,25 @@ def test_a_stop_that_takes_several_rearms_is_one_spurious_stop(operator_stopped,
     fm._ready(operator_stopped=operator_stopped)
     assert rig.rearms == 3 and rig.armed
     assert fm.spurious_stops == 1 and fm.spurious_causes == want
+
+
+def test_an_unplug_that_finds_the_arm_already_at_rest_is_voided_and_injected_again():
+    """A spurious stop in the 4 s before the device goes leaves the arm at rest at the injection: that
+    injection proves nothing (the arm "comes to rest" at once), so it is counted and made again."""
+    rig = _ArmAfterFault()
+    rig.queries = 1
+    fm = FaultMatrix(rig, quiet_s=0.0)  # type: ignore[arg-type]
+    fm.ready = lambda operator_stopped=False: None  # type: ignore[method-assign]
+    restored = []
+    fm._restore_falcon = lambda r: restored.append(r)  # type: ignore[method-assign]
+    tries = iter([False, True])
+
+    def unplug_once():
+        rig.inject()
+        return rig.t_fault, next(tries)
+
+    fm._unplug_once = unplug_once  # type: ignore[method-assign]
+    result = fm.run("falcon unplug")
+    assert fm.voided_injections == 1 and len(restored) == 2  # after the voided one, and after the real one
+    assert result.time_to_rest_s is not None and abs(result.time_to_rest_s - STOP_S) < 0.005
+    assert "not moving" not in result.detail
