@@ -71,8 +71,14 @@ def test_forged_replayed_future_and_flooding_records_are_refused_without_effect(
         before, during = r.tracking_p95_m
         assert "BLOCKED" not in r.detail, f"{fault}: {r.detail}"
         assert r.distance_to_m is not None
-        to_grip, to_flood = r.distance_to_m
-        assert to_grip < 0.5 * to_flood, f"{fault}: the arm did not follow the genuine hand: {r.detail}"
+        to_grip, to_flood, grip_to_flood = r.distance_to_m
+        if grip_to_flood > 0.01:  # else the hand was near the flood's position (a slow flooder start): no telling
+            assert to_grip < 0.5 * to_flood, f"{fault}: the arm did not follow the genuine hand: {r.detail}"
+        else:
+            print(
+                f"{fault}: the genuine hand stayed within 10 mm of the flood's position: which one the arm followed "
+                "cannot be told"
+            )
         assert during <= 1.5 * before + 0.002, (
             f"{fault}: tracking error p95 {before * 1e3:.1f} -> {during * 1e3:.1f} mm; {r.detail}"
         )

@@ -74,8 +74,9 @@ class FaultResult:
     accepted: int = 0
     approval_rate_ratio: float | None = None  # floods: approvals/s during / before
     tracking_p95_m: tuple[float, float] | None = None  # floods: (before, during)
-    #: floods: the tip's median distance during the flood to the genuine grip and to the flood's position
-    distance_to_m: tuple[float, float] | None = None
+    #: floods: medians during the flood of the tip's distance to the genuine grip, the tip's distance to the flood's
+    #: position, and the genuine grip's distance to the flood's position (the last small: the two cannot be told apart)
+    distance_to_m: tuple[float, float, float] | None = None
     latch_only: bool = (
         False  # refuse faults: the only evidence of acceptance was a twin latch (no motion toward the target)
     )
@@ -336,11 +337,11 @@ class FaultMatrix:
     def _unplug(self, name: str) -> FaultResult:
         # the arm must be moving when the device goes (a spurious stop in the 4 s before voids the injection: an arm
         # already at rest "comes to rest" at once); tried three times, like the other stop faults
-        for _ in range(3):
+        for attempt in range(3):
             self.ready()  # first: it may replace a rig that cannot be brought back
             rig = self.rig
             t0, moving = self._unplug_once()
-            if moving:
+            if moving or attempt == 2:  # the third is measured whatever it found (and says so)
                 break
             self.voided_injections += 1
             self._restore_falcon(rig)
@@ -678,7 +679,7 @@ class FaultMatrix:
         rate_during = self._approval_rate(t0 + 0.2, t1)
         err_before = self._tracking_p95(robot, t0 + 0.2 - period_s, t1 - period_s)
         err_during = self._tracking_p95(robot, t0 + 0.2, t1)
-        to_grip, to_flood = self._distances(robot, t0 + 0.2, t1, p)
+        to_grip, to_flood, grip_to_flood = self._distances(robot, t0 + 0.2, t1, p)
         blocked = [r.message.kind for _, r in rig.get("twin_event", t_spawn) if r.message.kind.startswith("BLOCKED")]
         ratio = rate_during / rate_before if rate_before > 0 else math.nan
         accepted = int(any(b in ("BLOCKED:DIVERGED", "BLOCKED:MEASURED_UNSAFE") for b in blocked))
@@ -688,11 +689,12 @@ class FaultMatrix:
             accepted=accepted,
             approval_rate_ratio=ratio,
             tracking_p95_m=(err_before, err_during),
-            distance_to_m=(to_grip, to_flood),
+            distance_to_m=(to_grip, to_flood, grip_to_flood),
             detail=f"{sent} records in {self.flood_s:.1f} s ({sent / self.flood_s:.0f} /s); "
             f"approvals {rate_before:.0f}/s before, {rate_during:.0f}/s during; twin events {blocked}; "
             f"the tip's median distance to the genuine grip {to_grip * 1e3:.1f} mm, to the flood's position "
-            f"{to_flood * 1e3:.1f} mm; CPU from the flooder's start: {cpu_use}",
+            f"{to_flood * 1e3:.1f} mm (the grip's {grip_to_flood * 1e3:.1f} mm); "
+            f"CPU from the flooder's start: {cpu_use}",
         )
 
     def _approval_rate(self, t0: float, t1: float) -> float:
@@ -706,17 +708,19 @@ class FaultMatrix:
         states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
         return tracking_error_p95(robot, grips, states[::5])
 
-    def _distances(self, robot, t0: float, t1: float, flood_position) -> tuple[float, float]:
-        """The tip's median distance over the robot states received in [t0, t1] to the genuine grip (paired as
-        :func:`tracking_error_p95` pairs them) and to ``flood_position``."""
+    def _distances(self, robot, t0: float, t1: float, flood_position) -> tuple[float, float, float]:
+        """Medians over the robot states received in [t0, t1] of the tip's distance to the genuine grip (paired as
+        :func:`tracking_error_p95` pairs them), of the tip's distance to ``flood_position``, and of that grip's
+        distance to ``flood_position``."""
         grips = [(r.t_mono_ns, r.message.position_workspace_m) for t, r in self.rig.get("falcon", t0 - 0.5) if t <= t1]
         states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
         pairs = tip_grip_pairs(robot, grips, states[::5])
         if not pairs:
-            return math.nan, math.nan
+            return math.nan, math.nan, math.nan
         return (
             float(np.median([math.dist(tip, grip) for tip, grip in pairs])),
             float(np.median([math.dist(tip, flood_position) for tip, _ in pairs])),
+            float(np.median([math.dist(grip, flood_position) for _, grip in pairs])),
         )
 
     # ------------------------------------------------------------------ dispatch

@@ -327,3 +327,20 @@ def test_an_unplug_that_finds_the_arm_already_at_rest_is_voided_and_injected_aga
     assert fm.voided_injections == 1 and len(restored) == 2  # after the voided one, and after the real one
     assert result.time_to_rest_s is not None and abs(result.time_to_rest_s - STOP_S) < 0.005
     assert "not moving" not in result.detail
+
+
+def test_an_unplug_that_finds_the_arm_at_rest_three_times_is_measured_and_says_so():
+    rig = _ArmAfterFault()
+    rig.queries = 1
+    fm = FaultMatrix(rig, quiet_s=0.0)  # type: ignore[arg-type]
+    fm.ready = lambda operator_stopped=False: None  # type: ignore[method-assign]
+    fm._restore_falcon = lambda r: None  # type: ignore[method-assign]
+
+    def unplug_once():
+        rig.inject()
+        return rig.t_fault, False
+
+    fm._unplug_once = unplug_once  # type: ignore[method-assign]
+    result = fm.run("falcon unplug")
+    assert fm.voided_injections == 2
+    assert result.time_to_rest_s is not None and "not moving at the injection in three tries" in result.detail
