@@ -50,6 +50,7 @@ from twin.rig import (
     ShadowRig,
     busiest,
     cpu_seconds_by_process,
+    first_motion,
     time_to_rest,
     wait_until,
 )
@@ -277,7 +278,7 @@ class FaultMatrix:
             self.ready()
             rig = self.rig  # after ready(): it may have replaced the rig
             record = rig.motion_record(time.monotonic() - 0.05)
-            if any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record):
+            if first_motion(record) is not None:
                 break
         # the clock starts at the injection itself: the check above (a query to the mock) and an injection's
         # own set-up are not the fault's (on a fresh rig the first query took about 0.1 s, charged to the fault)
@@ -300,12 +301,12 @@ class FaultMatrix:
         t_ready = time.monotonic()
         wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
         record = rig.motion_record(t0 + rest + 0.05)
-        moving = [t for t, q in record if float(np.max(np.abs(q - record[0][1]))) > 1e-6]
+        t_moved = first_motion(record)
         detail = f"{len(record)} still samples before the re-arm"
-        if moving:
-            detail = _motion_before_rearm(rig, moving[0], t0, t_recover, len(record))
+        if t_moved is not None:
+            detail = _motion_before_rearm(rig, t_moved, t0, t_recover, len(record))
         detail += _stops_between(rig, t0, t0 + rest + 0.05)
-        result = FaultResult(name, "stop", rest, bool(moving), detail=detail)
+        result = FaultResult(name, "stop", rest, t_moved is not None, detail=detail)
         # the operator's re-arm; a stop nobody injected after it is re-armed again and counted as spurious
         self.ready(operator_stopped=True)
         return result
@@ -356,8 +357,7 @@ class FaultMatrix:
         self._restore_falcon(rig)
         t_ready = time.monotonic()
         wait_until(lambda: time.monotonic() - t_ready >= self.quiet_s, self.quiet_s + 1.0, "the quiet window")
-        record = rig.motion_record(t0 + rest + 0.05)
-        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
+        moved = first_motion(rig.motion_record(t0 + rest + 0.05)) is not None
         detail = "injection time = the Falcon's DEVICE_LOST event"
         if not moving:
             detail += "; the arm was not moving at the injection in three tries (a spurious stop before each)"
@@ -392,9 +392,7 @@ class FaultMatrix:
         # the device stopped at its last state record (the DEVICE_LOST event may come later)
         last_state = max((r.t_mono_ns for _, r in rig.get("falcon", t_start)), default=lost.t_mono_ns)
         t0 = min(lost.t_mono_ns, last_state) * 1e-9
-        before = rig.motion_record(t0 - 0.05)
-        before = [(t, q) for t, q in before if t <= t0]
-        moving = len(before) > 1 and float(np.max(np.abs(before[-1][1] - before[0][1]))) > 1e-6
+        moving = first_motion([(t, q) for t, q in rig.motion_record(t0 - 0.05) if t <= t0]) is not None
         return t0, moving
 
     def _restore_falcon(self, rig: ShadowRig) -> None:
@@ -608,8 +606,7 @@ class FaultMatrix:
             wait_until(lambda n=n: time.monotonic() >= t0 + n * 0.005, 1.0, "the next injection slot", poll_s=0.0005)
         wait_until(lambda: time.monotonic() - t0 >= 0.8, 1.0, "the settling window")
         armed = any(r.message.flags & RobotFlags.ARMED for _, r in rig.get("state", t0))
-        record = rig.motion_record(t0 + 0.1)
-        moved = any(float(np.max(np.abs(q - record[0][1]))) > 1e-6 for _, q in record)
+        moved = first_motion(rig.motion_record(t0 + 0.1)) is not None
         result = FaultResult(
             name, "refuse", moved_before_rearm=moved, accepted=int(armed or moved), detail=f"{n} records injected"
         )
@@ -701,20 +698,23 @@ class FaultMatrix:
         n = sum(1 for _, r in self.rig.get("approved", t0) if r.message.action == ApprovalAction.MOVE and _ <= t1)
         return n / (t1 - t0)
 
+    def _window(self, t0: float, t1: float) -> tuple[list, list]:
+        """The grips ((stamp ns, workspace position)) received from 0.5 s before ``t0`` to ``t1`` and every fifth
+        robot state ((stamp ns, q)) received in [t0, t1]: what the tracking figures pair."""
+        grips = [(r.t_mono_ns, r.message.position_workspace_m) for t, r in self.rig.get("falcon", t0 - 0.5) if t <= t1]
+        states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
+        return grips, states[::5]
+
     def _tracking_p95(self, robot, t0: float, t1: float) -> float:
         """p95 over the robot states received in [t0, t1] of |tip(measured q) - grip target|
         (:func:`tracking_error_p95`)."""
-        grips = [(r.t_mono_ns, r.message.position_workspace_m) for t, r in self.rig.get("falcon", t0 - 0.5) if t <= t1]
-        states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
-        return tracking_error_p95(robot, grips, states[::5])
+        return tracking_error_p95(robot, *self._window(t0, t1))
 
     def _distances(self, robot, t0: float, t1: float, flood_position) -> tuple[float, float, float]:
         """Medians over the robot states received in [t0, t1] of the tip's distance to the genuine grip (paired as
         :func:`tracking_error_p95` pairs them), of the tip's distance to ``flood_position``, and of that grip's
         distance to ``flood_position``."""
-        grips = [(r.t_mono_ns, r.message.position_workspace_m) for t, r in self.rig.get("falcon", t0 - 0.5) if t <= t1]
-        states = [(r.t_mono_ns, r.message.q) for t, r in self.rig.get("state", t0) if t <= t1]
-        pairs = tip_grip_pairs(robot, grips, states[::5])
+        pairs = tip_grip_pairs(robot, *self._window(t0, t1))
         if not pairs:
             return math.nan, math.nan, math.nan
         return (

@@ -589,6 +589,15 @@ def _flag(name: str) -> int:
     return int(RobotFlags[name])
 
 
+def first_motion(record: list, tol_rad: float = 1e-6) -> float | None:
+    """The time of the first sample of ``record`` ([(t_s, q)]) whose joints differ from the first sample's
+    by more than ``tol_rad``: when the arm moved in it; None if it never did."""
+    if not record:
+        return None
+    q0 = record[0][1]
+    return next((t for t, q in record if float(np.max(np.abs(q - q0))) > tol_rad), None)
+
+
 def time_to_rest(record: list, t_fault_s: float, still_for_s: float = 0.2, tol_rad: float = 1e-6) -> float | None:
     """Seconds from ``t_fault_s`` to the last joint change after it, if the arm then stayed still for
     ``still_for_s`` (None if it was still moving at the end of the record)."""

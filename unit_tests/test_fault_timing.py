@@ -344,3 +344,14 @@ def test_an_unplug_that_finds_the_arm_at_rest_three_times_is_measured_and_says_s
     result = fm.run("falcon unplug")
     assert fm.voided_injections == 2
     assert result.time_to_rest_s is not None and "not moving at the injection in three tries" in result.detail
+
+
+@given(st.integers(min_value=0, max_value=50), st.integers(min_value=1, max_value=50))
+def test_the_first_motion_of_a_record_is_its_first_sample_off_the_first_pose(still, moving):
+    from twin.rig import first_motion
+
+    record = [(0.001 * i, np.zeros(6)) for i in range(still + 1)]
+    record += [(0.001 * (still + 1 + i), np.full(6, 2e-6 * (i + 1))) for i in range(moving)]
+    assert first_motion(record) == record[still + 1][0]
+    assert first_motion(record[: still + 1]) is None
+    assert first_motion([]) is None
