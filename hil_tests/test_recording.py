@@ -105,7 +105,7 @@ def test_1_a_shadow_session_is_recorded_and_closed_at_sigterm(phases):
     assert "twin-node: recording the session to" in twin.log()
     rig.wait(lambda: "BLOCKED:ROBOT_DISARMED" in rig.events("twin_event"), "the twin waiting for the operator", T)
     rig.arm()
-    phases.wait(lambda: "ENGAGED" in rig.events("twin_event"), "the RCM engaged at the port")
+    phases.wait(rig.rcm_engaged, "the RCM engaged at the port")
     phases.wait(lambda: phases.falcon_at(P_DEEP), "the grip deep in the kidney")
     phases.wait(lambda: phases.falcon_at(P_OUT), "the grip back out")
     t_out = time.monotonic()

@@ -186,7 +186,7 @@ def test_3_a_grip_in_the_colon_is_rejected_by_the_gate_and_the_arm_is_held_outsi
 def test_4_at_the_port_the_button_engages_the_rcm_and_the_gate_stops_the_insertion(shadow, scene):
     rig = shadow.rig
     port = np.asarray(scene.port.center_m)
-    shadow.wait(lambda: "ENGAGED" in rig.events("twin_event"), "the RCM engaged by the button at the port")
+    shadow.wait(rig.rcm_engaged, "the RCM engaged by the button at the port")
     deep = np.array(P_DEEP)
     shadow.wait(lambda: shadow.falcon_at(deep), "the grip deep")
     n_verdicts = len(rig.get("verdict"))

@@ -512,6 +512,14 @@ class ShadowRig:
     def events(self, stream: str, since_s: float = -1.0) -> list[str]:
         return [r.message.kind for _, r in self.get(stream, since_s)]
 
+    def rcm_engaged(self) -> bool:
+        """The twin said the rcm is engaged: its ``ENGAGED`` event, or the phase of its newest status. Either
+        is enough: this listener can miss one record (Zenoh drops to a subscriber that falls behind, and a
+        record that reaches it late is refused by its stream rules), and the status repeats a few times a
+        second (CI failed once waiting for the event alone while the status said ``rcm``)."""
+        status = self.last("status")
+        return (status is not None and status.phase == "rcm") or "ENGAGED" in self.events("twin_event")
+
     def wait_event(self, stream: str, kind: str, since_s: float, timeout_s: float = 30.0):
         return self.wait(lambda: kind in self.events(stream, since_s), f"event {kind} on {stream}", timeout_s)
 
